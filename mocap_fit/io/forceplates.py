@@ -1,0 +1,134 @@
+"""Force plates from the C3D FORCE_PLATFORM group, types 1 to 4, into the lab frame.
+
+Conventions
+-----------
+- Plate frame: the C3D spec's, read from FORCE_PLATFORM:CORNERS: corner 1 lies in the plate's
+  (+x, +y) quadrant, corner 2 in (-x, +y), corner 3 in (-x, -y), corner 4 in (+x, -y). So the
+  plate x axis is along (c1 - c2) + (c4 - c3), y along (c1 - c4) + (c2 - c3), z = x cross y (for
+  most plates z points down into the plate).
+- FORCE_PLATFORM:ORIGIN (types 2 and 4) is the vector from the centre of the working surface to the
+  transducer origin, in plate coordinates; for type 3 it holds (a, b, az0), the sensor offsets and
+  the height of the sensor plane below the surface.
+- Sign: the channels mapped through the corner-defined plate axes give the force on the subject
+  (the ground reaction force, upward for a standing subject), as BTK and ezc3d read them; the
+  free moment is likewise the one the plate exerts on the subject.
+- A plate is loaded while the vertical GRF is at least ``THRESHOLD_N``; outside that its centre of
+  pressure is NaN.
+- Resampling to the point rate averages the analog samples of each point frame (force and moment),
+  and the COP is computed from the averaged values.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mocap_fit.trial import ForcePlate
+
+#: Vertical force (N) below which a plate counts as unloaded.
+THRESHOLD_N = 20.0
+
+
+def moment_unit_scale(unit: str, length_scale: float) -> float:
+    """Factor to N m for an analog moment unit such as ``Nmm``, ``N.mm``, ``ntmm``, ``Nm``."""
+    u = unit.strip().lower().replace(".", "").replace("*", "").replace(" ", "").replace("·", "")
+    u = u.replace("nt", "n")
+    if u.endswith("mm"):
+        return 1e-3
+    if u.endswith("cm"):
+        return 1e-2
+    if u.endswith("m"):
+        return 1.0
+    return length_scale
+
+
+def plate_axes(corners: np.ndarray) -> np.ndarray:
+    """Rotation (3, 3) from plate coordinates to lab coordinates (columns: plate x, y, z)."""
+    c1, c2, c3, c4 = corners
+    x = (c1 - c2) + (c4 - c3)
+    x = x / np.linalg.norm(x)
+    y = (c1 - c4) + (c2 - c3)
+    y = y - x * (x @ y)
+    y = y / np.linalg.norm(y)
+    z = np.cross(x, y)
+    return np.column_stack([x, y, z])
+
+
+def _wrench_plate(ptype: int, ch: np.ndarray, origin: np.ndarray):
+    """Force, moment about the transducer origin, and that origin's offset from the surface
+    centre, all in plate coordinates; plus the surface height in the transducer frame."""
+    if ptype == 1:
+        f = ch[:, 0:3]
+        # Type 1 stores COP (relative to the surface centre) and Tz directly.
+        return f, None, ch[:, 3:5], ch[:, 5]
+    if ptype == 3:
+        a, b, az0 = origin
+        fx12, fx34, fy14, fy23, fz1, fz2, fz3, fz4 = ch.T[:8]
+        f = np.column_stack([fx12 + fx34, fy14 + fy23, fz1 + fz2 + fz3 + fz4])
+        mx = b * (fz1 + fz2 - fz3 - fz4)
+        my = a * (-fz1 + fz2 + fz3 - fz4)
+        mz = b * (-fx12 + fx34) + a * (fy14 - fy23)
+        m = np.column_stack([mx, my, mz])
+        # Kistler's formulas with a, b as signed in ORIGIN; the moments are about the centre of
+        # the sensor plane, and the surface lies at z = az0 from it (negative: z points down).
+        return f, m, np.array([0.0, 0.0, az0]), None
+    w = ch[:, :6]  # type 4: already multiplied by CAL_MATRIX by the caller
+    # Origin: surface centre -> transducer. The surface, seen from the transducer, lies at -origin.
+    return w[:, 0:3], w[:, 3:6], -np.asarray(origin, dtype=float), None
+
+
+def compute_plate(index: int, ptype: int, corners: np.ndarray, origin: np.ndarray,
+                  channels: np.ndarray, moment_scale: np.ndarray, analog_rate: float,
+                  ratio: int, zero: tuple[int, int] | None = None) -> ForcePlate:
+    """Ground reaction force, COP and free moment of one plate in the lab frame (SI units).
+
+    Parameters
+    ----------
+    channels : (samples, k) float array
+        The plate's analog channels, scale and offset applied, in the file's units (type 4:
+        already multiplied by its CAL_MATRIX).
+    moment_scale : (k,) float array
+        Per-channel factor to SI (moments to N m; 1 for forces; length_scale for type-1 COPs).
+    corners, origin : in metres (lab frame / plate frame).
+    ratio : int
+        Analog samples per point frame.
+    zero : (first, last) point-frame range (0-based) whose mean is subtracted, or None.
+    """
+    ch = channels * moment_scale[None, :]
+    if zero is not None:
+        a, b = zero
+        if 0 <= a < b and b * ratio <= ch.shape[0]:
+            ch = ch - ch[a * ratio : b * ratio].mean(axis=0)
+    rot = plate_axes(corners)
+    centre = corners.mean(axis=0)
+
+    def wrench_to_lab(chan: np.ndarray):
+        f, m, surf, extra = _wrench_plate(ptype, chan, origin)
+        if ptype == 1:
+            extra = chan[:, 3:5]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if ptype == 1:
+                cop_surface = np.column_stack([extra, np.zeros(len(f))])  # rel. to surface centre
+                tz = chan[:, 5]
+            else:
+                # M = c x F + Tz e_z about the transducer origin, with c on the surface (z = sz).
+                sz = surf[2]
+                cx = (sz * f[:, 0] - m[:, 1]) / f[:, 2]
+                cy = (m[:, 0] + sz * f[:, 1]) / f[:, 2]
+                tz = m[:, 2] - cx * f[:, 1] + cy * f[:, 0]
+                # relative to the surface centre (which lies at `surf` from the transducer)
+                cop_surface = np.column_stack([cx - surf[0], cy - surf[1], np.zeros(len(f))])
+        grf = f @ rot.T
+        cop = centre + cop_surface @ rot.T
+        free = tz[:, None] * rot[:, 2][None, :]
+        loaded = grf[:, 2] >= THRESHOLD_N
+        cop[~loaded] = np.nan
+        free = np.where(loaded[:, None], free, 0.0)
+        return grf, cop, free
+
+    grf, cop, free = wrench_to_lab(ch)
+    n_frames = ch.shape[0] // ratio if ratio else 0
+    chp = ch[: n_frames * ratio].reshape(n_frames, ratio, -1).mean(axis=1)
+    grf_pt, cop_pt, free_pt = wrench_to_lab(chp)
+    return ForcePlate(index=index, type=ptype, corners=corners, analog_rate=analog_rate,
+                      force=grf, cop=cop, free_moment=free, force_pt=grf_pt, cop_pt=cop_pt,
+                      free_moment_pt=free_pt, threshold_n=THRESHOLD_N)

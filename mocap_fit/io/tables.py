@@ -1,0 +1,246 @@
+"""Marker tables: mocap-fit's wide CSV, Vicon Nexus "Trajectories" CSV and OpenSim TRC.
+
+Wide CSV (mocap-fit's own, also what ``markers_fit.csv`` is)::
+
+    # units: m            <- optional comment lines; units m (default), cm or mm
+    # rate_hz: 100        <- optional; otherwise from the time column
+    frame,time,LASI_x,LASI_y,LASI_z,RASI_x,...
+    1,0.00,0.123,...
+
+Missing samples are empty fields (or NaN). TRC is OpenSim's tab-separated marker file, written in
+mm by default; its vertical axis is read from the ``vertical`` option (auto-detected otherwise) and
+written Z-up unless ``up="y"`` is asked for (OpenSim's own models are Y-up).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from mocap_fit.errors import InputError
+from mocap_fit.io.c3d_reader import LENGTH_UNITS, make_unique
+from mocap_fit.io.vertical import Y_UP_TO_Z_UP, to_z_up
+from mocap_fit.trial import Trial
+
+
+def _unit_scale(path, unit: str) -> float:
+    u = unit.strip().lower()
+    if u not in LENGTH_UNITS:
+        raise InputError(path, f"unknown length unit {unit!r} (expected mm, cm or m)")
+    return LENGTH_UNITS[u]
+
+
+def _float_table(path, rows: list[list[str]], ncol: int) -> np.ndarray:
+    out = np.full((len(rows), ncol), np.nan)
+    for i, row in enumerate(rows):
+        for j, cell in enumerate(row[:ncol]):
+            c = cell.strip()
+            if c and c.lower() not in ("nan", "na"):
+                try:
+                    out[i, j] = float(c)
+                except ValueError:
+                    raise InputError(path, f"data line {i + 1}: {c!r} is not a number") from None
+    return out
+
+
+def _rate_from_time(path, time: np.ndarray) -> float:
+    dt = np.diff(time[np.isfinite(time)])
+    if dt.size == 0 or not (np.median(dt) > 0):
+        raise InputError(path, "cannot tell the sampling rate (give a '# rate_hz:' line)")
+    return float(1.0 / np.median(dt))
+
+
+def _make_trial(path, labels, xyz_m, rate, first_frame, stored, vertical, warns) -> Trial:
+    if xyz_m.shape[0] == 0:
+        raise InputError(path, "the file holds zero frames")
+    labels, dup = make_unique([lab.strip() for lab in labels])
+    trial = Trial(labels=labels, rate=float(rate), markers=xyz_m, first_frame=int(first_frame),
+                  source=Path(path), units_stored=stored, warnings=list(warns) + dup)
+    return to_z_up(trial, vertical)
+
+
+def read_wide_csv(path: str | Path, text: str | None = None, vertical: str = "auto") -> Trial:
+    """Read mocap-fit's wide CSV (see the module docstring)."""
+    path = Path(path)
+    text = path.read_text(encoding="utf-8-sig") if text is None else text
+    meta: dict[str, str] = {}
+    lines = text.splitlines()
+    k = 0
+    while k < len(lines) and (lines[k].startswith("#") or not lines[k].strip()):
+        key, _, val = lines[k].lstrip("#").partition(":")
+        if val:
+            meta[key.strip().lower()] = val.strip()
+        k += 1
+    if k >= len(lines):
+        raise InputError(path, "no header row (frame,time,<label>_x,...)")
+    header = [h.strip() for h in lines[k].split(",")]
+    if len(header) < 2 or header[0].lower() != "frame" or header[1].lower() != "time":
+        raise InputError(path, "the header must start with 'frame,time'")
+    cols = header[2:]
+    if len(cols) % 3:
+        raise InputError(path, "marker columns must come in threes (<label>_x,_y,_z)")
+    labels = []
+    for j in range(0, len(cols), 3):
+        trio = cols[j : j + 3]
+        base = trio[0][:-2]
+        suffixes = [c[-2:].lower() for c in trio]
+        if suffixes != ["_x", "_y", "_z"] or any(c[:-2] != base for c in trio):
+            raise InputError(path, f"columns {trio} are not <label>_x,<label>_y,<label>_z")
+        labels.append(base)
+    rows = [ln.split(",") for ln in lines[k + 1 :] if ln.strip()]
+    if not rows:
+        raise InputError(path, "the file holds zero frames")
+    data = _float_table(path, rows, len(header))
+    unit = meta.get("units", "m")
+    scale = _unit_scale(path, unit)
+    xyz = data[:, 2:].reshape(len(rows), len(labels), 3) * scale
+    xyz[~np.isfinite(xyz).all(axis=-1)] = np.nan
+    rate = float(meta["rate_hz"]) if "rate_hz" in meta else _rate_from_time(path, data[:, 1])
+    first = int(data[0, 0]) if len(rows) and np.isfinite(data[0, 0]) else 1
+    stored = {1e-3: "mm", 1e-2: "cm", 1.0: "m"}[scale]
+    return _make_trial(path, labels, xyz, rate, first, stored, vertical, [])
+
+
+def read_vicon_csv(path: str | Path, text: str | None = None, vertical: str = "auto") -> Trial:
+    """Read the "Trajectories" block of a Vicon Nexus CSV export (mm, ``Subject:Marker``)."""
+    path = Path(path)
+    text = path.read_text(encoding="utf-8-sig") if text is None else text
+    lines = text.splitlines()
+    try:
+        k = next(i for i, ln in enumerate(lines) if ln.split(",")[0].strip() == "Trajectories")
+    except StopIteration:
+        raise InputError(path, "no 'Trajectories' section in this Vicon CSV") from None
+    try:
+        rate = float(lines[k + 1].split(",")[0])
+        names = lines[k + 2].split(",")
+        units = lines[k + 4].split(",")
+    except (IndexError, ValueError):
+        raise InputError(path, "the Vicon CSV 'Trajectories' header is incomplete") from None
+    labels: list[str] = []
+    starts: list[int] = []
+    for j, nm in enumerate(names):
+        if nm.strip():
+            labels.append(nm.strip().split(":")[-1])
+            starts.append(j)
+    unit = next((u for u in units[2:] if u.strip()), "mm")
+    scale = _unit_scale(path, unit)
+    rows = []
+    for ln in lines[k + 5 :]:
+        if not ln.strip() or not ln.split(",")[0].strip():
+            break
+        rows.append(ln.split(","))
+    width = max(starts) + 3 if starts else 2
+    data = _float_table(path, rows, width)
+    xyz = np.stack([data[:, s : s + 3] for s in starts], axis=1) * scale if starts else \
+        np.zeros((len(rows), 0, 3))
+    xyz[~np.isfinite(xyz).all(axis=-1)] = np.nan
+    first = int(data[0, 0]) if len(rows) else 1
+    stored = {1e-3: "mm", 1e-2: "cm", 1.0: "m"}[scale]
+    return _make_trial(path, labels, xyz, rate, first, stored, vertical, [])
+
+
+def read_trc(path: str | Path, text: str | None = None, vertical: str = "auto") -> Trial:
+    """Read an OpenSim TRC marker file."""
+    path = Path(path)
+    text = path.read_text(encoding="utf-8-sig") if text is None else text
+    lines = text.splitlines()
+    if len(lines) < 5:
+        raise InputError(path, "a TRC file needs at least 5 header lines")
+    keys = lines[1].split("\t")
+    vals = lines[2].split("\t")
+    meta = {k.strip(): v.strip() for k, v in zip(keys, vals, strict=False)}
+    try:
+        rate = float(meta.get("DataRate") or meta.get("CameraRate"))
+        n_markers = int(meta["NumMarkers"])
+    except (TypeError, ValueError, KeyError):
+        raise InputError(path, "the TRC header lacks DataRate or NumMarkers") from None
+    scale = _unit_scale(path, meta.get("Units", "mm"))
+    names = [c.strip() for c in lines[3].split("\t")[2:]]
+    labels = [n for n in names if n][:n_markers]
+    if len(labels) != n_markers:
+        raise InputError(path, f"the TRC header names {len(labels)} markers, NumMarkers is "
+                               f"{n_markers}")
+    rows = [ln.split("\t") for ln in lines[5:] if ln.strip()]
+    data = _float_table(path, rows, 2 + 3 * n_markers)
+    xyz = data[:, 2:].reshape(len(rows), n_markers, 3) * scale
+    xyz[~np.isfinite(xyz).all(axis=-1)] = np.nan
+    first = int(data[0, 0]) if len(rows) and np.isfinite(data[0, 0]) else 1
+    stored = {1e-3: "mm", 1e-2: "cm", 1.0: "m"}[scale]
+    return _make_trial(path, labels, xyz, rate, first, stored, vertical, [])
+
+
+# ---------------------------------------------------------------------------------------------
+# Writers (atomic: a temporary file in the target folder, renamed into place)
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write text to ``path`` atomically (no partial file on failure)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _fmt(v: float) -> str:
+    return "" if not math.isfinite(v) else repr(float(v))
+
+
+def wide_csv_text(labels: list[str], markers: np.ndarray, rate: float, first_frame: int = 1,
+                  units: str = "m", header_comments: bool = False) -> str:
+    """Wide CSV text for (frames, markers, 3) positions in metres."""
+    scale = 1.0 / LENGTH_UNITS[units]
+    buf = io.StringIO()
+    if header_comments or units != "m":
+        buf.write(f"# units: {units}\n# rate_hz: {rate!r}\n")
+    buf.write(",".join(["frame", "time"] + [f"{lab}_{a}" for lab in labels for a in "xyz"]))
+    buf.write("\n")
+    flat = markers.reshape(markers.shape[0], -1) * scale
+    for i in range(markers.shape[0]):
+        buf.write(f"{first_frame + i},{i / rate!r},")
+        buf.write(",".join(_fmt(v) for v in flat[i]))
+        buf.write("\n")
+    return buf.getvalue()
+
+
+def write_wide_csv(path, labels, markers, rate, first_frame=1, units="m") -> None:
+    """Write the wide CSV (SI metres unless ``units`` says otherwise)."""
+    atomic_write_text(path, wide_csv_text(labels, markers, rate, first_frame, units))
+
+
+def trc_text(labels: list[str], markers: np.ndarray, rate: float, first_frame: int = 1,
+             units: str = "mm", up: str = "z", name: str = "trial.trc") -> str:
+    """OpenSim TRC text for (frames, markers, 3) positions in metres (Z-up lab)."""
+    pos = markers
+    if up == "y":
+        pos = markers @ Y_UP_TO_Z_UP  # inverse rotation: Z-up -> Y-up
+    scale = 1.0 / LENGTH_UNITS[units]
+    n, m = markers.shape[:2]
+    buf = io.StringIO()
+    buf.write(f"PathFileType\t4\t(X/Y/Z)\t{name}\n")
+    buf.write("DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
+              "OrigDataStartFrame\tOrigNumFrames\n")
+    buf.write(f"{rate!r}\t{rate!r}\t{n}\t{m}\t{units}\t{rate!r}\t{first_frame}\t{n}\n")
+    buf.write("Frame#\tTime\t" + "\t".join(f"{lab}\t\t" for lab in labels) + "\n")
+    buf.write("\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(m)) + "\n")
+    buf.write("\n")
+    flat = pos.reshape(n, -1) * scale
+    for i in range(n):
+        buf.write(f"{first_frame + i}\t{i / rate!r}\t" + "\t".join(_fmt(v) for v in flat[i]))
+        buf.write("\n")
+    return buf.getvalue()
+
+
+def write_trc(path, labels, markers, rate, first_frame=1, units="mm", up="z") -> None:
+    """Write an OpenSim TRC file (mm by default; ``up="y"`` rotates into OpenSim's Y-up)."""
+    path = Path(path)
+    atomic_write_text(path, trc_text(labels, markers, rate, first_frame, units, up, path.name))

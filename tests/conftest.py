@@ -1,0 +1,39 @@
+"""Shared test fixtures: the public C3D corpus in ../shared/c3d (read only)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+C3D_DIR = SHARED / "c3d"
+
+
+def manifest_rows() -> list[dict]:
+    """Rows of ../shared/c3d/MANIFEST.md as dicts."""
+    text = (C3D_DIR / "MANIFEST.md").read_text()
+    rows = []
+    for line in text.splitlines():
+        m = re.match(r"\| (\S+\.c3d) \| (yes|no) \|(.*)\|\s*$", line, re.I)
+        if not m:
+            continue
+        cells = [c.strip() for c in m.group(3).split("|")]
+        proc, storage, units, rate, frames, points, analog, plates = cells[:8]
+        types = re.findall(r"\[([\d, ]*)\]", plates)
+        rows.append({
+            "file": m.group(1), "valid": m.group(2) == "yes", "proc": proc, "storage": storage,
+            "units": units, "rate": float(rate) if rate else None,
+            "frames": int(frames) if frames else None, "points": int(points) if points else None,
+            "analog": int(analog) if analog else None,
+            "plate_types": ([int(t) for t in types[0].split(",") if t.strip()]
+                            if types else None),
+        })
+    return rows
+
+
+def require_shared() -> None:
+    if not (C3D_DIR / "MANIFEST.md").exists():
+        pytest.fail(f"the shared C3D corpus is missing at {C3D_DIR}")
