@@ -88,5 +88,79 @@ def inspect(files, as_json, vertical, debug):
         sys.exit(EXIT_INPUT)
 
 
+def parse_subject(values: tuple[str, ...]) -> dict[str, float]:
+    """``NAME=VALUE`` pairs (SI units) from ``--subject``."""
+    out = {}
+    for item in values:
+        name, sep, val = item.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            out[name.strip()] = float(val)
+        except ValueError:
+            raise InputError("--subject", f"expected NAME=VALUE in SI units, not {item!r}"
+                             ) from None
+    return out
+
+
+def check_output(path, force: bool, inputs=()) -> None:
+    """Refuse to overwrite an input, or an existing output without --force."""
+    from pathlib import Path
+
+    p = Path(path).resolve()
+    for i in inputs:
+        if Path(i).resolve() == p:
+            raise InputError(path, "refusing to overwrite an input file")
+    if p.exists() and not force:
+        raise InputError(path, "already exists (use --force to replace it)")
+
+
+subject_option = click.option(
+    "--subject", "subject", multiple=True, metavar="NAME=VALUE",
+    help="A subject measurement in SI units, e.g. LeftKneeWidth=0.105 (repeatable).")
+mass_option = click.option("--mass", type=float, help="Body mass, kg (default: from the file).")
+height_option = click.option("--height", type=float, help="Height, m (default: from the file).")
+sex_option = click.option("--sex", type=click.Choice(["male", "female"]),
+                          help="De Leva parameters (default: male, with a warning).")
+config_option = click.option("--config", "config", default=None,
+                             help="Marker-set configuration: a name in configs/ or a TOML path "
+                                  "(default: pig_fullbody).")
+
+
+@main.command()
+@click.argument("static", type=click.Path())
+@config_option
+@mass_option
+@height_option
+@sex_option
+@subject_option
+@click.option("-o", "--output", default="model.json", show_default=True, type=click.Path(),
+              help="Where to write the model.")
+@click.option("--force", is_flag=True, help="Replace an existing output file.")
+@click.option("--quiet", is_flag=True, help="Print nothing but errors.")
+@click.option("--debug", is_flag=True, help="Show tracebacks.")
+@_guard
+def calibrate(static, config, mass, height, sex, subject, output, force, quiet, debug):
+    """Calibrate the subject's body model from STATIC (a static trial, or a dynamic one)."""
+    from mocap_fit.io import load_trial
+    from mocap_fit.model import calibrate as run_calibration
+
+    check_output(output, force, [static])
+    trial = load_trial(static)
+    model = run_calibration(trial, config, mass=mass, height=height, sex=sex,
+                            subject=parse_subject(subject))
+    model.to_json(output)
+    for note in trial.warnings + model.notes:
+        if not quiet and note.startswith(("sex not given", "height not given")):
+            click.echo(f"warning: {note}", err=True)
+    if not quiet:
+        click.echo(f"{output}: {len(model.segments)} segments, {len(model.joints)} joints, "
+                   f"{len(model.marker_labels())} markers; {model.mass:g} kg, "
+                   f"{model.height:.3f} m, {model.sex}")
+        for s in model.segments:
+            click.echo(f"  {s.name:<11} length {s.length * 1000:6.1f} mm  mass {s.mass:6.2f} kg"
+                       f"  markers {', '.join(s.markers)}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -126,9 +126,20 @@ class Trial:
         return (self.n_frames - 1) / self.rate if self.n_frames else 0.0
 
     def marker(self, label: str) -> np.ndarray:
-        """(frames, 3) trajectory of one marker (KeyError if absent)."""
-        return self.markers[:, self.labels.index(label)]
+        """(frames, 3) trajectory of one marker, by label or bare name (KeyError if absent)."""
+        return self.markers[:, self.index()[label]]
 
     def index(self) -> dict[str, int]:
-        """Label -> column index."""
-        return {lab: i for i, lab in enumerate(self.labels)}
+        """Label -> column index, including bare names for ``Subject:Marker`` labels.
+
+        A label ``Derrick:C7`` is also found as ``C7`` when no other label has that bare name.
+        """
+        idx = {lab: i for i, lab in enumerate(self.labels)}
+        bare: dict[str, list[int]] = {}
+        for i, lab in enumerate(self.labels):
+            if ":" in lab:
+                bare.setdefault(lab.rsplit(":", 1)[1], []).append(i)
+        for name, cols in bare.items():
+            if name not in idx and len(cols) == 1:
+                idx[name] = cols[0]
+        return idx

@@ -8,8 +8,8 @@ import sys
 
 import pytest
 from click.testing import CliRunner
-
 from conftest import C3D_DIR, manifest_rows
+
 from mocap_fit.cli import main
 
 VALID = [r for r in manifest_rows() if r["valid"]]

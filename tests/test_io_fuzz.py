@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+from conftest import C3D_DIR
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import C3D_DIR
 from mocap_fit.errors import InputError
 from mocap_fit.io import load_trial
 from mocap_fit.trial import Trial

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import C3D_DIR
+
 from mocap_fit.errors import InputError
 from mocap_fit.io import load_trial, write_trc, write_wide_csv
 

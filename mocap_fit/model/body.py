@@ -1,0 +1,232 @@
+"""The body model that the fit uses: segments, joints, markers; and its ``model.json`` format.
+
+Conventions: every body coordinate is in metres in the segment's own frame, relative to the
+segment's centre of mass (CM). A segment frame maps to the lab by ``x_lab = r_c + R x``. The
+inertia tensor is about the segment CM, in the segment frame (kg m²).
+
+``model.json``::
+
+    {"format": "mocap-fit-model", "version": 1, "sex": "male", "mass_kg": 75.0,
+     "height_m": 1.78,
+     "segments": [{"name": "trunk", "parent": null, "mass_kg": 32.6,
+                   "inertia_kg_m2": [[...], [...], [...]], "length_m": 0.53,
+                   "markers": {"C7": [x, y, z], ...}}, ...],
+     "joints": [{"name": "hip_l", "parent": "trunk", "child": "thigh_l",
+                 "in_parent": [x, y, z], "in_child": [x, y, z]}, ...]}
+
+Optional per-segment key: ``"roll_reference"`` (a segment whose orientation fixes this segment's
+roll about its long axis when its markers cannot, e.g. a hand with one marker).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mocap_fit.errors import InputError
+
+FORMAT = "mocap-fit-model"
+VERSION = 1
+
+
+@dataclass
+class Segment:
+    name: str
+    parent: str | None
+    mass: float
+    inertia: np.ndarray  # (3, 3) kg m^2, about the CM, segment frame
+    length: float
+    markers: dict[str, np.ndarray]  # label -> (3,) body coordinates, m, relative to the CM
+    roll_reference: str | None = None
+
+
+@dataclass
+class Joint:
+    name: str
+    parent: str
+    child: str
+    in_parent: np.ndarray  # (3,) L_ij: joint centre in the parent frame, relative to its CM
+    in_child: np.ndarray  # (3,) L_ji
+
+
+@dataclass
+class BodyModel:
+    """A multibody model: segments in a tree (one root), joints between them.
+
+    Attributes
+    ----------
+    sex : "male" or "female"
+    mass : float, kg
+    height : float, m
+    segments : list of Segment (root first is not required)
+    joints : list of Joint
+    notes : list of str (how the model was made; not part of the JSON contract)
+    """
+
+    sex: str
+    mass: float
+    height: float
+    segments: list[Segment]
+    joints: list[Joint]
+    notes: list[str] = field(default_factory=list)
+
+    # -- lookups ------------------------------------------------------------------------------
+    @property
+    def names(self) -> list[str]:
+        return [s.name for s in self.segments]
+
+    def segment(self, name: str) -> Segment:
+        for s in self.segments:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    @property
+    def masses(self) -> np.ndarray:
+        return np.array([s.mass for s in self.segments])
+
+    @property
+    def inertias(self) -> np.ndarray:
+        return np.stack([s.inertia for s in self.segments])
+
+    def marker_labels(self) -> list[str]:
+        return [lab for s in self.segments for lab in s.markers]
+
+    # -- JSON ---------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return {
+            "format": FORMAT, "version": VERSION, "sex": self.sex, "mass_kg": self.mass,
+            "height_m": self.height,
+            "segments": [{
+                "name": s.name, "parent": s.parent, "mass_kg": s.mass,
+                "inertia_kg_m2": np.asarray(s.inertia).tolist(), "length_m": s.length,
+                "markers": {k: np.asarray(v).tolist() for k, v in s.markers.items()},
+                **({"roll_reference": s.roll_reference} if s.roll_reference else {}),
+            } for s in self.segments],
+            "joints": [{"name": j.name, "parent": j.parent, "child": j.child,
+                        "in_parent": np.asarray(j.in_parent).tolist(),
+                        "in_child": np.asarray(j.in_child).tolist()} for j in self.joints],
+        }
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        """The model as JSON text; written atomically to ``path`` if given."""
+        text = json.dumps(self.to_dict(), indent=2) + "\n"
+        if path is not None:
+            from mocap_fit.io.tables import atomic_write_text
+
+            atomic_write_text(path, text)
+        return text
+
+    @classmethod
+    def from_json(cls, source: str | Path) -> BodyModel:
+        """Read a model from a ``model.json`` path (or JSON text); validates it."""
+        label = source
+        if isinstance(source, Path) or (isinstance(source, str) and not source.lstrip()
+                                        .startswith("{")):
+            path = Path(source)
+            if not path.is_file():
+                raise InputError(path, "no such model file")
+            try:
+                text = path.read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                raise InputError(path, f"cannot be read ({exc})") from None
+        else:
+            text, label = source, "model.json"
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputError(label, f"not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        return cls.from_dict(d, label)
+
+    @classmethod
+    def from_dict(cls, d: dict, label="model.json") -> BodyModel:
+        def need(obj, key, where):
+            if not isinstance(obj, dict) or key not in obj:
+                raise InputError(label, f"{where} lacks {key!r}")
+            return obj[key]
+
+        def vec(v, where, shape=(3,)):
+            try:
+                a = np.asarray(v, dtype=float)
+            except (TypeError, ValueError):
+                raise InputError(label, f"{where} is not numeric") from None
+            if a.shape != shape or not np.isfinite(a).all():
+                raise InputError(label, f"{where} must be a finite array of shape {shape}")
+            return a
+
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            raise InputError(label, f"not a mocap-fit model (format must be {FORMAT!r})")
+        if d.get("version") != VERSION:
+            raise InputError(label, f"unsupported model version {d.get('version')!r}")
+        sex = need(d, "sex", "the model")
+        if sex not in ("male", "female"):
+            raise InputError(label, f"sex must be 'male' or 'female', not {sex!r}")
+        mass = float(need(d, "mass_kg", "the model"))
+        height = float(need(d, "height_m", "the model"))
+        if not (mass > 0 and height > 0):
+            raise InputError(label, "mass_kg and height_m must be positive")
+        segments = []
+        for s in need(d, "segments", "the model"):
+            name = need(s, "name", "a segment")
+            m = float(need(s, "mass_kg", f"segment {name}"))
+            if not m > 0:
+                raise InputError(label, f"segment {name}: mass_kg must be positive")
+            inertia = vec(need(s, "inertia_kg_m2", f"segment {name}"), f"segment {name} inertia",
+                          (3, 3))
+            if not np.allclose(inertia, inertia.T, atol=1e-12 + 1e-9 * np.abs(inertia).max()):
+                raise InputError(label, f"segment {name}: inertia_kg_m2 is not symmetric")
+            if np.linalg.eigvalsh(inertia).min() <= 0:
+                raise InputError(label, f"segment {name}: inertia_kg_m2 is not positive definite")
+            markers = {str(k): vec(v, f"segment {name} marker {k}")
+                       for k, v in dict(need(s, "markers", f"segment {name}")).items()}
+            segments.append(Segment(name=name, parent=s.get("parent"), mass=m, inertia=inertia,
+                                    length=float(s.get("length_m", 0.0)), markers=markers,
+                                    roll_reference=s.get("roll_reference")))
+        joints = [Joint(name=need(j, "name", "a joint"), parent=need(j, "parent", "a joint"),
+                        child=need(j, "child", "a joint"),
+                        in_parent=vec(need(j, "in_parent", "a joint"), f"joint {j.get('name')}"),
+                        in_child=vec(need(j, "in_child", "a joint"), f"joint {j.get('name')}"))
+                  for j in need(d, "joints", "the model")]
+        model = cls(sex=sex, mass=mass, height=height, segments=segments, joints=joints)
+        model.validate(label)
+        return model
+
+    def validate(self, label="model") -> None:
+        """Check the tree: unique names, joints between known segments, one root, no cycle,
+        each marker on one segment, and every segment reachable."""
+        names = self.names
+        if len(set(names)) != len(names):
+            raise InputError(label, "segment names are not unique")
+        known = set(names)
+        children: dict[str, str] = {}
+        for j in self.joints:
+            for end in (j.parent, j.child):
+                if end not in known:
+                    raise InputError(label, f"joint {j.name} names an unknown segment {end!r}")
+            if j.child in children:
+                raise InputError(label, f"segment {j.child} has two parent joints")
+            children[j.child] = j.parent
+        roots = [n for n in names if n not in children]
+        if len(roots) != 1:
+            raise InputError(label, f"the joints must form one tree (roots: {roots})")
+        for n in names:  # no cycles
+            seen, cur = set(), n
+            while cur in children:
+                if cur in seen:
+                    raise InputError(label, f"the joints form a cycle through {cur}")
+                seen.add(cur)
+                cur = children[cur]
+        labels = self.marker_labels()
+        if len(set(labels)) != len(labels):
+            raise InputError(label, "a marker is declared on two segments")
+        for s in self.segments:
+            if s.roll_reference is not None and s.roll_reference not in known:
+                raise InputError(label, f"segment {s.name}: unknown roll_reference")
+
+    @property
+    def root(self) -> str:
+        children = {j.child for j in self.joints}
+        return next(n for n in self.names if n not in children)

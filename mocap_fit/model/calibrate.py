@@ -1,0 +1,298 @@
+"""Calibration: a subject's :class:`BodyModel` from a static (or dynamic) trial.
+
+Steps (all batched over frames):
+
+1. Landmarks per frame from the configuration's rules: markers, virtual points, joint centres.
+2. Per segment and frame: the anatomical frame (config ``axes``), the length |end − origin| and
+   the de Leva CM, ``origin + cm% (end − origin)``.
+3. A first template: each marker's and joint centre's coordinates in that frame, relative to the
+   CM, as the median over frames.
+4. Rigid registration of the template to every frame (markers and the segment's joint centres,
+   q-method), then the median over frames of the coordinates in the registered frames (the robust
+   average after rigid registration); twice. A segment whose points cannot fix a rigid frame (a
+   hand with one marker and the wrist) keeps the anatomical frame of step 2.
+5. Joint positions in both adjacent segments (L_ij, L_ji) from the same registered frames.
+6. Masses (de Leva fractions normalised to the body mass), CM and inertia (de Leva radii of
+   gyration times the calibrated length, principal axes along the segment frame).
+
+Length is the median over frames; markers, lengths and joint positions use only frames where their
+inputs are present.
+"""
+
+from __future__ import annotations
+
+import warnings as _warnings
+
+import numpy as np
+
+from mocap_fit.errors import InputError
+from mocap_fit.fit.quaternion import quat_rotate, quat_to_matrix
+from mocap_fit.fit.rigid import register
+from mocap_fit.model import deleva
+from mocap_fit.model.body import BodyModel, Joint, Segment
+from mocap_fit.model.config import Config, Landmarks, _Missing, load_config, segment_axes
+from mocap_fit.trial import Trial
+
+
+def _nanmedian(x: np.ndarray, axis=0) -> np.ndarray:
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(x, axis=axis)
+
+
+def resolve_markers(trial: Trial, config: Config) -> tuple[dict[str, list[str]], list[str]]:
+    """Segment -> marker labels present in the trial; a missing required marker is an error.
+
+    Returns the mapping and the list of trial markers the configuration does not use.
+    """
+    index = trial.index()
+    present = {lab for lab, i in index.items() if np.isfinite(trial.markers[:, i, 0]).any()}
+    out: dict[str, list[str]] = {}
+    for name, spec in config.segments.items():
+        labels = []
+        for m in spec.markers:
+            alts = m if isinstance(m, list) else [m]
+            found = next((a for a in alts if a in present), None)
+            if found is None:
+                raise InputError(trial.source, f"marker {' or '.join(alts)} is missing "
+                                               f"(segment {name} needs it)")
+            labels.append(found)
+        for m in spec.optional:
+            alts = m if isinstance(m, list) else [m]
+            found = next((a for a in alts if a in present), None)
+            if found is not None and found not in labels:
+                labels.append(found)
+        out[name] = labels
+    used = {index[lab] for labs in out.values() for lab in labs}
+    unused = [lab for i, lab in enumerate(trial.labels) if i not in used]
+    return out, unused
+
+
+def subject_measurements(trial: Trial, overrides: dict | None) -> dict:
+    """Subject measurements: the command line (``overrides``) over the file's PROCESSING group."""
+    sub = dict(trial.subject)
+    for k, v in (overrides or {}).items():
+        if v is not None:
+            sub[k] = float(v)
+    return sub
+
+
+def calibrate(trial: Trial, config: Config | str | None = None, mass: float | None = None,
+              height: float | None = None, sex: str | None = None,
+              subject: dict | None = None, return_poses: bool = False):
+    """Build the subject's body model from a trial (static preferred; a dynamic one works).
+
+    Parameters
+    ----------
+    trial : Trial
+    config : Config, name or path (default: Plug-in Gait full body)
+    mass : body mass, kg (else PROCESSING:Bodymass, else an error)
+    height : m (else PROCESSING:Height, else derived from the calibrated trunk, thigh and shank
+        lengths in de Leva's proportions, with a warning in ``model.notes``)
+    sex : "male" or "female" (default male, with a warning)
+    subject : extra measurements in SI units (``LeftKneeWidth``, ``MarkerDiameter``, ...)
+    return_poses : also return the per-frame segment poses used, {name: (R (F, 3, 3), r (F, 3))}
+
+    Returns
+    -------
+    BodyModel (and the poses with ``return_poses``)
+
+    Examples
+    --------
+    >>> from mocap_fit.io import load_trial
+    >>> from mocap_fit.model import calibrate
+    >>> model = calibrate(load_trial("static.c3d"), mass=70.0)  # doctest: +SKIP
+    >>> model.to_json("model.json")  # doctest: +SKIP
+    """
+    cfg = config if isinstance(config, Config) else load_config(config)
+    notes: list[str] = []
+    src = trial.source
+    if sex is None:
+        sex = "male"
+        notes.append("sex not given: male de Leva parameters used (give --sex)")
+    if sex not in ("male", "female"):
+        raise InputError("--sex", f"must be male or female, not {sex!r}")
+    sub = subject_measurements(trial, subject)
+    if mass is None:
+        mass = sub.get("Bodymass")
+        if mass is None:
+            raise InputError(src, "body mass unknown: give --mass (no PROCESSING:Bodymass)")
+    mass = float(mass)
+    if not (mass > 0 and np.isfinite(mass)):
+        raise InputError("--mass", f"body mass must be positive, not {mass}")
+    if height is None:
+        height = sub.get("Height")
+    if height is not None and not (float(height) > 0):
+        raise InputError("--height", f"height must be positive, not {height}")
+
+    seg_markers, unused = resolve_markers(trial, cfg)
+    if unused:
+        notes.append(f"markers not in the configuration, ignored: {', '.join(unused)}")
+    sub["Bodymass"] = mass
+    if height is not None:
+        sub["Height"] = float(height)
+    lm = Landmarks(trial, cfg, sub, sex)
+
+    def get(name, what):
+        try:
+            return lm.get(name)
+        except _Missing as exc:
+            raise InputError(src, f"cannot compute {what}: {exc} is missing (give the marker, "
+                                  "or the measurement as --subject NAME=VALUE in metres)"
+                             ) from None
+
+    # joint centres first (everything else may depend on them)
+    jc = {j: get(j, f"joint centre {j}") for j in cfg.topology}
+    if height is None:
+        height = _height_from_lengths(lm, cfg, sex)
+        sub["Height"] = height
+        notes.append(f"height not given: {height:.3f} m derived from the calibrated segment "
+                     "lengths (give --height)")
+    height = float(height)
+
+    names = list(cfg.segments)
+    fractions = _mass_fractions(cfg, sex, mass)
+    frames, cms, lengths, pts = {}, {}, {}, {}
+    for name in names:
+        spec = cfg.segments[name]
+        rot = segment_axes_checked(lm, spec, src)
+        origin = get(spec.origin, f"landmark {spec.origin} of segment {name}")
+        end = get(spec.end, f"landmark {spec.end} of segment {name}")
+        seg_len = np.linalg.norm(end - origin, axis=-1)
+        length = float(_nanmedian(seg_len))
+        if not np.isfinite(length) or length <= 0:
+            raise InputError(src, f"segment {name}: no frame has both {spec.origin} and {spec.end}")
+        cm_frac = _cm_fraction(spec, sex)
+        cm = origin + cm_frac * (end - origin)
+        frames[name], cms[name], lengths[name] = rot, cm, length
+        # registration points: markers and the joint centres of this segment
+        labels = seg_markers[name]
+        joints = [j for j, (p, c) in cfg.topology.items() if name in (p, c)]
+        pts[name] = (labels, joints, np.stack([trial.marker(lab) for lab in labels]
+                                              + [jc[j] for j in joints], axis=1))
+
+    body_coords: dict[str, np.ndarray] = {}
+    poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for name in names:
+        rot, cm = frames[name], cms[name]
+        labels, joints, p = pts[name]
+        local = np.einsum("fji,fnj->fni", rot, p - cm[:, None])  # R^T (p - cm)
+        template = _nanmedian(local, axis=0)
+        q_frames = None
+        for _ in range(2):
+            q, r, ok = register(template, p)
+            if ok.sum() < max(1, 0.5 * ok.size) or not np.isfinite(template).all():
+                q_frames = None
+                break
+            q_frames, r_frames = q, r
+            rmat = quat_to_matrix(np.where(ok[:, None], q, [0.0, 0.0, 0.0, 1.0]))
+            loc = np.einsum("fji,fnj->fni", rmat, p - r[:, None])
+            loc[~ok] = np.nan
+            template = _nanmedian(loc, axis=0)
+        if q_frames is None:
+            poses[name] = (frames[name], cms[name])
+            body_coords[name] = template
+        else:
+            rmat = quat_to_matrix(np.where(np.isfinite(q_frames), q_frames, [0, 0, 0, 1.0]))
+            rmat[~np.isfinite(q_frames[:, 0])] = np.nan
+            poses[name] = (rmat, r_frames)
+            body_coords[name] = template
+
+    segments = []
+    parent_of = {c: p for p, c in cfg.topology.values()}
+    for name in names:
+        spec = cfg.segments[name]
+        labels, _, _ = pts[name]
+        coords = body_coords[name]
+        markers = {lab: coords[i] for i, lab in enumerate(labels)}
+        bad = [lab for lab, v in markers.items() if not np.isfinite(v).all()]
+        if bad:
+            raise InputError(src, f"segment {name}: markers {', '.join(bad)} have no usable frame")
+        m = fractions[name]
+        inertia = _inertia(spec, sex, m, lengths[name])
+        segments.append(Segment(name=name, parent=parent_of.get(name), mass=m, inertia=inertia,
+                                length=lengths[name], markers=markers,
+                                roll_reference=spec.roll_reference))
+    joints = []
+    for jname, (p, c) in cfg.topology.items():
+        vals = []
+        for seg in (p, c):
+            rmat, origin = poses[seg]
+            loc = np.einsum("fji,fj->fi", rmat, jc[jname] - origin)
+            v = _nanmedian(loc, axis=0)
+            if not np.isfinite(v).all():
+                raise InputError(src, f"joint {jname}: no frame gives its position in {seg}")
+            vals.append(v)
+        joints.append(Joint(name=jname, parent=p, child=c, in_parent=vals[0], in_child=vals[1]))
+    rules = sorted({f"{k}: {v}" for k, v in lm.used_rule.items() if k in cfg.topology})
+    notes.append("joint-centre rules used: " + "; ".join(rules))
+    model = BodyModel(sex=sex, mass=mass, height=height, segments=segments, joints=joints,
+                      notes=notes)
+    model.validate(src)
+    return (model, poses) if return_poses else model
+
+
+def segment_axes_checked(lm: Landmarks, spec, src) -> np.ndarray:
+    try:
+        return segment_axes(lm, spec)
+    except _Missing as exc:
+        raise InputError(src, f"segment {spec.name} axes: {exc} is missing") from None
+
+
+def _cm_fraction(spec, sex: str) -> float:
+    if spec.cm is not None:
+        return float(spec.cm)
+    return deleva.row(spec.deleva, sex).cm / 100.0
+
+
+def _mass_fractions(cfg: Config, sex: str, mass: float) -> dict[str, float]:
+    fixed = {n: float(s.mass_kg) for n, s in cfg.segments.items() if s.mass_kg is not None}
+    frac = {}
+    for n, s in cfg.segments.items():
+        if s.mass_kg is not None:
+            continue
+        frac[n] = (float(s.mass_fraction) if s.mass_fraction is not None
+                   else deleva.row(s.deleva, sex).mass)
+    rest = mass - sum(fixed.values())
+    total = sum(frac.values())
+    out = dict(fixed)
+    for n, f in frac.items():
+        out[n] = rest * f / total
+    return {n: out[n] for n in cfg.segments}
+
+
+def _inertia(spec, sex: str, m: float, length: float) -> np.ndarray:
+    if spec.radii is not None:
+        r = np.asarray(spec.radii, dtype=float)
+    else:
+        row = deleva.row(spec.deleva, sex)
+        r = np.array([row.r_sag, row.r_trans, row.r_long]) / 100.0
+    return np.diag(m * (r * length) ** 2)
+
+
+def _height_from_lengths(lm: Landmarks, cfg: Config, sex: str) -> float:
+    """Height from trunk, thigh and shank lengths in de Leva's proportions."""
+    total, ref = 0.0, 0.0
+    for name in ("trunk", "thigh_l", "shank_l"):
+        spec = cfg.segments.get(name)
+        if spec is None or spec.deleva is None:
+            continue
+        try:
+            length = float(_nanmedian(np.linalg.norm(lm.get(spec.end) - lm.get(spec.origin),
+                                                     axis=-1)))
+        except _Missing:
+            continue
+        total += length
+        ref += deleva.row(spec.deleva, sex).length_mm / 1000.0
+    if ref == 0 or not np.isfinite(total):
+        raise InputError(lm.trial.source, "height unknown: give --height")
+    return total / ref * deleva.REFERENCE_HEIGHT_MM[sex] / 1000.0
+
+
+def predict_markers(model: BodyModel, q: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
+    """Marker positions (frames, 3) predicted by segment poses q (frames, segs, 4), r (.., 3)."""
+    out = {}
+    for k, seg in enumerate(model.segments):
+        for lab, a in seg.markers.items():
+            out[lab] = r[:, k] + quat_rotate(q[:, k], np.broadcast_to(a, r[:, k].shape))
+    return out

@@ -1,0 +1,344 @@
+"""Marker-set configurations (TOML, read with the standard library) and their landmark rules.
+
+A configuration names, for each segment, its markers (required and optional), the landmarks that
+bound it (for its length and de Leva CM), how its axes are built, and the rules that place joint
+centres and other virtual points. The format is documented in ``configs/pig_fullbody.toml`` and in
+the README. This module evaluates the rules on a trial, batched over frames: every landmark is a
+(frames, 3) array in metres, NaN where its inputs are missing.
+
+Rules
+-----
+- ``marker``: the first present of ``of``.
+- ``midpoint`` / ``centroid``: mean of the points in ``of``.
+- ``offset``: ``marker`` + d * unit(axis[1] - axis[0]), d = ``factor`` (default 1) times
+  ``distance`` (a number in m, or a subject measurement), plus the marker radius when
+  ``add_marker_radius``.
+- ``chord`` (Plug-in Gait, Kadaba 1990): the joint centre P lies in the plane of the joint marker
+  I (``marker``), the proximal joint centre J (``proximal``) and the wand marker K (``plane``), at
+  distance (width + marker diameter) / 2 from I, with (J - P) ⟂ (I - P), on the side of the line
+  IJ away from K.
+- ``davis`` (Davis 1991, as in Plug-in Gait) and ``harrington`` (Harrington 2007; the full form
+  with leg length, else the pelvis-width-only form of pyCGM2 / Sangeux 2015): hip joint centres
+  from LASI, RASI and MPSI (formulas in deleva.md).
+- ``extend``: from ``from`` through ``toward``, at the de Leva length of row ``deleva`` scaled by
+  the subject's height (used for the vertex of the head).
+- ``normal``: ``origin`` + unit((a - origin) x (b - origin)), a point off a plane of three points
+  (used for the foot's lateral axis, from points rigid in the foot).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mocap_fit.errors import InputError
+from mocap_fit.model import deleva
+from mocap_fit.trial import Trial
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+DEFAULT_CONFIG = "pig_fullbody"
+
+
+@dataclass
+class SegmentSpec:
+    name: str
+    markers: list  # names or alias lists
+    optional: list
+    origin: str | None
+    end: str | None
+    axes: dict
+    deleva: str | None = None
+    mass_kg: float | None = None
+    mass_fraction: float | None = None
+    cm: float | None = None  # fraction of the length from origin
+    radii: tuple[float, float, float] | None = None  # r_sag, r_trans, r_long (fractions)
+    roll_reference: str | None = None
+
+
+@dataclass
+class Config:
+    name: str
+    path: Path | None
+    points: dict[str, list[dict]]
+    joints: dict[str, list[dict]]
+    segments: dict[str, SegmentSpec]
+    topology: dict[str, tuple[str, str]]
+    defaults: dict[str, float] = field(default_factory=dict)
+    root: str = "trunk"
+
+
+def _rules(value, where, path) -> list[dict]:
+    rules = value if isinstance(value, list) else [value]
+    for r in rules:
+        if not isinstance(r, dict) or "rule" not in r:
+            raise InputError(path, f"{where}: every rule needs a 'rule' key")
+        if r["rule"] not in RULES:
+            raise InputError(path, f"{where}: unknown rule {r['rule']!r} "
+                                   f"(known: {', '.join(sorted(RULES))})")
+    return rules
+
+
+def load_config(name_or_path: str | Path | None = None) -> Config:
+    """Read a configuration by name (``configs/NAME.toml``) or path."""
+    if name_or_path is None:
+        name_or_path = DEFAULT_CONFIG
+    path = Path(name_or_path)
+    if not path.suffix and not path.exists():
+        path = CONFIG_DIR / f"{name_or_path}.toml"
+    if not path.is_file():
+        raise InputError(path, "no such configuration file")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"not a valid TOML configuration ({exc})") from None
+    segs = {}
+    for sname, s in data.get("segments", {}).items():
+        if "deleva" in s and s["deleva"] not in deleva.DELEVA["male"]:
+            raise InputError(path, f"segment {sname}: unknown de Leva row {s['deleva']!r}")
+        if "deleva" not in s and "mass_kg" not in s and "mass_fraction" not in s:
+            raise InputError(path, f"segment {sname}: needs 'deleva', 'mass_kg' or "
+                                   "'mass_fraction'")
+        axes = s.get("axes", {})
+        if not (isinstance(axes.get("z"), list) and isinstance(axes.get("y"), list)):
+            raise InputError(path, f"segment {sname}: axes need z = [from, to] and y = [from, to]")
+        segs[sname] = SegmentSpec(
+            name=sname, markers=list(s.get("markers", [])), optional=list(s.get("optional", [])),
+            origin=s.get("origin"), end=s.get("end"), axes=axes, deleva=s.get("deleva"),
+            mass_kg=s.get("mass_kg"), mass_fraction=s.get("mass_fraction"), cm=s.get("cm"),
+            radii=tuple(s["radii"]) if "radii" in s else None,
+            roll_reference=s.get("roll_reference"))
+    topo_raw = data.get("topology", {})
+    topology = ({k: tuple(v) for k, v in topo_raw.items()} if topo_raw
+                else {k: v for k, v in deleva.JOINTS.items()})
+    for j, (p, c) in topology.items():
+        if p not in segs or c not in segs:
+            raise InputError(path, f"joint {j} connects unknown segments {p!r}, {c!r}")
+    joints = {k: _rules(v, f"joint {k}", path) for k, v in data.get("joints", {}).items()}
+    for j in topology:
+        if j not in joints:
+            raise InputError(path, f"joint {j} has no rule")
+    children = {c for _, c in topology.values()}
+    roots = [s for s in segs if s not in children]
+    if len(roots) != 1:
+        raise InputError(path, f"the segments must form one tree (roots: {roots})")
+    return Config(name=data.get("name", path.stem), path=path,
+                  points={k: _rules(v, f"point {k}", path)
+                          for k, v in data.get("points", {}).items()},
+                  joints=joints, segments=segs, topology=topology,
+                  defaults={k: float(v) for k, v in data.get("defaults", {}).items()},
+                  root=roots[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Rule evaluation
+
+
+class _Missing(Exception):
+    """A rule cannot be applied (a marker or measurement is absent)."""
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+class Landmarks:
+    """Evaluates landmark names on a trial (memoised): markers, points and joint centres.
+
+    Parameters
+    ----------
+    trial : Trial
+    config : Config
+    subject : dict
+        Subject measurements in SI units (``LeftKneeWidth``, ``MarkerDiameter``, ``Height``, ...).
+    sex : str
+    """
+
+    def __init__(self, trial: Trial, config: Config, subject: dict, sex: str = "male"):
+        self.trial = trial
+        self.config = config
+        self.subject = subject
+        self.sex = sex
+        self.index = trial.index()
+        self.cache: dict[str, np.ndarray] = {}
+        self.used_rule: dict[str, str] = {}
+        self._stack: list[str] = []
+
+    def has_marker(self, name: str) -> bool:
+        i = self.index.get(name)
+        return i is not None and bool(np.isfinite(self.trial.markers[:, i, 0]).any())
+
+    def resolve_name(self, name) -> str:
+        """A name, or the first present of an alias list."""
+        if isinstance(name, list):
+            for n in name:
+                if self.has_marker(n) or n in self.config.points or n in self.config.joints:
+                    return n
+            raise _Missing(" or ".join(name))
+        return name
+
+    def measure(self, key: str) -> float:
+        if key in self.subject:
+            return float(self.subject[key])
+        if key in self.config.defaults:
+            return float(self.config.defaults[key])
+        raise _Missing(key)
+
+    def get(self, name) -> np.ndarray:
+        name = self.resolve_name(name)
+        if name in self.cache:
+            return self.cache[name]
+        if name in self._stack:
+            raise InputError(self.config.path, f"landmark {name} depends on itself")
+        if name in self.config.joints or name in self.config.points:
+            rules = self.config.joints.get(name) or self.config.points[name]
+            self._stack.append(name)
+            try:
+                missing = []
+                for rule in rules:
+                    try:
+                        value = RULES[rule["rule"]](self, rule)
+                        self.used_rule[name] = rule["rule"]
+                        break
+                    except _Missing as exc:
+                        missing.append(str(exc))
+                else:
+                    alts = list(dict.fromkeys(missing))
+                    raise _Missing(f"{name} (needs {' or '.join(alts)})")
+            finally:
+                self._stack.pop()
+        elif self.has_marker(name):
+            value = self.trial.markers[:, self.index[name]]
+        else:
+            raise _Missing(name)
+        self.cache[name] = value
+        return value
+
+
+def _rule_marker(lm: Landmarks, r):
+    names = r["of"]
+    for n in names:
+        if lm.has_marker(n):
+            return lm.trial.markers[:, lm.index[n]]
+    raise _Missing(" or ".join(names))
+
+
+def _rule_mean(lm: Landmarks, r):
+    pts = [lm.get(n) for n in r["of"]]
+    return np.mean(pts, axis=0)
+
+
+def _rule_offset(lm: Landmarks, r):
+    base = lm.get(r["marker"])
+    a, b = (lm.get(n) for n in r["axis"])
+    d = r["distance"]
+    dist = (float(d) if isinstance(d, int | float) else lm.measure(d)) * float(r.get("factor", 1))
+    if r.get("add_marker_radius"):
+        dist += 0.5 * lm.measure("MarkerDiameter")
+    return base + dist * _unit(b - a)
+
+
+def chord(i: np.ndarray, j: np.ndarray, k: np.ndarray, dist: float) -> np.ndarray:
+    """The chord rule: P in plane (I, J, K), |P - I| = dist, (J - P) ⟂ (I - P), away from K."""
+    ij = j - i
+    d = np.linalg.norm(ij, axis=-1, keepdims=True)
+    u = ij / d
+    ik = k - i
+    v = ik - np.sum(ik * u, axis=-1, keepdims=True) * u
+    v = -_unit(v)
+    cos_a = np.clip(dist / d, -1.0, 1.0)
+    sin_a = np.sqrt(1.0 - cos_a**2)
+    return i + dist * (cos_a * u + sin_a * v)
+
+
+def _rule_chord(lm: Landmarks, r):
+    i = lm.get(r["marker"])
+    k = lm.get(r["plane"])
+    width = lm.measure(r["width"])
+    j = lm.get(r["proximal"])
+    return chord(i, j, k, 0.5 * (width + lm.measure("MarkerDiameter")))
+
+
+def _pelvis(lm: Landmarks):
+    lasi, rasi = lm.get("LASI"), lm.get("RASI")
+    mpsi = lm.get("MPSI")
+    masi = 0.5 * (lasi + rasi)
+    return lasi, rasi, masi, mpsi
+
+
+def _rule_davis(lm: Landmarks, r):
+    side = r["side"]
+    pre = "Left" if side == "left" else "Right"
+    ll = lm.measure(f"{pre}LegLength") * 1000.0
+    lasi, rasi, masi, mpsi = _pelvis(lm)
+    y = _unit(lasi - rasi)
+    x = masi - mpsi
+    x = _unit(x - np.sum(x * y, axis=-1, keepdims=True) * y)
+    z = np.cross(x, y)
+    iad = np.linalg.norm(lasi - rasi, axis=-1) * 1000.0
+    try:
+        atd = lm.measure(f"{pre}AsisTrocanterDistance") * 1000.0
+    except _Missing:
+        atd = 0.1288 * ll - 48.56
+    rm = 0.5 * lm.measure("MarkerDiameter") * 1000.0
+    c = 0.115 * ll - 15.3
+    theta, beta = 0.5, 0.314
+    hx = c * np.cos(theta) * np.sin(beta) - (atd + rm) * np.cos(beta)
+    hy = (1.0 if side == "left" else -1.0) * (iad / 2.0 - c * np.sin(theta))
+    hz = -c * np.cos(theta) * np.cos(beta) - (atd + rm) * np.sin(beta)
+    return masi + 1e-3 * (hx * x + hy[..., None] * y + hz * z)
+
+
+def _rule_harrington(lm: Landmarks, r):
+    side = r["side"]
+    lasi, rasi, masi, mpsi = _pelvis(lm)
+    zr = _unit(rasi - lasi)  # lateral, + right
+    x = masi - mpsi
+    x = _unit(x - np.sum(x * zr, axis=-1, keepdims=True) * zr)
+    y = np.cross(zr, x)  # superior
+    pw = np.linalg.norm(rasi - lasi, axis=-1) * 1000.0
+    pd = np.linalg.norm(masi - mpsi, axis=-1) * 1000.0
+    sgn = 1.0 if side == "right" else -1.0
+    pre = "Left" if side == "left" else "Right"
+    try:
+        ll = lm.measure(f"{pre}LegLength") * 1000.0
+        hx = -0.24 * pd - 9.9
+        hy = -0.16 * pw - 0.04 * ll - 7.1
+        hz = sgn * (0.28 * pd + 0.16 * pw + 7.9)
+    except _Missing:
+        hx = -0.138 * pw - 10.4
+        hy = -0.305 * pw - 10.9
+        hz = sgn * (0.33 * pw + 7.3)
+    return masi + 1e-3 * (hx[..., None] * x + hy[..., None] * y + hz[..., None] * zr)
+
+
+def _rule_normal(lm: Landmarks, r):
+    o = lm.get(r["origin"])
+    a = lm.get(r["a"]) - o
+    b = lm.get(r["b"]) - o
+    return o + _unit(np.cross(a, b))
+
+
+def _rule_extend(lm: Landmarks, r):
+    a = lm.get(r["from"])
+    b = lm.get(r["toward"])
+    row = deleva.row(r["deleva"], lm.sex)
+    length = row.length_mm / deleva.REFERENCE_HEIGHT_MM[lm.sex] * lm.measure("Height")
+    return a + length * _unit(b - a)
+
+
+RULES = {"marker": _rule_marker, "midpoint": _rule_mean, "centroid": _rule_mean,
+         "offset": _rule_offset, "chord": _rule_chord, "davis": _rule_davis,
+         "harrington": _rule_harrington, "extend": _rule_extend, "normal": _rule_normal}
+
+
+def segment_axes(lm: Landmarks, spec: SegmentSpec) -> np.ndarray:
+    """(frames, 3, 3) rotation of the segment's anatomical frame (columns x, y, z), body->lab."""
+    z = _unit(lm.get(spec.axes["z"][1]) - lm.get(spec.axes["z"][0]))
+    y = lm.get(spec.axes["y"][1]) - lm.get(spec.axes["y"][0])
+    y = _unit(y - np.sum(y * z, axis=-1, keepdims=True) * z)
+    x = np.cross(y, z)
+    return np.stack([x, y, z], axis=-1)

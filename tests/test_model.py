@@ -1,0 +1,223 @@
+"""Body model: de Leva table, masses and inertias, calibration, model.json."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+from conftest import C3D_DIR, SHARED
+
+from mocap_fit.errors import InputError
+from mocap_fit.io import load_trial
+from mocap_fit.model import BodyModel, calibrate, deleva, load_config
+from mocap_fit.simulate.body14 import (
+    make_body,
+    markers_from_poses,
+    random_motion,
+    trial_from_markers,
+)
+
+ROWNAME = {"Head": "head", "Trunk": "trunk", "Upper trunk (UPT)": "upper_trunk",
+           "Mid trunk (MPT)": "mid_trunk", "Lower trunk (LPT)": "lower_trunk",
+           "Upper arm": "upperarm", "Forearm": "forearm", "Hand": "hand", "Thigh": "thigh",
+           "Shank": "shank", "Foot": "foot"}
+ALTNAME = {("Head", "VERT–CERV"): "head_cerv", ("Trunk", "CERV–MIDH"): "trunk_cerv",
+           ("Trunk", "MIDS–MIDH"): "trunk_mids", ("UPT", "CERV–XYPH"): "upper_trunk_cerv",
+           ("Shank", "KJC–AJC"): "shank_ajc", ("Shank", "KJC–SPHY"): "shank_sphy"}
+
+
+def _pairs(cell):
+    f, m = (float(v) for v in cell.split("/"))
+    return f, m
+
+
+def test_deleva_table_matches_shared_doc():
+    text = (SHARED / "docs" / "deleva.md").read_text()
+    main, alt = text.split("Alternative endpoints")
+    n_checked = 0
+    for line in main.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) != 8 or cells[0] not in ROWNAME:
+            continue
+        name = ROWNAME[cells[0]]
+        for k, field in enumerate(["length_mm", "mass", "cm", "r_sag", "r_trans", "r_long"]):
+            f, m = _pairs(cells[2 + k])
+            assert getattr(deleva.row(name, "female"), field) == f, (name, field)
+            assert getattr(deleva.row(name, "male"), field) == m, (name, field)
+            n_checked += 1
+        assert "–".join(deleva.row(name, "male").endpoints) == cells[1]
+    for line in alt.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) != 7 or (cells[0], cells[1]) not in ALTNAME:
+            continue
+        name = ALTNAME[(cells[0], cells[1])]
+        for k, field in enumerate(["length_mm", "cm", "r_sag", "r_trans", "r_long"]):
+            f, m = _pairs(cells[2 + k])
+            assert getattr(deleva.row(name, "female"), field) == f, (name, field)
+            assert getattr(deleva.row(name, "male"), field) == m, (name, field)
+            n_checked += 1
+    assert n_checked == 11 * 6 + 6 * 5
+
+
+def test_fourteen_segment_body_and_mass_fractions():
+    assert len(deleva.SEGMENTS) == 14 and len(deleva.JOINTS) == 13
+    for sex in ("male", "female"):
+        fr = deleva.mass_fractions(sex)
+        assert sum(fr.values()) == pytest.approx(1.0, abs=1e-15)
+    raw = sum(deleva.row(deleva.MASS_ROW[s], "male").mass for s in deleva.SEGMENTS)
+    assert raw == pytest.approx(100.0, abs=1e-9)
+
+
+@pytest.fixture(scope="module")
+def body():
+    return make_body()
+
+
+def _check_physical(model: BodyModel):
+    assert sum(s.mass for s in model.segments) == pytest.approx(model.mass, rel=1e-12)
+    for s in model.segments:
+        j = s.inertia
+        assert np.allclose(j, j.T)
+        ev = np.linalg.eigvalsh(j)
+        assert ev.min() > 0
+        a, b, c = ev
+        assert a + b >= c and a + c >= b and b + c >= a  # triangle inequality
+
+
+def test_masses_and_inertias_physical(body):
+    _check_physical(body.model)
+    names = [s.name for s in body.model.segments]
+    assert sorted(names) == sorted(deleva.SEGMENTS)
+    assert {j.name for j in body.model.joints} == set(deleva.JOINTS)
+
+
+def _compare(truth: BodyModel, est: BodyModel):
+    marker_err = max(np.abs(s.markers[k] - est.segment(s.name).markers[k]).max()
+                     for s in truth.segments for k in s.markers)
+    joints = {j.name: j for j in est.joints}
+    joint_err = max(max(np.abs(j.in_parent - joints[j.name].in_parent).max(),
+                        np.abs(j.in_child - joints[j.name].in_child).max()) for j in truth.joints)
+    return marker_err, joint_err
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.002])
+def test_calibration_recovers_synthetic_geometry(body, noise):
+    R, r = random_motion(body, 400, seed=3)
+    labels, x = markers_from_poses(body.model, R, r)
+    x = x + np.random.default_rng(7).normal(scale=noise, size=x.shape) if noise else x
+    trial = trial_from_markers({lab: x[:, i] for i, lab in enumerate(labels)}, 100.0,
+                               body.subject)
+    est = calibrate(trial, mass=75.0, height=1.78, subject=body.subject)
+    marker_err, joint_err = _compare(body.model, est)
+    if noise == 0.0:
+        assert marker_err < 1e-4 and joint_err < 1e-4  # 0.1 mm
+    else:
+        assert marker_err < noise and joint_err < noise  # within the noise level
+    _check_physical(est)
+
+
+def test_model_json_round_trip(tmp_path, body):
+    path = tmp_path / "model.json"
+    body.model.to_json(path)
+    d = json.loads(path.read_text())
+    assert d["format"] == "mocap-fit-model" and d["version"] == 1
+    assert {"name", "parent", "mass_kg", "inertia_kg_m2", "length_m", "markers"} <= set(
+        d["segments"][0])
+    back = BodyModel.from_json(path)
+    assert _compare(body.model, back) == (0.0, 0.0)
+    assert back.mass == body.model.mass and back.root == "trunk"
+
+
+@pytest.mark.parametrize("edit, problem", [
+    (lambda d: d.update(format="other"), "not a mocap-fit model"),
+    (lambda d: d["segments"][0].update(mass_kg=-1), "mass_kg must be positive"),
+    (lambda d: d["segments"][0].update(inertia_kg_m2=[[1, 2, 0], [0, 1, 0], [0, 0, 1]]),
+     "not symmetric"),
+    (lambda d: d["joints"][0].update(child="nowhere"), "unknown segment"),
+    (lambda d: d["joints"].pop(0), "one tree"),
+    (lambda d: d["segments"][0]["markers"].update(LFHD=[0, 0, 0]), "two segments"),
+])
+def test_bad_model_json(tmp_path, body, edit, problem):
+    d = body.model.to_dict()
+    edit(d)
+    path = tmp_path / "model.json"
+    path.write_text(json.dumps(d))
+    with pytest.raises(InputError, match=problem):
+        BodyModel.from_json(path)
+
+
+PAIRS = [("pycgm/Static_trial.c3d", "pycgm/Movement_trial.c3d"),
+         ("btk/PiG_Calibration-FlatFoot-Full.c3d", "btk/PiG_Motion-FlatFoot-Full.c3d")]
+LENGTH_ROW = {"head": "head_cerv", "shank": "shank_ajc"}
+
+
+def _length_ratios(model):
+    h = model.height * 1000.0
+    out = {}
+    for s in model.segments:
+        kind = s.name.split("_")[0]
+        ref = deleva.row(LENGTH_ROW.get(kind, kind), model.sex).length_mm
+        out[s.name] = s.length * 1000.0 / (ref * h / deleva.REFERENCE_HEIGHT_MM[model.sex])
+    return out
+
+
+@pytest.mark.parametrize("static, dynamic", PAIRS)
+def test_calibrate_real_plug_in_gait(static, dynamic):
+    model = calibrate(load_trial(C3D_DIR / static))  # mass and height from PROCESSING
+    _check_physical(model)
+    ratios = _length_ratios(model)
+    # hands: the single FIN marker stands for MET3, a lenient bound (README, calibration notes)
+    lenient = {"hand_l", "hand_r"}
+    for seg, ratio in ratios.items():
+        tol = 0.25 if seg in lenient else 0.20
+        assert abs(ratio - 1.0) <= tol, (seg, ratio)
+    for seg in ratios:
+        if seg.endswith("_l"):
+            left = model.segment(seg).length
+            right = model.segment(seg[:-2] + "_r").length
+            tol = 0.15 if seg in lenient else 0.10
+            assert abs(left - right) / max(left, right) <= tol, (seg, left, right)
+    # the dynamic trial of the pair calibrates too (when no static trial exists); its lengths
+    # carry the soft-tissue motion of the wands, so the bound is looser there
+    dyn = calibrate(load_trial(C3D_DIR / dynamic))
+    _check_physical(dyn)
+    for seg, ratio in _length_ratios(dyn).items():
+        assert abs(ratio - 1.0) <= 0.25, (seg, ratio)
+
+
+def test_missing_required_marker_is_named(body):
+    markers = {k: v[None] for k, v in
+               __import__("mocap_fit.simulate.body14", fromlist=["x"]).standing_markers().items()
+               if k != "LTHI"}
+    trial = trial_from_markers(markers, 100.0, body.subject)
+    with pytest.raises(InputError, match=r"marker LTHI is missing \(segment thigh_l needs it\)"):
+        calibrate(trial, mass=70.0, height=1.78, subject=body.subject)
+
+
+def test_chord_rule_without_medial_markers():
+    from mocap_fit.model.config import Landmarks
+    from mocap_fit.simulate.body14 import standing_markers, subject_measurements
+
+    cfg = load_config(None)
+    sub = subject_measurements()
+    centres = {}
+    for medial in (True, False):
+        trial = trial_from_markers({k: v[None] for k, v in standing_markers(medial=medial).items()},
+                                   100.0, sub)
+        lm = Landmarks(trial, cfg, sub)
+        centres[medial] = {j: lm.get(j)[0] for j in ("knee_l", "knee_r", "ankle_l", "ankle_r")}
+        rule = lm.used_rule["knee_l"]
+        assert rule == ("midpoint" if medial else "chord")
+    # the chord rule puts knees and ankles within 2 cm of the epicondyle/malleolus midpoints
+    for j in centres[True]:
+        assert np.linalg.norm(centres[True][j] - centres[False][j]) < 0.02, j
+    assert any("knee_l: chord" in n for n in make_body(medial=False).model.notes)
+
+
+def test_config_loads_and_names_rules():
+    cfg = load_config("pig_fullbody")
+    assert set(cfg.segments) == set(deleva.SEGMENTS)
+    assert cfg.root == "trunk"
+    assert re.search("Plug-in Gait", cfg.name)
