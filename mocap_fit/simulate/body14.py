@@ -36,13 +36,16 @@ SUBJECT = {"LeftLegLength": 0.93, "RightLegLength": 0.93, "MarkerDiameter": 0.01
            "LeftShoulderOffset": 0.05, "RightShoulderOffset": 0.05}
 
 
-def standing_markers(height: float = REF_HEIGHT, medial: bool = True) -> dict[str, np.ndarray]:
+def standing_markers(height: float = REF_HEIGHT, medial: bool = True, extra: bool = False
+                     ) -> dict[str, np.ndarray]:
     """Marker positions (m) of the standing pose, scaled to ``height``.
 
     Hip and shoulder joint centres come from the configuration's own rules (Davis, shoulder
     offset) on the trunk markers; the limbs hang vertically below them, with lateral and medial
     markers at half the joint widths (plus the marker radius) on either side of each joint centre
     and the wands in the plane of the chord rule, so the midpoint and chord rules agree exactly.
+    With ``extra``, each hand gets a 5th-metacarpal marker (MH5) and each foot a 5th-metatarsal
+    one (MT5), so that every segment can be oriented by its own markers.
     """
     k = height / REF_HEIGHT
     out = {n: np.array(p) * k for n, p in _MID.items()}
@@ -80,6 +83,9 @@ def standing_markers(height: float = REF_HEIGHT, medial: bool = True) -> dict[st
         m["THI"] = m["KNE"] + 0.55 * (hjc - m["KNE"]) + 0.04 * k * lat
         m["TIB"] = m["ANK"] + 0.55 * (kjc - m["ANK"]) + 0.04 * k * lat
         m["UPA"] = m["ELB"] + 0.5 * (sjc - m["ELB"]) + 0.03 * k * lat
+        if extra:
+            m["MH5"] = wjc + down * 0.07 * k - 0.03 * k * lat - 0.01 * k * fwd
+            m["MT5"] = ajc + (0.08 * fwd + 0.06 * down + 0.035 * lat) * k
         for n, v in m.items():
             if medial or side + n not in MEDIAL:
                 out[side + n] = v
@@ -110,10 +116,10 @@ class Body:
 
 
 def make_body(height: float = REF_HEIGHT, mass: float = 75.0, sex: str = "male",
-              medial: bool = True) -> Body:
+              medial: bool = True, extra: bool = False) -> Body:
     """The true model of the synthetic body (calibrated on its exact standing pose)."""
     sub = subject_measurements(height)
-    trial = trial_from_markers(standing_markers(height, medial), 100.0, sub)
+    trial = trial_from_markers(standing_markers(height, medial, extra), 100.0, sub)
     model, poses = calibrate(trial, load_config(None), mass=mass, height=height, sex=sex,
                              subject=sub, return_poses=True)
     rest_R = np.stack([poses[s.name][0][0] for s in model.segments])

@@ -1,0 +1,246 @@
+"""Stage 1 with its holonomic constraints met exactly (method.md section 5, "Exact constraints").
+
+Chain parametrisation: the unknowns of a frame are the segment orientations; every CM follows from
+them through the joints, r_i = t + Σ_{j on the path root→i} (R_p L_pj − R_c L_cj), so Δr_ij = 0
+holds by construction, and where the CM reference r_c*(t) applies, P = 0 eliminates the root
+translation: t = r_c* − Σ_i (m_i / M) (r_i − t). Elsewhere t is an unknown too. The marker
+residuals Σ X_s |r_k + R_k a_s − b_s|² are minimised over the orientations by Gauss-Newton with
+lab-frame increments R ← exp([δ]×) R (Newton's second-order terms added from the third step on)
+and Marquardt damping (1e-9 of each diagonal entry, plus 1e-12 of their mean),
+batched over frames: the normal equations are assembled from per-segment sums (no per-marker
+Jacobian is stored) and solved for all frames at once. A frame leaves the iteration when its
+largest step is below ``tol`` rad.
+
+A segment whose markers and joints span a single direction (a Plug-in Gait hand: FIN and the wrist
+on its long axis) gets the same weak roll pair as in stage 1: its y axis along its
+``roll_reference``'s, weight 1e-6 of its marker weight. A direction no residual fixes (a leaf
+segment without a valid marker) keeps its starting value thanks to the damping and is reported
+as undetermined.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mocap_fit.fit.independent import E_Y, ROLL_WEIGHT, IndependentFit, independent_fit
+from mocap_fit.fit.problem import Problem
+from mocap_fit.fit.quaternion import canonical_sign, quat_mul, quat_normalize, quat_to_matrix
+from mocap_fit.fit.stage1 import coupled_degenerate
+
+DAMPING = 1e-9
+CHUNK = 2048
+
+
+@dataclass
+class Exact1Result:
+    q: np.ndarray  # (F, S, 4)
+    r: np.ndarray  # (F, S, 3)
+    iterations: int
+    undetermined: np.ndarray  # (F, S)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]× for vectors (..., 3)."""
+    s = np.zeros(v.shape[:-1] + (3, 3))
+    s[..., 0, 1], s[..., 0, 2] = -v[..., 2], v[..., 1]
+    s[..., 1, 0], s[..., 1, 2] = v[..., 2], -v[..., 0]
+    s[..., 2, 0], s[..., 2, 1] = -v[..., 1], v[..., 0]
+    return s
+
+
+def path_matrix(prob: Problem) -> np.ndarray:
+    """A (S, J): 1 where joint j lies on the path from the root to segment i."""
+    parent_joint = {int(c): j for j, c in enumerate(prob.child)}
+    a = np.zeros((prob.n_segments, len(prob.parent)))
+    for i in range(prob.n_segments):
+        cur = i
+        while cur in parent_joint:
+            j = parent_joint[cur]
+            a[i, j] = 1.0
+            cur = int(prob.parent[j])
+    return a
+
+
+def chain_positions(prob: Problem, R: np.ndarray, t: np.ndarray, amat: np.ndarray) -> np.ndarray:
+    """CM positions (F, S, 3): t + Σ_j amat[i, j] (R_p L_pj − R_c L_cj)."""
+    e = (np.einsum("fjab,jb->fja", R[:, prob.parent], prob.l_parent)
+         - np.einsum("fjab,jb->fja", R[:, prob.child], prob.l_child))
+    return t[:, None] + np.einsum("ij,fja->fia", amat, e)
+
+
+def best_translation(prob: Problem, R, amat, wgt, meas) -> np.ndarray:
+    """The least-squares root translation t (F, 3) for given orientations."""
+    r0 = chain_positions(prob, R, np.zeros((R.shape[0], 3)), amat)
+    pred = r0[:, :, None] + np.einsum("fsab,skb->fska", R, prob.body)
+    res = np.where(wgt[..., None] > 0, meas - pred, 0.0)
+    tot = wgt.sum(axis=(1, 2))
+    return np.einsum("fsk,fska->fa", wgt, res) / np.where(tot > 0, tot, 1.0)[:, None]
+
+
+def _onehot(idx: np.ndarray, n: int) -> np.ndarray:
+    out = np.zeros((len(idx), n))
+    out[np.arange(len(idx)), idx] = 1.0
+    return out
+
+
+def rotvec_quat(d: np.ndarray) -> np.ndarray:
+    """Unit quaternions (xyzw) of rotation vectors (..., 3)."""
+    th = np.linalg.norm(d, axis=-1, keepdims=True)
+    k = np.where(th > 1e-12, np.sin(0.5 * th) / np.where(th > 1e-12, th, 1.0), 0.5)
+    return np.concatenate([d * k, np.cos(0.5 * th)], axis=-1)
+
+
+def positions(prob: Problem, q: np.ndarray, ref_com, valid_p, amat, a_tilde) -> np.ndarray:
+    """The CMs of orientations q under the exact constraints."""
+    R = quat_to_matrix(q)
+    r = np.empty(q.shape[:2] + (3,))
+    if valid_p.any():
+        r[valid_p] = chain_positions(prob, R[valid_p], ref_com[valid_p], a_tilde)
+    rest = ~valid_p
+    if rest.any():
+        t = best_translation(prob, R[rest], amat, prob.weight[rest], prob.meas[rest])
+        r[rest] = chain_positions(prob, R[rest], t, amat)
+    return r
+
+
+def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
+                 ref_valid: np.ndarray | None = None, init: IndependentFit | None = None,
+                 q0: np.ndarray | None = None, max_iter: int = 30, tol: float = 1e-9
+                 ) -> Exact1Result:
+    """Exactly constrained stage 1 (see the module docstring).
+
+    Parameters
+    ----------
+    prob : Problem
+    ref_com, ref_valid : CM reference (F, 3) and where it applies (F,); None: nowhere
+    init : the independent fit (its ``q_init`` is the starting point unless ``q0`` is given)
+    """
+    ind = init or independent_fit(prob)
+    q = (ind.q_init if q0 is None else q0).copy()
+    n_f = q.shape[0]
+    valid_p = (np.zeros(n_f, dtype=bool) if ref_valid is None or ref_com is None
+               else np.asarray(ref_valid, dtype=bool))
+    amat = path_matrix(prob)
+    mu = prob.masses / prob.total_mass
+    a_tilde = amat - (mu @ amat)[None, :]
+    deg = coupled_degenerate(prob)
+    roll_rows = deg & (prob.roll_ref[None, :] >= 0)
+    n_iter = 0
+    for with_p in (True, False):
+        rows = np.flatnonzero(valid_p == with_p)
+        for start in range(0, len(rows), CHUNK):
+            sl = rows[start:start + CHUNK]
+            qs, its = _gauss_newton(prob, q[sl], prob.meas[sl], prob.weight[sl],
+                                    ref_com[sl] if with_p else None,
+                                    a_tilde if with_p else amat, roll_rows[sl], max_iter, tol)
+            q[sl] = qs
+            n_iter = max(n_iter, its)
+    r = positions(prob, q, ref_com, valid_p, amat, a_tilde)
+    no_markers = prob.weight.sum(-1) == 0
+    undetermined = deg & (prob.roll_ref[None, :] < 0) & no_markers
+    return Exact1Result(q=q, r=r, iterations=n_iter, undetermined=undetermined)
+
+
+def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, tol,
+                  newton: bool = True):
+    n_s = prob.n_segments
+    n_j = len(prob.parent)
+    free_t = ref is None
+    nb = n_s + (1 if free_t else 0)
+    ip = np.zeros((n_j, nb))
+    ic = np.zeros((n_j, nb))
+    ip[np.arange(n_j), prob.parent] = 1.0
+    ic[np.arange(n_j), prob.child] = 1.0
+    # (S·nb, J): the derivative of r_k w.r.t. δ_i collects joint j's lever-arm term
+    sel_p2 = np.einsum("kj,ji->kij", amat, ip).reshape(n_s * nb, n_j)
+    sel_c2 = np.einsum("kj,ji->kij", amat, ic).reshape(n_s * nb, n_j)
+    scale = np.einsum("fsk,ski,ski->fs", wgt, prob.body, prob.body)
+    q = q.copy()
+    active = np.arange(q.shape[0])
+    its = 0
+    for its in range(1, max_iter + 1):  # noqa: B007
+        qa = q[active]
+        wa, ma = wgt[active], meas[active]
+        R = quat_to_matrix(qa)
+        t = best_translation(prob, R, amat, wa, ma) if free_t else ref[active]
+        r = chain_positions(prob, R, t, amat)
+        c = (R[:, :, None, :, 0] * prob.body[None, :, :, 0, None]
+             + R[:, :, None, :, 1] * prob.body[None, :, :, 1, None]
+             + R[:, :, None, :, 2] * prob.body[None, :, :, 2, None])  # R_k a_s
+        res = np.where(wa[..., None] > 0, r[:, :, None] + c - ma, 0.0)
+        lp = np.einsum("fjab,jb->fja", R[:, prob.parent], prob.l_parent)
+        lc = np.einsum("fjab,jb->fja", R[:, prob.child], prob.l_child)
+        nf = R.shape[0]
+        ep = (-skew(lp)).reshape(nf, n_j, 9)
+        ec = skew(lc).reshape(nf, n_j, 9)
+        # one BLAS product over all frames: (S·nb, J) @ (J, F·9)
+        d = (sel_p2 @ np.moveaxis(ep, 1, 0).reshape(n_j, -1)
+             + sel_c2 @ np.moveaxis(ec, 1, 0).reshape(n_j, -1))
+        d = np.moveaxis(d.reshape(n_s * nb, nf, 9), 1, 0).reshape(nf, n_s, nb, 3, 3)
+        if free_t:
+            d[:, :, n_s] += np.eye(3)
+        wk = wa.sum(axis=-1)
+        csum = np.einsum("fsk,fska->fsa", wa, c)
+        uk = skew(csum)  # Σ X [c]× = [Σ X c]×
+        ccT = np.einsum("fsk,fska,fskb->fsab", wa, c, c)
+        vk = np.trace(ccT, axis1=-2, axis2=-1)[..., None, None] * np.eye(3) - ccT  # Σ X [c]×ᵀ[c]×
+        sum_res = np.einsum("fsk,fska->fsa", wa, res)
+        crT = np.einsum("fsk,fska,fskb->fsab", wa, c, res)  # Σ X c ρᵀ
+        sum_cres = np.stack([crT[..., 1, 2] - crT[..., 2, 1], crT[..., 2, 0] - crT[..., 0, 2],
+                             crT[..., 0, 1] - crT[..., 1, 0]], axis=-1)  # Σ X c × ρ
+        # H = Σ_k W_k D_kᵀ D_k as one batched product: rows (k, a), columns (i, b)
+        dm = np.transpose(d, (0, 1, 3, 2, 4)).reshape(nf, n_s * 3, nb * 3)
+        h = np.matmul(np.swapaxes(dm * np.repeat(wk, 3, axis=1)[..., None], 1, 2), dm)
+        # block (i, j): −D_jiᵀ U_j, plus its transpose
+        dj = np.transpose(d, (0, 1, 2, 4, 3)).reshape(nf, n_s, nb * 3, 3)
+        t2 = -np.matmul(dj, uk)  # [f, j, (i, b), c]
+        n = nb * 3
+        t2 = np.transpose(t2, (0, 2, 1, 3)).reshape(nf, n, n_s * 3)
+        h[:, :, :n_s * 3] += t2
+        h[:, :n_s * 3, :] += np.swapaxes(t2, 1, 2)
+        blocks = vk
+        if newton and its > 2:
+            # second-order terms (full Newton near the solution): for a vector c = R x under
+            # R <- exp([δ]×) R, ρ·∂²c/∂δ² = ½(c ρᵀ + ρ cᵀ) − (ρ·c) I. Not where a segment's roll
+            # rests on the weak roll pair (it would lose definiteness there).
+            keep = (~roll_rows[active]).astype(float)[..., None, None]
+            own = 0.5 * (crT + np.swapaxes(crT, -1, -2)) - np.trace(
+                crT, axis1=-2, axis2=-1)[..., None, None] * np.eye(3)
+            blocks = blocks + own * keep
+            rho_j = np.einsum("kj,fka->fja", amat, sum_res)  # Σ_k A_kj Σ_s X ρ_s
+            for vec, seg, sign in ((lp, prob.parent, 1.0), (lc, prob.child, -1.0)):
+                vr = np.einsum("fja,fjb->fjab", vec, rho_j)
+                nj = sign * (0.5 * (vr + np.swapaxes(vr, -1, -2))
+                             - np.trace(vr, axis1=-2, axis2=-1)[..., None, None] * np.eye(3))
+                add = np.einsum("js,fjab->fsab", _onehot(seg, n_s), nj)
+                blocks = blocks + add * keep
+        for i in range(n_s):
+            h[:, 3 * i:3 * i + 3, 3 * i:3 * i + 3] += blocks[:, i]
+        g = np.matmul(np.swapaxes(dm, 1, 2), sum_res.reshape(nf, n_s * 3, 1)).reshape(nf, nb, 3)
+        g[:, :n_s] += sum_cres
+        h = h.reshape(nf, nb, 3, nb, 3)
+        rr = roll_rows[active]
+        for s in np.flatnonzero(rr.any(axis=0)):
+            ref_s = int(prob.roll_ref[s])
+            wr = ROLL_WEIGHT * np.where(rr[:, s], np.maximum(scale[active, s], 1e-6), 0.0)
+            yi = R[:, s] @ E_Y
+            yr = R[:, ref_s] @ E_Y
+            jac = {s: -skew(yi), ref_s: skew(yr)}
+            rho = yi - yr
+            for a, ja in jac.items():
+                for b, jb in jac.items():
+                    h[:, a, :, b, :] += wr[:, None, None] * np.einsum("fca,fcb->fab", ja, jb)
+                g[:, a] += wr[:, None] * np.einsum("fca,fc->fa", ja, rho)
+        hm = h.reshape(-1, n, n)
+        diag = np.einsum("fii->fi", hm)
+        lam = DAMPING * diag + 1e-12 * diag.mean(axis=1, keepdims=True) + 1e-30
+        hm[:, np.arange(n), np.arange(n)] += lam
+        step = -np.linalg.solve(hm, g.reshape(-1, n, 1))[..., 0]
+        delta = step.reshape(-1, nb, 3)[:, :n_s]
+        q[active] = canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), qa)))
+        active = active[np.abs(delta).max(axis=(1, 2)) > tol]
+        if active.size == 0:
+            break
+    return q, its

@@ -1,0 +1,129 @@
+"""The independent fit (W1 = 0): one rigid fit per segment and frame, from valid markers only.
+
+This is the "before" state of every report and the baseline in benchmarks, and it gives stage 1 its
+initial values q̃_i, r̃_ci (method.md section 3, "Initial values").
+
+Degenerate cases are reported, not papered over. A segment whose valid markers span a single
+direction (two markers, or several on one line) cannot be rolled about that line by its markers:
+if the model names a ``roll_reference`` for it (a Plug-in Gait foot with HEE and TOE, an upper arm
+with the elbow marker and its wand), its roll is taken from that segment by a weak extra vector
+pair (its y axis along the reference's y axis, weight 1e-6 of its marker weight, acting only in
+the undetermined direction), and ``roll_from_reference`` says so. A segment with one valid marker
+or none, or degenerate with no usable reference, is undetermined in that frame (NaN in the before
+state, ``determined`` False); stage 1 still starts it from its reference's orientation (or the
+nearest determined frame) and fixes it through its joints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mocap_fit.fit.problem import Problem
+from mocap_fit.fit.quaternion import attitude_profile, degenerate, q_method, quat_rotate
+
+ROLL_WEIGHT = 1e-6
+E_Y = np.array([0.0, 1.0, 0.0])
+
+
+@dataclass
+class IndependentFit:
+    q: np.ndarray  # (F, S, 4), NaN where undetermined
+    r: np.ndarray  # (F, S, 3), NaN where undetermined
+    determined: np.ndarray  # (F, S) bool
+    roll_from_reference: np.ndarray  # (F, S) bool: roll taken from the roll reference
+    q_init: np.ndarray  # (F, S, 4): a starting value everywhere (for stage 1)
+    r_init: np.ndarray  # (F, S, 3)
+
+
+def reference_order(prob: Problem) -> list[int]:
+    """Segments ordered so that each roll reference comes before the segments that use it."""
+    order: list[int] = []
+    seen: set[int] = set()
+
+    def visit(s: int, stack=()):
+        if s in seen or s in stack:
+            return
+        ref = int(prob.roll_ref[s])
+        if ref >= 0:
+            visit(ref, stack + (s,))
+        seen.add(s)
+        order.append(s)
+
+    for s in range(prob.n_segments):
+        visit(s)
+    return order
+
+
+def roll_pair(q_ref: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Attitude-profile term of the weak roll pair (e_y body, R_ref e_y lab), (F, 3, 3)."""
+    return ROLL_WEIGHT * scale[:, None, None] * np.einsum("i,fj->fij", E_Y,
+                                                          quat_rotate(q_ref, E_Y))
+
+
+def independent_fit(prob: Problem) -> IndependentFit:
+    """Per-segment q-method with the CM from the same rigid fit (batched over frames)."""
+    w = prob.weight
+    tot = w.sum(axis=-1)
+    safe = np.where(tot > 0, tot, 1.0)
+    bz = np.where(w[..., None] > 0, prob.meas, 0.0)
+    abar = np.einsum("fsk,ski->fsi", w, prob.body) / safe[..., None]
+    bbar = np.einsum("fsk,fski->fsi", w, bz) / safe[..., None]
+    ac = np.where(w[..., None] > 0, prob.body[None] - abar[:, :, None], 0.0)
+    bc = np.where(w[..., None] > 0, bz - bbar[:, :, None], 0.0)
+    bmat = attitude_profile(ac, bc, w)
+    n_valid = (w > 0).sum(axis=-1)
+    degen = degenerate(ac, w) | (n_valid < 2)
+    q, _ = q_method(bmat)
+    roll = np.zeros(degen.shape, dtype=bool)
+    q_init = q.copy()
+    for s in reference_order(prob):
+        ref = int(prob.roll_ref[s])
+        if ref < 0:
+            continue
+        ok_ref = ~degen[:, ref]
+        rows = degen[:, s] & ok_ref & (n_valid[:, s] >= 2)
+        if rows.any():
+            scale = np.einsum("fk,fki,fki->f", w[:, s], ac[:, s], ac[:, s])
+            qs, _ = q_method(bmat[:, s] + roll_pair(q[:, ref], np.where(scale > 0, scale, 1.0)))
+            q[rows, s] = qs[rows]
+            roll[rows, s] = True
+            degen[rows, s] = False
+        # starting values where the segment stays undetermined: its reference's orientation
+        q_init[:, s] = np.where(degen[:, s, None], q[:, ref], q[:, s])
+    determined = ~degen
+    r = bbar - quat_rotate(q, abar)
+    q_init = np.where(determined[..., None], q, q_init)
+    r_init = bbar - quat_rotate(q_init, abar)
+    r_init = np.where((n_valid >= 1)[..., None], r_init, np.nan)
+    q_init = np.where(((n_valid >= 1) | determined)[..., None], q_init, np.nan)
+    q = np.where(determined[..., None], q, np.nan)
+    r = np.where(determined[..., None], r, np.nan)
+    q_init, r_init = fill_gaps(q_init, r_init)
+    return IndependentFit(q=q, r=r, determined=determined, roll_from_reference=roll,
+                          q_init=q_init, r_init=r_init)
+
+
+def fill_gaps(q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fill NaN frames with the nearest finite frame, per segment (index arithmetic, no loop
+    over frames). A segment never finite gets the identity and the mean of the other CMs."""
+    n_frames, n_seg = q.shape[:2]
+    qf, rf = q.copy(), r.copy()
+    idx = np.arange(n_frames)
+    for s in range(n_seg):
+        ok = np.isfinite(q[:, s, 0]) & np.isfinite(r[:, s, 0])
+        if ok.all():
+            continue
+        if not ok.any():
+            qf[:, s] = [0.0, 0.0, 0.0, 1.0]
+            rf[:, s] = np.nanmean(r, axis=(0, 1)) if np.isfinite(r).any() else 0.0
+            continue
+        good = idx[ok]
+        pos = np.searchsorted(good, idx).clip(0, len(good) - 1)
+        prev = good[np.maximum(pos - 1, 0)]
+        nxt = good[pos]
+        nearest = np.where(np.abs(idx - prev) <= np.abs(nxt - idx), prev, nxt)
+        qf[~ok, s] = q[nearest[~ok], s]
+        rf[~ok, s] = r[nearest[~ok], s]
+    return qf, rf

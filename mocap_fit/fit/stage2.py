@@ -1,0 +1,255 @@
+"""Stage 2: velocities that keep the joints together and follow the momentum (method.md 4, 5).
+
+Initial velocities (4.1)
+------------------------
+From the stage-1 trajectory with a Savitzky-Golay differentiator (cubic, window ≈ 0.1 s, at least
+5 frames, odd), applied to the CM positions and to the sign-continuous quaternions; the angular
+velocity in the lab frame is ω = 2 q̇ ⊗ q* (its vector part). Missing stretches (NaN) are handled
+run by run: each finite run is differentiated on its own (the ends by the filter's polynomial fit),
+and runs shorter than 3 frames give NaN.
+
+Constraints (all linear in ω and v for fixed positions)
+-------------------------------------------------------
+- joint-gap velocity: Δv_j = v_p − v_c − [R_p L_pj]× ω_p + [R_c L_cj]× ω_c
+- linear momentum: ΔL = M v_c* − Σ m_i v_i
+- angular momentum about the CM: ΔH = H* − (Σ m_i [ρ_i]× v_i + Σ R_i J_i R_iᵀ ω_i)
+
+Methods
+-------
+- ``exact``: one equality-constrained least-squares problem per frame, min |x − x̃|²_W subject to
+  the constraints, solved through the Schur complement of its KKT system (A W⁻¹ Aᵀ) λ = A x̃ − b,
+  batched over frames. Metric W: identity by default (the paper's: velocity errors come from marker
+  noise, which does not scale with mass), or ``metric="kinetic"``, the kinetic-energy norm
+  Σ m_i |Δv_i|² + Δω_iᵀ J_i Δω_i.
+- ``paper`` (Algo_v): alternate the ω solve (V1 |ΔH|², V2 Σ |Δv_j|²) and the v solve (V3 |ΔL|²,
+  V4 |ΔH|², V5 Σ |Δv_j|²) within weighting iterations V_j(κ) = ρ^(−γ_{j+3} κ), as in stage 1,
+  capped at 1e10: the v solve has more constraint rows (L, H, joints) than unknowns, so its
+  penalty system (A Aᵀ + diag(1/V)) becomes singular in floating point as V grows without bound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from mocap_fit.fit.exact1 import skew
+from mocap_fit.fit.kinematics import angular_momentum, com, world_inertia
+from mocap_fit.fit.problem import Problem
+from mocap_fit.fit.quaternion import quat_conj, quat_mul
+from mocap_fit.fit.reference import Reference, cumtrapz
+from mocap_fit.inspect import intervals
+
+
+def sg_window(rate: float, seconds: float = 0.1) -> int:
+    n = max(5, int(round(seconds * rate)))
+    return n + 1 if n % 2 == 0 else n
+
+
+def _savgol_runs(x: np.ndarray, window: int, dt: float, deriv: int) -> np.ndarray:
+    """Savitzky-Golay along axis 0, run by run of finite rows (others NaN)."""
+    out = np.full(x.shape, np.nan)
+    ok = np.isfinite(x.reshape(x.shape[0], -1)).all(axis=1)
+    for a, b in intervals(ok):
+        n = b - a
+        if n < 3:
+            continue
+        w = min(window, n if n % 2 else n - 1)
+        order = min(3, w - 1)
+        out[a:b] = savgol_filter(x[a:b], w, order, deriv=deriv, delta=dt, axis=0, mode="interp")
+    return out
+
+
+def differentiate(q: np.ndarray, r: np.ndarray, rate: float, window: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Angular velocities ω (F, S, 3, lab frame) and CM velocities v (F, S, 3)."""
+    window = window or sg_window(rate)
+    dt = 1.0 / rate
+    qc = q.copy()
+    # sign continuity along time (q and −q are the same rotation)
+    dots = np.einsum("fsi,fsi->fs", qc[1:], qc[:-1])
+    flips = np.cumsum(np.concatenate([np.zeros((1, q.shape[1])), np.where(dots < 0, 1, 0)]),
+                      axis=0) % 2
+    qc = np.where(flips[..., None] == 1, -qc, qc)
+    qd = _savgol_runs(qc, window, dt, 1)
+    qs = _savgol_runs(qc, window, dt, 0)
+    qs = qs / np.linalg.norm(qs, axis=-1, keepdims=True)
+    w = 2.0 * quat_mul(qd, quat_conj(qs))[..., :3]
+    v = _savgol_runs(r, window, dt, 1)
+    return w, v
+
+
+@dataclass
+class MomentumReference:
+    L: np.ndarray  # (F, 3) M v_c*
+    H: np.ndarray  # (F, 3) H*
+    valid: np.ndarray  # (F,)
+    notes: list
+
+
+def momentum_reference(prob: Problem, ref: Reference, R, r, w, v, rate: float
+                       ) -> MomentumReference:
+    """L* = M v_c* and H* (constant in each flight phase; with plates H*(0) + ∫ M_ext dt)."""
+    n_f = R.shape[0]
+    mass = prob.total_mass
+    lref = mass * ref.vel
+    h_raw = angular_momentum(prob, R, r, w, v)
+    href = np.full((n_f, 3), np.nan)
+    valid = ref.valid.copy()
+    notes: list[str] = []
+    ok = valid & np.isfinite(h_raw).all(axis=1)
+    if ref.source == "plates" and ref.grf is not None:
+        # M_ext about the CM: Σ (COP − r_c) × GRF + free = Σ COP × GRF + free − r_c × Σ GRF
+        rc = np.where(np.isfinite(ref.com), ref.com, com(prob, r))
+        m_ext = ref.moment_cop - np.cross(rc, ref.grf)
+        integ = cumtrapz(m_ext, 1.0 / rate)
+        if ok.any():
+            h0 = np.mean(h_raw[ok] - integ[ok], axis=0)
+            href = h0 + integ
+    else:
+        for a, b in intervals(valid):
+            sl = slice(a, b)
+            good = ok[sl]
+            if good.any():
+                href[sl] = np.mean(h_raw[sl][good], axis=0)
+    valid = valid & np.isfinite(href).all(axis=1)
+    return MomentumReference(L=lref, H=href, valid=valid, notes=notes)
+
+
+# ---------------------------------------------------------------------------------------------
+# Constraint matrices
+
+
+def constraint_blocks(prob: Problem, R: np.ndarray, r: np.ndarray):
+    """Per-frame blocks: joint rows (F, 3J, 6S), L rows (3, 6S), H rows (F, 3, 6S).
+
+    Unknown order: x = (ω_1..ω_S, v_1..v_S)."""
+    n_f, n_s = r.shape[:2]
+    n_j = len(prob.parent)
+    lp = np.einsum("fjab,jb->fja", R[:, prob.parent], prob.l_parent)
+    lc = np.einsum("fjab,jb->fja", R[:, prob.child], prob.l_child)
+    aj = np.zeros((n_f, n_j, 3, 2 * n_s, 3))
+    jj = np.arange(n_j)
+    aj[:, jj, :, prob.parent, :] = np.moveaxis(-skew(lp), 1, 0)
+    aj[:, jj, :, prob.child, :] = np.moveaxis(skew(lc), 1, 0)
+    aj[:, jj, :, n_s + prob.parent, :] = np.eye(3)
+    aj[:, jj, :, n_s + prob.child, :] = -np.eye(3)
+    al = np.zeros((3, 2 * n_s, 3))
+    al[:, n_s:, :] = np.einsum("s,ab->asb", prob.masses, np.eye(3))
+    rho = r - com(prob, r)[:, None]
+    ah = np.zeros((n_f, 3, 2 * n_s, 3))
+    ah[:, :, :n_s, :] = np.moveaxis(world_inertia(prob, R), 1, 2)
+    ah[:, :, n_s:, :] = np.moveaxis(prob.masses[None, :, None, None] * skew(rho), 1, 2)
+    return (aj.reshape(n_f, 3 * n_j, 6 * n_s), al.reshape(3, 6 * n_s),
+            ah.reshape(n_f, 3, 6 * n_s))
+
+
+def _metric(prob: Problem, R: np.ndarray, kind: str) -> np.ndarray:
+    """Inverse metric W⁻¹ (F, 6S, 6S) or None for the identity."""
+    if kind in (None, "identity"):
+        return None
+    if kind != "kinetic":
+        raise ValueError(f"unknown metric {kind!r}")
+    n_f, n_s = R.shape[:2]
+    jw = world_inertia(prob, R)
+    jinv = np.linalg.inv(jw)
+    winv = np.zeros((n_f, 6 * n_s, 6 * n_s))
+    for s in range(n_s):
+        winv[:, 3 * s:3 * s + 3, 3 * s:3 * s + 3] = jinv[:, s]
+        k = 3 * (n_s + s)
+        winv[:, k:k + 3, k:k + 3] = np.eye(3) / prob.masses[s]
+    return winv
+
+
+def _schur_solve(a: np.ndarray, b: np.ndarray, x0: np.ndarray, winv: np.ndarray | None,
+                 inv_pen: np.ndarray | None = None) -> np.ndarray:
+    """min |x − x0|²_W + Σ pen |A x − b|² (exact where inv_pen = 0): x = x0 − W⁻¹Aᵀλ."""
+    at = np.swapaxes(a, 1, 2)
+    wat = at if winv is None else np.matmul(winv, at)
+    s = np.matmul(a, wat)
+    if inv_pen is not None:
+        s = s + inv_pen[:, :, None] * np.eye(s.shape[1])
+    rhs = np.einsum("fij,fj->fi", a, x0) - b
+    # rows that are all zero (unused constraints of a frame) stay harmless
+    diag = np.einsum("fii->fi", s)
+    s = s + np.where(diag == 0, 1.0, 0.0)[:, :, None] * np.eye(s.shape[1])
+    lam = np.linalg.solve(s, rhs[..., None])[..., 0]
+    return x0 - np.einsum("fij,fj->fi", wat, lam)
+
+
+def exact_stage2(prob: Problem, R, r, w0, v0, mref: MomentumReference | None,
+                 metric: str = "identity") -> tuple[np.ndarray, np.ndarray]:
+    """Velocities with Δv_j = 0 and, where the reference applies, ΔL = ΔH = 0 exactly."""
+    n_f, n_s = r.shape[:2]
+    aj, al, ah = constraint_blocks(prob, R, r)
+    x0 = np.concatenate([np.nan_to_num(w0), np.nan_to_num(v0)], axis=1).reshape(n_f, -1)
+    use = (np.zeros(n_f, dtype=bool) if mref is None else mref.valid)
+    a = np.concatenate([aj, np.broadcast_to(al, (n_f,) + al.shape) * use[:, None, None],
+                        ah * use[:, None, None]], axis=1)
+    b = np.zeros((n_f, a.shape[1]))
+    if mref is not None:
+        nj3 = aj.shape[1]
+        b[:, nj3:nj3 + 3] = np.where(use[:, None], mref.L, 0.0)
+        b[:, nj3 + 3:nj3 + 6] = np.where(use[:, None], mref.H, 0.0)
+    x = _schur_solve(a, b, x0, _metric(prob, R, metric))
+    x = x.reshape(n_f, 2 * n_s, 3)
+    return x[:, :n_s], x[:, n_s:]
+
+
+@dataclass
+class VelocitySchedule:
+    rho: float = 0.01
+    gamma: tuple[float, ...] = (2.0, 2.0, 5.0, 5.0, 5.0)  # γ4..γ8 of the paper
+    kappas: tuple[int, ...] = tuple(range(1, 11))
+    n_self: int = 15
+    tol: float = 1e-12
+    v_max: float = 1e10
+
+    def weights(self, kappa: int) -> list[float]:
+        return [min(self.rho ** (-g * kappa), self.v_max) for g in self.gamma]
+
+
+def algo_v(prob: Problem, R, r, w0, v0, mref: MomentumReference | None,
+           schedule: VelocitySchedule | None = None) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """The paper's Algo_v (penalties, alternated ω and v solves, weighting iterations)."""
+    sch = schedule or VelocitySchedule()
+    n_f, n_s = r.shape[:2]
+    aj, al, ah = constraint_blocks(prob, R, r)
+    nj3 = aj.shape[1]
+    use = (np.zeros(n_f, dtype=bool) if mref is None else mref.valid)
+    lref = np.zeros((n_f, 3)) if mref is None else np.where(use[:, None], mref.L, 0.0)
+    href = np.zeros((n_f, 3)) if mref is None else np.where(use[:, None], mref.H, 0.0)
+    wt = np.nan_to_num(w0).reshape(n_f, -1)
+    vt = np.nan_to_num(v0).reshape(n_f, -1)
+    w, v = wt.copy(), vt.copy()
+    k3 = 3 * n_s
+    aj_w, aj_v = aj[:, :, :k3], aj[:, :, k3:]
+    ah_w, ah_v = ah[:, :, :k3], ah[:, :, k3:]
+    al_v = np.broadcast_to(al[:, k3:], (n_f, 3, k3))
+    iters = []
+    u = use[:, None].astype(float)
+    for kappa in sch.kappas:
+        v1, v2, v3, v4, v5 = sch.weights(kappa)
+        its = 0
+        for _ in range(sch.n_self):
+            its += 1
+            w_old, v_old = w, v
+            # 4a: ω with v fixed
+            a = np.concatenate([ah_w * u[..., None], aj_w], axis=1)
+            b = np.concatenate([(href - np.einsum("fij,fj->fi", ah_v, v)) * u,
+                                -np.einsum("fij,fj->fi", aj_v, v)], axis=1)
+            pen = np.concatenate([np.full((n_f, 3), 1 / v1), np.full((n_f, nj3), 1 / v2)], 1)
+            w = _schur_solve(a, b, wt, None, pen)
+            # 4b: v with ω fixed
+            a = np.concatenate([al_v * u[..., None], ah_v * u[..., None], aj_v], axis=1)
+            b = np.concatenate([lref * u, (href - np.einsum("fij,fj->fi", ah_w, w)) * u,
+                                -np.einsum("fij,fj->fi", aj_w, w)], axis=1)
+            pen = np.concatenate([np.full((n_f, 3), 1 / v3), np.full((n_f, 3), 1 / v4),
+                                  np.full((n_f, nj3), 1 / v5)], 1)
+            v = _schur_solve(a, b, vt, None, pen)
+            change = max(np.abs(w - w_old).max(), np.abs(v - v_old).max())
+            if change < sch.tol:
+                break
+        iters.append(its)
+    return w.reshape(n_f, n_s, 3), v.reshape(n_f, n_s, 3), iters
