@@ -162,5 +162,132 @@ def calibrate(static, config, mass, height, sex, subject, output, force, quiet, 
                        f"  markers {', '.join(s.markers)}")
 
 
+def parse_flight(values: tuple[str, ...]) -> list[tuple[float, float]]:
+    out = []
+    for item in values:
+        a, sep, b = item.partition(":")
+        try:
+            if not sep:
+                raise ValueError
+            out.append((float(a), float(b)))
+        except ValueError:
+            raise InputError("--flight", f"expected T0:T1 in seconds, not {item!r}") from None
+    return out
+
+
+class Progress:
+    """Stage lines on a terminal (stderr), nothing when quiet or not a terminal."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and sys.stderr.isatty()
+        self.last = ""
+
+    def __call__(self, stage: str, detail: str = "") -> None:
+        if not self.enabled:
+            return
+        line = f"mocap-fit: {stage}: {detail}"
+        sys.stderr.write("\r" + line[:100].ljust(len(self.last)))
+        sys.stderr.flush()
+        self.last = line[:100]
+
+    def done(self) -> None:
+        if self.enabled and self.last:
+            sys.stderr.write("\r" + " " * len(self.last) + "\r")
+            sys.stderr.flush()
+
+
+def default_out_dir(trial: str):
+    from pathlib import Path
+
+    p = Path(trial)
+    return p.with_name(f"{p.stem}.mocapfit")
+
+
+def format_summary(s: dict, out) -> str:
+    def f(v, unit):
+        return "n/a" if v is None else f"{v:.3g} {unit}"
+
+    b, a = s["before"], s["after"]
+    rows = [("max joint gap", "joint_gap_max_m", "m"),
+            ("max gap velocity", "joint_gap_velocity_max_m_s", "m/s"),
+            ("max CM error |P|", "P_max_m", "m"), ("max |ΔL|", "L_max_kg_m_s", "kg m/s"),
+            ("max |ΔH|", "H_max_kg_m2_s", "kg m²/s"), ("marker RMS", "marker_rms_m", "m")]
+    lines = [f"{out}: {s['frames']} frames at {s['rate_hz']:g} Hz, method {s['method']}, "
+             f"{s['runtime_s']:.2f} s ({s['frames_per_s']:.0f} frames/s)",
+             f"  {'':<18} {'before':>14} {'after':>14}"]
+    lines += [f"  {name:<18} {f(b[k], u):>14} {f(a[k], u):>14}" for name, k, u in rows]
+    return "\n".join(lines)
+
+
+@main.command()
+@click.argument("trial", type=click.Path())
+@config_option
+@click.option("--model", "model_path", type=click.Path(), help="A model.json to use as it is.")
+@click.option("--static", type=click.Path(), help="A static trial to calibrate from.")
+@mass_option
+@height_option
+@sex_option
+@subject_option
+@click.option("--method", type=click.Choice(["exact", "paper"]), default="exact",
+              show_default=True, help="exact: constraints met exactly; paper: Lee et al.'s "
+                                      "penalty iterations.")
+@click.option("--flight", multiple=True, metavar="T0:T1",
+              help="A flight interval in seconds (repeatable).")
+@click.option("--phases", type=click.Choice(["auto", "none"]), default="auto", show_default=True,
+              help="auto: phases from force plates or --flight; none: no CM/momentum constraint.")
+@click.option("--metric", type=click.Choice(["identity", "kinetic"]), default="identity",
+              show_default=True, help="Stage-2 metric of the exact method.")
+@click.option("--out", "out_dir", type=click.Path(), help="Output folder "
+              "(default: <trial stem>.mocapfit beside the trial).")
+@click.option("--force", is_flag=True, help="Replace an existing output folder.")
+@click.option("--no-rrd", is_flag=True, help="Do not write the Rerun recording.")
+@click.option("--no-plots", is_flag=True, help="Do not write the plots.")
+@click.option("--view", is_flag=True, help="Open the Rerun viewer on the recording.")
+@click.option("--strict", is_flag=True, help="Exit with code 1 when there were warnings.")
+@click.option("--quiet", is_flag=True, help="Print nothing but errors.")
+@click.option("--debug", is_flag=True, help="Show tracebacks.")
+@_guard
+def fit(trial, config, model_path, static, mass, height, sex, subject, method, flight, phases,
+        metric, out_dir, force, no_rrd, no_plots, view, strict, quiet, debug):
+    """Fit TRIAL (C3D, CSV or TRC) and write tables, plots and a Rerun recording."""
+    from pathlib import Path
+
+    from mocap_fit.pipeline import fit_trial
+
+    if mass is not None and not mass > 0:
+        raise InputError("--mass", f"must be positive, not {mass}")
+    if height is not None and not height > 0:
+        raise InputError("--height", f"must be positive, not {height}")
+    if model_path and static:
+        raise InputError("--model", "give --model or --static, not both")
+    out = Path(out_dir) if out_dir else default_out_dir(trial)
+    if out.exists() and not force:
+        raise InputError(out, "already exists (use --force to replace it)")
+    progress = Progress(not quiet)
+    try:
+        res = fit_trial(trial, model=model_path, static=static, config=config, mass=mass,
+                        height=height, sex=sex, subject=parse_subject(subject), method=method,
+                        flight=parse_flight(flight), phases=phases, metric=metric,
+                        progress=progress)
+        progress("writing", str(out))
+        res.save(out, rrd=not no_rrd, plots=not no_plots, force=force)
+    finally:
+        progress.done()
+    summary = res.summary()
+    if not quiet:
+        for w in summary["warnings"]:
+            click.echo(f"warning: {w}", err=True)
+        click.echo(format_summary(summary, out))
+        if not no_rrd:
+            click.echo(f"  recording: {out / (Path(trial).stem + '.rrd')} "
+                       f"(open with: rerun {out / (Path(trial).stem + '.rrd')})")
+    if view and not no_rrd:
+        import subprocess
+
+        subprocess.Popen([sys.executable, "-m", "rerun", str(out / (Path(trial).stem + ".rrd"))])
+    if strict and summary["warnings"]:
+        sys.exit(1)
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -159,17 +159,31 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
     scale = np.einsum("fsk,ski,ski->fs", wgt, prob.body, prob.body)
     q = q.copy()
     active = np.arange(q.shape[0])
+    mu = np.full(q.shape[0], 1.0)  # Marquardt multiplier (relative), adapted per frame
     its = 0
-    for its in range(1, max_iter + 1):  # noqa: B007
-        qa = q[active]
-        wa, ma = wgt[active], meas[active]
+
+    def evaluate(qa, sel):
+        wa, ma = wgt[sel], meas[sel]
         R = quat_to_matrix(qa)
-        t = best_translation(prob, R, amat, wa, ma) if free_t else ref[active]
+        t = best_translation(prob, R, amat, wa, ma) if free_t else ref[sel]
         r = chain_positions(prob, R, t, amat)
         c = (R[:, :, None, :, 0] * prob.body[None, :, :, 0, None]
              + R[:, :, None, :, 1] * prob.body[None, :, :, 1, None]
              + R[:, :, None, :, 2] * prob.body[None, :, :, 2, None])  # R_k a_s
         res = np.where(wa[..., None] > 0, r[:, :, None] + c - ma, 0.0)
+        cost = 0.5 * np.einsum("fsk,fska,fska->f", wa, res, res)
+        rr = roll_rows[sel]
+        for s in np.flatnonzero(rr.any(axis=0)):
+            wr = ROLL_WEIGHT * np.where(rr[:, s], np.maximum(scale[sel, s], 1e-6), 0.0)
+            d = R[:, s] @ E_Y - R[:, int(prob.roll_ref[s])] @ E_Y
+            cost = cost + 0.5 * wr * np.einsum("fa,fa->f", d, d)
+        return cost, (R, r, c, res, wa, ma)
+
+    cost_all = np.zeros(q.shape[0])
+    for its in range(1, max_iter + 1):  # noqa: B007
+        qa = q[active]
+        cost, (R, r, c, res, wa, ma) = evaluate(qa, active)
+        cost_all[active] = cost
         lp = np.einsum("fjab,jb->fja", R[:, prob.parent], prob.l_parent)
         lc = np.einsum("fjab,jb->fja", R[:, prob.child], prob.l_child)
         nf = R.shape[0]
@@ -234,13 +248,22 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
                     h[:, a, :, b, :] += wr[:, None, None] * np.einsum("fca,fcb->fab", ja, jb)
                 g[:, a] += wr[:, None] * np.einsum("fca,fc->fa", ja, rho)
         hm = h.reshape(-1, n, n)
-        diag = np.einsum("fii->fi", hm)
-        lam = DAMPING * diag + 1e-12 * diag.mean(axis=1, keepdims=True) + 1e-30
-        hm[:, np.arange(n), np.arange(n)] += lam
+        diag = np.abs(np.einsum("fii->fi", hm))
+        base = DAMPING * diag + 1e-12 * diag.mean(axis=1, keepdims=True) + 1e-30
+        # Levenberg-Marquardt safeguard: a step must lower the cost, else the damping grows
+        # (towards a short gradient step) and the frame tries again next iteration
+        hm[:, np.arange(n), np.arange(n)] += base * mu[active, None] + (mu[active, None] - 1.0
+                                                                      ).clip(0) * 1e-6 * diag
         step = -np.linalg.solve(hm, g.reshape(-1, n, 1))[..., 0]
         delta = step.reshape(-1, nb, 3)[:, :n_s]
-        q[active] = canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), qa)))
-        active = active[np.abs(delta).max(axis=(1, 2)) > tol]
+        q_new = canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), qa)))
+        cost_new, _ = evaluate(q_new, active)
+        ok = cost_new <= cost * (1 + 1e-12) + 1e-30
+        q[active[ok]] = q_new[ok]
+        mu[active] = np.where(ok, np.maximum(mu[active] / 3.0, 1.0), mu[active] * 10.0)
+        small = np.abs(delta).max(axis=(1, 2)) <= tol
+        stuck = mu[active] > 1e12
+        active = active[~((ok & small) | stuck)]
         if active.size == 0:
             break
     return q, its

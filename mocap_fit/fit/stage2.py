@@ -72,11 +72,15 @@ def differentiate(q: np.ndarray, r: np.ndarray, rate: float, window: int | None 
     flips = np.cumsum(np.concatenate([np.zeros((1, q.shape[1])), np.where(dots < 0, 1, 0)]),
                       axis=0) % 2
     qc = np.where(flips[..., None] == 1, -qc, qc)
-    qd = _savgol_runs(qc, window, dt, 1)
-    qs = _savgol_runs(qc, window, dt, 0)
+    qd = np.full(q.shape, np.nan)
+    qs = np.full(q.shape, np.nan)
+    v = np.full(r.shape, np.nan)
+    for s in range(q.shape[1]):  # per segment: each has its own missing stretches
+        qd[:, s] = _savgol_runs(qc[:, s], window, dt, 1)
+        qs[:, s] = _savgol_runs(qc[:, s], window, dt, 0)
+        v[:, s] = _savgol_runs(r[:, s], window, dt, 1)
     qs = qs / np.linalg.norm(qs, axis=-1, keepdims=True)
     w = 2.0 * quat_mul(qd, quat_conj(qs))[..., :3]
-    v = _savgol_runs(r, window, dt, 1)
     return w, v
 
 

@@ -158,6 +158,9 @@ def write_c3d(path: str | Path, trial: Trial, plates: list[dict] | None = None) 
             fh.write(data)
             pad = (-fh.tell()) % 512
             fh.write(b"\0" * pad)
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

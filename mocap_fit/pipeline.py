@@ -1,0 +1,296 @@
+"""The whole fit of one trial: :func:`fit_trial` -> :class:`FitResult`.
+
+io (trial) -> model (calibration or model.json) -> fit (independent fit, stage 1, stage 2) ->
+report (:meth:`FitResult.save`). The CLI's ``mocap-fit TRIAL`` is a thin shell over this.
+
+Residual norms reported (per frame, before and after):
+
+- joint gap |Δr_ij| (m) and gap velocity |Δv_ij| (m/s), per joint;
+- P: |r_c* − Σ m_i r_ci / M| (m), the CM error (the paper's P divided by M);
+- L: |M v_c* − Σ m_i v_ci| (kg m/s);
+- H: |H* − H| (kg m²/s);
+- marker residual: |predicted − measured| (m).
+
+P, L and H exist only where the CM reference applies (a flight phase, or force plates); the
+"before" state is the independent fit with velocities from the same differentiator, NaN where a
+segment is undetermined.
+"""
+
+from __future__ import annotations
+
+import time as _time
+import warnings as _warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mocap_fit.errors import InputError
+from mocap_fit.fit.exact1 import exact_stage1
+from mocap_fit.fit.independent import independent_fit
+from mocap_fit.fit.kinematics import (
+    angular_momentum,
+    com,
+    gap_velocities,
+    joint_gaps,
+    joint_positions,
+    linear_momentum,
+    marker_residuals,
+    predicted_markers,
+)
+from mocap_fit.fit.problem import Problem, build_problem
+from mocap_fit.fit.quaternion import quat_to_matrix
+from mocap_fit.fit.reference import Phase, com_reference
+from mocap_fit.fit.stage1 import Schedule, algo_p
+from mocap_fit.fit.stage2 import (
+    VelocitySchedule,
+    algo_v,
+    differentiate,
+    exact_stage2,
+    momentum_reference,
+)
+from mocap_fit.model.body import BodyModel
+from mocap_fit.model.calibrate import calibrate
+from mocap_fit.trial import Trial
+
+METHODS = ("exact", "paper")
+
+
+@dataclass
+class State:
+    """A multibody state over the trial: q (F, S, 4), r, w, v (F, S, 3)."""
+
+    q: np.ndarray
+    r: np.ndarray
+    w: np.ndarray
+    v: np.ndarray
+
+    @property
+    def R(self) -> np.ndarray:
+        return quat_to_matrix(np.nan_to_num(self.q))
+
+
+@dataclass
+class FitResult:
+    """Everything a fit produces (SI units, lab frame). See :meth:`save` for the files."""
+
+    trial: Trial
+    model: BodyModel
+    problem: Problem
+    method: str
+    before: State
+    after: State
+    ref_com: np.ndarray  # (F, 3) r_c*, NaN where no reference
+    ref_vel: np.ndarray
+    ref_valid: np.ndarray  # (F,)
+    ref_L: np.ndarray  # (F, 3)
+    ref_H: np.ndarray  # (F, 3)
+    mom_valid: np.ndarray  # (F,)
+    phases: list[Phase]
+    reference_source: str
+    iterations: dict
+    runtime_s: float
+    warnings: list[str] = field(default_factory=list)
+    before_valid: np.ndarray | None = None  # (F, S) determined in the independent fit
+
+    # -- derived arrays -----------------------------------------------------------------------
+    @property
+    def time(self) -> np.ndarray:
+        return self.trial.time
+
+    @property
+    def frames(self) -> np.ndarray:
+        return self.trial.first_frame + np.arange(self.trial.n_frames)
+
+    def residuals(self, state: State) -> dict[str, np.ndarray]:
+        """Per-frame residual norms of a state (see the module docstring)."""
+        prob = self.problem
+        R = state.R
+        gaps = np.linalg.norm(joint_gaps(prob, R, state.r), axis=-1)
+        gapv = np.linalg.norm(gap_velocities(prob, R, state.w, state.v), axis=-1)
+        p = np.linalg.norm(self.ref_com - com(prob, state.r), axis=-1)
+        lres = np.linalg.norm(self.ref_L - linear_momentum(prob, state.v), axis=-1)
+        hres = np.linalg.norm(self.ref_H - angular_momentum(prob, R, state.r, state.w, state.v),
+                              axis=-1)
+        p[~self.ref_valid] = np.nan
+        lres[~self.ref_valid] = np.nan
+        hres[~self.mom_valid] = np.nan
+        mres = marker_residuals(prob, R, state.r)
+        return {"gap": gaps, "gap_velocity": gapv, "P": p, "L": lres, "H": hres,
+                "marker": mres}
+
+    def joint_centres(self, state: State) -> np.ndarray:
+        """(F, J, 3) joint centres: the mean of the parent's and the child's estimate."""
+        a, b = joint_positions(self.problem, state.R, state.r)
+        return 0.5 * (a + b)
+
+    def fitted_markers(self) -> tuple[list[str], np.ndarray]:
+        """Model marker labels and their fitted positions (F, M, 3)."""
+        pred = predicted_markers(self.problem, self.after.R, self.after.r)
+        labels, cols = [], []
+        for k, labs in enumerate(self.problem.labels):
+            for m, lab in enumerate(labs):
+                labels.append(lab)
+                cols.append(pred[:, k, m])
+        return labels, np.stack(cols, axis=1)
+
+    def summary(self) -> dict:
+        """The content of summary.json."""
+        def block(state: State) -> dict:
+            res = self.residuals(state)
+
+            def mx(x):
+                x = np.asarray(x, dtype=float)
+                return None if not np.isfinite(x).any() else float(np.nanmax(x))
+
+            gaps = res["gap"]
+            rms = (float(np.sqrt(np.nanmean(gaps ** 2))) if np.isfinite(gaps).any() else None)
+            mk = res["marker"]
+            return {
+                "joint_gap_max_m": mx(gaps), "joint_gap_rms_m": rms,
+                "joint_gap_velocity_max_m_s": mx(res["gap_velocity"]),
+                "P_max_m": mx(res["P"]), "L_max_kg_m_s": mx(res["L"]),
+                "H_max_kg_m2_s": mx(res["H"]),
+                "marker_rms_m": (float(np.sqrt(np.nanmean(mk ** 2)))
+                                 if np.isfinite(mk).any() else None),
+            }
+
+        t = self.time
+        return {
+            "trial": str(self.trial.source) if self.trial.source else None,
+            "frames": self.trial.n_frames, "rate_hz": self.trial.rate, "method": self.method,
+            "subject": {"mass_kg": self.model.mass, "height_m": self.model.height,
+                        "sex": self.model.sex},
+            "phases": [{"kind": p.kind, "start_s": float(t[p.start]),
+                        "end_s": float(t[p.stop - 1])} for p in self.phases],
+            "reference": self.reference_source,
+            "before": block(self.before), "after": block(self.after),
+            "iterations": self.iterations, "runtime_s": self.runtime_s,
+            "frames_per_s": self.trial.n_frames / self.runtime_s if self.runtime_s else None,
+            "warnings": self.warnings,
+        }
+
+    def save(self, out_dir: str | Path, rrd: bool = True, plots: bool = True,
+             force: bool = False) -> Path:
+        """Write every output file into ``out_dir`` atomically (see the README)."""
+        from mocap_fit.report.save import save_result
+
+        return save_result(self, Path(out_dir), rrd=rrd, plots=plots, force=force)
+
+
+def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subject) -> BodyModel:
+    if model is not None:
+        if isinstance(model, BodyModel):
+            return model
+        return BodyModel.from_json(Path(model))
+    if static is not None:
+        from mocap_fit.io import load_trial
+
+        st = static if isinstance(static, Trial) else load_trial(static)
+        return calibrate(st, config, mass=mass, height=height, sex=sex, subject=subject)
+    return calibrate(trial, config, mass=mass, height=height, sex=sex, subject=subject)
+
+
+def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = None,
+              static: str | Path | Trial | None = None, config=None, mass: float | None = None,
+              height: float | None = None, sex: str | None = None, subject: dict | None = None,
+              method: str = "exact", flight: list[tuple[float, float]] | None = None,
+              phases: str = "auto", metric: str = "identity",
+              schedule: Schedule | None = None, velocity_schedule: VelocitySchedule | None = None,
+              progress=None) -> FitResult:
+    """Fit a trial: the independent fit, stage 1 and stage 2.
+
+    Parameters
+    ----------
+    trial : path or Trial
+    model : BodyModel or a model.json path (its markers define the segments; no config needed)
+    static : a static trial to calibrate from (else the trial itself calibrates the model)
+    config, mass, height, sex, subject : calibration options (see :func:`calibrate`)
+    method : "exact" (constraints met exactly) or "paper" (Algo_p and Algo_v penalties)
+    flight : explicit flight intervals in seconds [(t0, t1), ...]
+    phases : "auto" (from force plates or ``flight``) or "none" (no CM/momentum constraint)
+    metric : stage-2 metric of the exact method, "identity" or "kinetic"
+    progress : callable(stage: str, detail: str) or None
+
+    Examples
+    --------
+    >>> from mocap_fit import fit_trial
+    >>> result = fit_trial("jump.c3d", static="static.c3d")  # doctest: +SKIP
+    >>> result.summary()["after"]["joint_gap_max_m"]  # doctest: +SKIP
+    """
+    from mocap_fit.io import load_trial
+
+    if method not in METHODS:
+        raise InputError("--method", f"must be one of {', '.join(METHODS)}, not {method!r}")
+    if phases not in ("auto", "none"):
+        raise InputError("--phases", f"must be auto or none, not {phases!r}")
+    say = progress or (lambda *_: None)
+    t0 = _time.perf_counter()
+    tr = trial if isinstance(trial, Trial) else load_trial(trial)
+    if flight:
+        for a, b in flight:
+            if not (b > a) or a > tr.duration + 1e-9 or b < 0:
+                raise InputError("--flight", f"{a}:{b} is not an interval within the trial "
+                                             f"(0 to {tr.duration:.3f} s)")
+    say("model", "calibrating" if model is None else "reading the model")
+    mdl = _resolve_model(tr, model, static, config, mass, height, sex, subject)
+    prob = build_problem(mdl, tr)
+    warns = list(tr.warnings)
+    warns += [n for n in mdl.notes if n.startswith(("sex not given", "height not given"))]
+    if prob.unused_markers:
+        warns.append(f"{len(prob.unused_markers)} trial markers are not in the model and were "
+                     f"ignored: {', '.join(prob.unused_markers[:12])}"
+                     + (" ..." if len(prob.unused_markers) > 12 else ""))
+    if prob.missing_markers:
+        warns.append("model markers missing from the trial: " + ", ".join(prob.missing_markers))
+    say("independent fit", f"{tr.n_frames} frames")
+    ind = independent_fit(prob)
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("ignore", RuntimeWarning)
+        raw = com(prob, ind.r)
+    ref = com_reference(tr, raw, prob.total_mass, flight, phases)
+    warns += ref.notes
+    und = ~ind.determined
+    if und.any():
+        counts = und.sum(axis=0)
+        parts = [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
+        warns.append("independent fit undetermined (fewer than two non-parallel marker vectors)"
+                     f" for: {', '.join(parts)}; stage 1 fixes them through their joints")
+    ref_com = np.where(ref.valid[:, None], ref.com, np.nan)
+    iterations: dict = {}
+    if method == "paper":
+        say("stage 1", "Algo_p")
+        s1 = algo_p(prob, ref.com, ref.valid, schedule=schedule, init=ind,
+                    progress=lambda k, i, n: say("stage 1", f"κ={k} iteration {i}, {n} frames"))
+        q1, r1 = s1.q, s1.r
+        iterations["stage1_self_per_weighting"] = s1.iterations
+    else:
+        say("stage 1", "exact (Newton on the joint chain)")
+        s1 = exact_stage1(prob, ref.com, ref.valid, init=ind)
+        q1, r1 = s1.q, s1.r
+        iterations["stage1_newton"] = s1.iterations
+    undetermined = s1.undetermined
+    if undetermined is not None and undetermined.any():
+        counts = undetermined.sum(axis=0)
+        parts = [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
+        warns.append("orientation not determined even through the joints (kept from the nearest "
+                     f"frame): {', '.join(parts)}")
+    say("stage 2", "velocities")
+    w0, v0 = differentiate(q1, r1, tr.rate)
+    R1 = quat_to_matrix(q1)
+    mref = momentum_reference(prob, ref, R1, r1, w0, v0, tr.rate)
+    if method == "paper":
+        w2, v2, its = algo_v(prob, R1, r1, w0, v0, mref, velocity_schedule)
+        iterations["stage2_self_per_weighting"] = its
+    else:
+        w2, v2 = exact_stage2(prob, R1, r1, w0, v0, mref, metric)
+    # before: the independent fit, differentiated the same way
+    wb, vb = differentiate(ind.q, ind.r, tr.rate)
+    runtime = _time.perf_counter() - t0
+    return FitResult(trial=tr, model=mdl, problem=prob, method=method,
+                     before=State(ind.q, ind.r, wb, vb), after=State(q1, r1, w2, v2),
+                     ref_com=ref_com, ref_vel=np.where(ref.valid[:, None], ref.vel, np.nan),
+                     ref_valid=ref.valid.copy(), ref_L=mref.L, ref_H=mref.H,
+                     mom_valid=mref.valid, phases=ref.phases, reference_source=ref.source,
+                     iterations=iterations, runtime_s=runtime, warnings=warns,
+                     before_valid=ind.determined)

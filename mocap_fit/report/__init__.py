@@ -1,0 +1,1 @@
+"""Reporting: result tables, plots and the Rerun recording of a fit."""

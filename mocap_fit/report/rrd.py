@@ -1,0 +1,129 @@
+"""The Rerun recording of a fit (``<stem>.rrd``), logged in bulk with ``send_columns``.
+
+Timelines ``time`` (s) and ``frame`` (the file's frame numbers). Entities (lab frame, Z up, m):
+
+- ``world/markers/raw`` measured markers with labels (missing samples absent), and
+  ``world/markers/fitted`` the model's fitted markers;
+- ``world/segments`` one ellipsoid per segment (the uniform ellipsoid with the segment's inertia
+  and mass) and ``world/segments/axes`` its x, y, z axes (red, green, blue, 10 cm);
+- ``world/skeleton`` lines parent CM → joint centre → child CM, ``world/joints`` joint centres;
+- ``world/com`` fitted whole-body CM, ``world/com_ref`` its force-implied reference;
+- ``world/grf`` ground reaction forces at the centres of pressure (1 m per kN) while loaded;
+- ``plots/gaps/{before,after}/<joint>`` log10 joint gap (m), ``plots/momentum/{P,L,H}/...``
+  log10 residual norms.
+
+A blueprint shows the 3-D view beside the time series.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from mocap_fit.fit.kinematics import com
+
+FLOOR = 1e-16
+
+
+def _times(res, rows: np.ndarray | None = None):
+    t, f = res.time, res.frames
+    if rows is not None:
+        t, f = t[rows], f[rows]
+    return [rr.TimeColumn("time", duration=t), rr.TimeColumn("frame", sequence=f)]
+
+
+def _points(rec, path, res, pos: np.ndarray, labels: list[str], radius: float, colour) -> None:
+    """Points (F, N, 3) with NaN rows left out of each frame."""
+    ok = np.isfinite(pos).all(axis=-1)
+    lengths = ok.sum(axis=1)
+    lab = np.broadcast_to(np.array(labels, dtype=object), ok.shape)[ok]
+    rec.send_columns(path, indexes=_times(res),
+                     columns=rr.Points3D.columns(positions=pos[ok], labels=list(lab),
+                                                 radii=np.full(int(lengths.sum()), radius),
+                                                 colors=np.tile(colour, (int(lengths.sum()), 1))
+                                                 ).partition(lengths))
+
+
+def ellipsoid_half_sizes(inertia: np.ndarray, mass: np.ndarray) -> np.ndarray:
+    """Semi-axes (S, 3) of the uniform ellipsoid with the given principal inertia and mass."""
+    d = np.einsum("sii->si", inertia)
+    a2 = 2.5 / mass[:, None] * (d.sum(axis=1, keepdims=True) - 2 * d)
+    return np.sqrt(np.clip(a2, 1e-6, None))
+
+
+def write_rrd(res, path: Path) -> None:
+    prob = res.problem
+    after = res.after
+    n_f, n_s = after.r.shape[:2]
+    rec = rr.RecordingStream("mocap-fit", recording_id=f"mocap-fit-{Path(path).stem}")
+    rec.save(str(path))
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    tr = res.trial
+    # raw markers (all the trial's markers), fitted markers
+    _points(rec, "world/markers/raw", res, tr.markers, tr.labels, 0.008, [200, 200, 200])
+    labels, fitted = res.fitted_markers()
+    _points(rec, "world/markers/fitted", res, fitted, labels, 0.006, [255, 170, 0])
+    # segments as inertia ellipsoids, with axes
+    half = ellipsoid_half_sizes(prob.inertia, prob.masses)
+    palette = (np.array(matplotlib.colormaps["tab20"](np.linspace(0, 1, n_s)))[:, :3] * 255
+               ).astype(np.uint8)
+    rec.send_columns("world/segments", indexes=_times(res), columns=rr.Ellipsoids3D.columns(
+        centers=after.r.reshape(-1, 3), half_sizes=np.tile(half, (n_f, 1)),
+        quaternions=after.q.reshape(-1, 4), colors=np.tile(palette, (n_f, 1)),
+        labels=list(np.tile(np.array(prob.names, dtype=object), n_f))).partition([n_s] * n_f))
+    R = after.R
+    vec = 0.1 * np.swapaxes(R, -1, -2).reshape(n_f, n_s * 3, 3)  # rows: each segment's x, y, z
+    origins = np.repeat(after.r, 3, axis=1)
+    axis_colours = np.tile(np.array([[230, 40, 40], [40, 200, 40], [40, 90, 230]]), (n_s, 1))
+    rec.send_columns("world/segments/axes", indexes=_times(res), columns=rr.Arrows3D.columns(
+        origins=origins.reshape(-1, 3), vectors=vec.reshape(-1, 3),
+        colors=np.tile(axis_colours, (n_f, 1))).partition([3 * n_s] * n_f))
+    # skeleton and joint centres
+    jc = res.joint_centres(after)
+    strips = np.stack([after.r[:, prob.parent], jc, after.r[:, prob.child]], axis=2)  # F,J,3,3
+    n_j = jc.shape[1]
+    rec.send_columns("world/skeleton", indexes=_times(res), columns=rr.LineStrips3D.columns(
+        strips=list(strips.reshape(-1, 3, 3)),
+        colors=np.tile([90, 90, 90], (n_f * n_j, 1))).partition([n_j] * n_f))
+    _points(rec, "world/joints", res, jc, prob.joint_names, 0.012, [40, 40, 40])
+    c = com(prob, after.r)
+    _points(rec, "world/com", res, c[:, None], ["CM"], 0.025, [220, 20, 60])
+    _points(rec, "world/com_ref", res, res.ref_com[:, None], ["CM reference"], 0.015,
+            [30, 144, 255])
+    # ground reaction forces while loaded
+    for p in tr.force_plates:
+        f = p.force_pt[:n_f]
+        ok = np.isfinite(p.cop_pt[:n_f]).all(axis=1) & p.loaded()[:n_f]
+        lengths = ok.astype(int)
+        rec.send_columns(f"world/grf/plate{p.index}", indexes=_times(res),
+                         columns=rr.Arrows3D.columns(origins=p.cop_pt[:n_f][ok],
+                                                     vectors=f[ok] / 1000.0,
+                                                     colors=np.tile([0, 160, 0], (ok.sum(), 1)))
+                         .partition(lengths))
+    # residual time series (log10, floored at rounding level)
+    before_res, after_res = res.residuals(res.before), res.residuals(after)
+    for state, rs in (("before", before_res), ("after", after_res)):
+        for j, name in enumerate(prob.joint_names):
+            _scalars(rec, f"plots/gaps/{state}/{name}", res, rs["gap"][:, j])
+        for key in ("P", "L", "H"):
+            _scalars(rec, f"plots/momentum/{key}/{state}", res, rs[key])
+    blueprint = rrb.Blueprint(rrb.Horizontal(
+        rrb.Spatial3DView(name="fitted skeleton", origin="world"),
+        rrb.Vertical(rrb.TimeSeriesView(name="log10 joint gap (m)", origin="plots/gaps"),
+                     rrb.TimeSeriesView(name="log10 P (m), L (kg m/s), H (kg m²/s) errors",
+                                        origin="plots/momentum")),
+        column_shares=[3, 2]), collapse_panels=True)
+    rec.send_blueprint(blueprint)
+    rec.flush()
+
+
+def _scalars(rec, path, res, values: np.ndarray) -> None:
+    ok = np.isfinite(values)
+    if not ok.any():
+        return
+    rec.send_columns(path, indexes=_times(res, ok),
+                     columns=rr.Scalars.columns(scalars=np.log10(np.maximum(values[ok], FLOOR))))

@@ -1,0 +1,107 @@
+"""The result tables (a contract for lab scripts; SI units, lab frame, one header row).
+
+- ``kinematics.csv``: frame,time,segment,qx,qy,qz,qw,x,y,z,wx,wy,wz,vx,vy,vz
+- ``joints.csv``: frame,time,joint,x,y,z,gap_before_m,gap_after_m,gap_velocity_before_m_s,
+  gap_velocity_after_m_s
+- ``momentum.csv``: frame,time,com_x,com_y,com_z,com_ref_x,com_ref_y,com_ref_z,Lx,Ly,Lz,Lref_x,
+  Lref_y,Lref_z,Hx,Hy,Hz,Href_x,Href_y,Href_z,P_before,P_after,L_before,L_after,H_before,H_after
+- ``markers_fit.csv``: the readers' wide CSV of the fitted marker positions (m)
+- ``<stem>_fit.trc``: fitted markers plus joint centres, mm, for OpenSim
+
+Empty cells are NaN (a quantity that does not exist in that frame).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mocap_fit.fit.kinematics import angular_momentum, com, linear_momentum
+from mocap_fit.io.tables import trc_text, wide_csv_text
+
+KINEMATICS_COLUMNS = ["frame", "time", "segment", "qx", "qy", "qz", "qw", "x", "y", "z", "wx",
+                      "wy", "wz", "vx", "vy", "vz"]
+JOINT_COLUMNS = ["frame", "time", "joint", "x", "y", "z", "gap_before_m", "gap_after_m",
+                 "gap_velocity_before_m_s", "gap_velocity_after_m_s"]
+MOMENTUM_COLUMNS = ["frame", "time", "com_x", "com_y", "com_z", "com_ref_x", "com_ref_y",
+                    "com_ref_z", "Lx", "Ly", "Lz", "Lref_x", "Lref_y", "Lref_z", "Hx", "Hy", "Hz",
+                    "Href_x", "Href_y", "Href_z", "P_before", "P_after", "L_before", "L_after",
+                    "H_before", "H_after"]
+
+
+def _long(frames, time, names, name_col, arrays: dict) -> pd.DataFrame:
+    n_f, n_s = len(frames), len(names)
+    data = {"frame": np.repeat(frames, n_s), "time": np.repeat(time, n_s),
+            name_col: np.tile(np.array(names, dtype=object), n_f)}
+    for k, v in arrays.items():
+        data[k] = np.asarray(v).reshape(n_f * n_s)
+    return pd.DataFrame(data)
+
+
+def kinematics_frame(res) -> pd.DataFrame:
+    a = res.after
+    cols = {}
+    for i, c in enumerate("xyzw"):
+        cols[f"q{c}"] = a.q[..., i]
+    for i, c in enumerate("xyz"):
+        cols[c] = a.r[..., i]
+    for i, c in enumerate("xyz"):
+        cols[f"w{c}"] = a.w[..., i]
+    for i, c in enumerate("xyz"):
+        cols[f"v{c}"] = a.v[..., i]
+    return _long(res.frames, res.time, res.problem.names, "segment", cols)[KINEMATICS_COLUMNS]
+
+
+def joints_frame(res, before_res=None, after_res=None) -> pd.DataFrame:
+    before_res = before_res or res.residuals(res.before)
+    after_res = after_res or res.residuals(res.after)
+    jc = res.joint_centres(res.after)
+    cols = {"x": jc[..., 0], "y": jc[..., 1], "z": jc[..., 2],
+            "gap_before_m": before_res["gap"], "gap_after_m": after_res["gap"],
+            "gap_velocity_before_m_s": before_res["gap_velocity"],
+            "gap_velocity_after_m_s": after_res["gap_velocity"]}
+    return _long(res.frames, res.time, res.problem.joint_names, "joint", cols)[JOINT_COLUMNS]
+
+
+def momentum_frame(res, before_res=None, after_res=None) -> pd.DataFrame:
+    before_res = before_res or res.residuals(res.before)
+    after_res = after_res or res.residuals(res.after)
+    prob, a = res.problem, res.after
+    c = com(prob, a.r)
+    lin = linear_momentum(prob, a.v)
+    ang = angular_momentum(prob, a.R, a.r, a.w, a.v)
+    data = {"frame": res.frames, "time": res.time}
+    for i, ax in enumerate("xyz"):
+        data[f"com_{ax}"] = c[:, i]
+    for i, ax in enumerate("xyz"):
+        data[f"com_ref_{ax}"] = res.ref_com[:, i]
+    for i, ax in enumerate("xyz"):
+        data[f"L{ax}"] = lin[:, i]
+    for i, ax in enumerate("xyz"):
+        data[f"Lref_{ax}"] = np.where(res.ref_valid, res.ref_L[:, i], np.nan)
+    for i, ax in enumerate("xyz"):
+        data[f"H{ax}"] = ang[:, i]
+    for i, ax in enumerate("xyz"):
+        data[f"Href_{ax}"] = np.where(res.mom_valid, res.ref_H[:, i], np.nan)
+    for key in ("P", "L", "H"):
+        data[f"{key}_before"] = before_res[key]
+        data[f"{key}_after"] = after_res[key]
+    return pd.DataFrame(data)[MOMENTUM_COLUMNS]
+
+
+def write_tables(res, out: Path, stem: str) -> None:
+    """Write the CSV and TRC files into ``out`` (a fresh temporary folder)."""
+    rb, ra = res.residuals(res.before), res.residuals(res.after)
+    kinematics_frame(res).to_csv(out / "kinematics.csv", index=False, float_format="%.10g")
+    joints_frame(res, rb, ra).to_csv(out / "joints.csv", index=False, float_format="%.10g")
+    momentum_frame(res, rb, ra).to_csv(out / "momentum.csv", index=False, float_format="%.10g")
+    labels, pos = res.fitted_markers()
+    tr = res.trial
+    (out / "markers_fit.csv").write_text(wide_csv_text(labels, pos, tr.rate, tr.first_frame))
+    jc = res.joint_centres(res.after)
+    trc_labels = labels + [f"{j}_centre" for j in res.problem.joint_names]
+    trc_pos = np.concatenate([pos, jc], axis=1)
+    (out / f"{stem}_fit.trc").write_text(trc_text(trc_labels, trc_pos, tr.rate, tr.first_frame,
+                                                  units="mm", name=f"{stem}_fit.trc"))
