@@ -289,5 +289,40 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, method, f
         sys.exit(1)
 
 
+@main.command()
+@click.option("--out", "out", default="paper_reproduction", show_default=True,
+              type=click.Path(), help="Folder for paper.md, single_frame.csv and plots.")
+@click.option("--force", is_flag=True, help="Replace an existing folder.")
+@click.option("--debug", is_flag=True, help="Show tracebacks.")
+@_guard
+def paper(out, force, debug):
+    """Reproduce the paper's three-link results; print its figures beside ours."""
+    from pathlib import Path
+
+    from mocap_fit.paper import write_report
+
+    out = Path(out)
+    if out.exists() and not force:
+        raise InputError(out, "already exists (use --force to replace it)")
+    click.echo(write_report(out))
+    click.echo(f"\nwritten: {out / 'paper.md'}, {out / 'single_frame.csv'}, {out / 'plots'}")
+
+
+@main.command()
+@click.argument("kind", type=click.Choice(["planar3", "flight", "jump", "static"]))
+@click.option("--out", "out", required=True, type=click.Path(), help="The C3D file to write.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option("--force", is_flag=True, help="Replace existing files.")
+@click.option("--debug", is_flag=True, help="Show tracebacks.")
+@_guard
+def simulate(kind, out, seed, force, debug):
+    """Write a synthetic trial with exact ground truth (KIND: planar3, flight, jump, static)."""
+    from mocap_fit.simulate import simulate as run
+
+    info = run(kind, out, seed=seed, force=force)
+    click.echo(f"{info['c3d']}: {info['frames']} frames at {info['rate']:g} Hz; true model "
+               f"{info['model']}" + (f"; ground truth {info['truth']}" if info["truth"] else ""))
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -67,7 +67,7 @@ class State:
 
     @property
     def R(self) -> np.ndarray:
-        return quat_to_matrix(np.nan_to_num(self.q))
+        return quat_to_matrix(self.q)  # NaN where undetermined
 
 
 @dataclass
@@ -247,7 +247,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     ind = independent_fit(prob)
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore", RuntimeWarning)
-        raw = com(prob, ind.r)
+        raw = com(prob, ind.r_init)  # the hands of Plug-in Gait have a CM, not a full pose
     ref = com_reference(tr, raw, prob.total_mass, flight, phases)
     warns += ref.notes
     und = ~ind.determined
@@ -284,11 +284,15 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         iterations["stage2_self_per_weighting"] = its
     else:
         w2, v2 = exact_stage2(prob, R1, r1, w0, v0, mref, metric)
-    # before: the independent fit, differentiated the same way
-    wb, vb = differentiate(ind.q, ind.r, tr.rate)
+    # before: the independent fit, differentiated the same way. A segment with one valid marker
+    # (a Plug-in Gait hand) keeps its reference's orientation and its marker-given CM there.
+    has_marker = (prob.weight.sum(axis=-1) > 0)[..., None]
+    qb = np.where(has_marker, ind.q_init, np.nan)
+    rb = np.where(has_marker, ind.r_init, np.nan)
+    wb, vb = differentiate(qb, rb, tr.rate)
     runtime = _time.perf_counter() - t0
     return FitResult(trial=tr, model=mdl, problem=prob, method=method,
-                     before=State(ind.q, ind.r, wb, vb), after=State(q1, r1, w2, v2),
+                     before=State(qb, rb, wb, vb), after=State(q1, r1, w2, v2),
                      ref_com=ref_com, ref_vel=np.where(ref.valid[:, None], ref.vel, np.nan),
                      ref_valid=ref.valid.copy(), ref_L=mref.L, ref_H=mref.H,
                      mom_valid=mref.valid, phases=ref.phases, reference_source=ref.source,

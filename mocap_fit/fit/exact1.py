@@ -12,8 +12,8 @@ Jacobian is stored) and solved for all frames at once. A frame leaves the iterat
 largest step is below ``tol`` rad.
 
 A segment whose markers and joints span a single direction (a Plug-in Gait hand: FIN and the wrist
-on its long axis) gets the same weak roll pair as in stage 1: its y axis along its
-``roll_reference``'s, weight 1e-6 of its marker weight. A direction no residual fixes (a leaf
+on its long axis) gets the same weak prior as in the independent fit: R ≈ R_ref of its
+``roll_reference``, weight 1e-6 of its marker weight. A direction no residual fixes (a leaf
 segment without a valid marker) keeps its starting value thanks to the damping and is reported
 as undetermined.
 """
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mocap_fit.fit.independent import E_Y, ROLL_WEIGHT, IndependentFit, independent_fit
+from mocap_fit.fit.independent import ROLL_WEIGHT, IndependentFit, independent_fit
 from mocap_fit.fit.problem import Problem
 from mocap_fit.fit.quaternion import canonical_sign, quat_mul, quat_normalize, quat_to_matrix
 from mocap_fit.fit.stage1 import coupled_degenerate
@@ -175,8 +175,8 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
         rr = roll_rows[sel]
         for s in np.flatnonzero(rr.any(axis=0)):
             wr = ROLL_WEIGHT * np.where(rr[:, s], np.maximum(scale[sel, s], 1e-6), 0.0)
-            d = R[:, s] @ E_Y - R[:, int(prob.roll_ref[s])] @ E_Y
-            cost = cost + 0.5 * wr * np.einsum("fa,fa->f", d, d)
+            d = R[:, s] - R[:, int(prob.roll_ref[s])]  # the prior R ≈ R_ref, column by column
+            cost = cost + 0.5 * wr * np.einsum("fab,fab->f", d, d)
         return cost, (R, r, c, res, wa, ma)
 
     cost_all = np.zeros(q.shape[0])
@@ -239,14 +239,15 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
         for s in np.flatnonzero(rr.any(axis=0)):
             ref_s = int(prob.roll_ref[s])
             wr = ROLL_WEIGHT * np.where(rr[:, s], np.maximum(scale[active, s], 1e-6), 0.0)
-            yi = R[:, s] @ E_Y
-            yr = R[:, ref_s] @ E_Y
-            jac = {s: -skew(yi), ref_s: skew(yr)}
-            rho = yi - yr
-            for a, ja in jac.items():
-                for b, jb in jac.items():
-                    h[:, a, :, b, :] += wr[:, None, None] * np.einsum("fca,fcb->fab", ja, jb)
-                g[:, a] += wr[:, None] * np.einsum("fca,fc->fa", ja, rho)
+            for axis in range(3):
+                yi = R[:, s, :, axis]
+                yr = R[:, ref_s, :, axis]
+                jac = {s: -skew(yi), ref_s: skew(yr)}
+                rho = yi - yr
+                for a, ja in jac.items():
+                    for b, jb in jac.items():
+                        h[:, a, :, b, :] += wr[:, None, None] * np.einsum("fca,fcb->fab", ja, jb)
+                    g[:, a] += wr[:, None] * np.einsum("fca,fc->fa", ja, rho)
         hm = h.reshape(-1, n, n)
         diag = np.abs(np.einsum("fii->fi", hm))
         base = DAMPING * diag + 1e-12 * diag.mean(axis=1, keepdims=True) + 1e-30

@@ -4,11 +4,12 @@ This is the "before" state of every report and the baseline in benchmarks, and i
 initial values q̃_i, r̃_ci (method.md section 3, "Initial values").
 
 Degenerate cases are reported, not papered over. A segment whose valid markers span a single
-direction (two markers, or several on one line) cannot be rolled about that line by its markers:
-if the model names a ``roll_reference`` for it (a Plug-in Gait foot with HEE and TOE, an upper arm
-with the elbow marker and its wand), its roll is taken from that segment by a weak extra vector
-pair (its y axis along the reference's y axis, weight 1e-6 of its marker weight, acting only in
-the undetermined direction), and ``roll_from_reference`` says so. A segment with one valid marker
+direction (two markers, or several on one line) cannot be rotated about that line by its markers:
+if the model names a ``roll_reference`` for it (a Plug-in Gait foot with HEE and TOE, a thigh
+with THI and KNE, a shank whose wand is occluded), the missing rotation is taken from that
+segment by a weak prior R ≈ R_ref (three vector pairs (e_a, R_ref e_a), weight 1e-6 of the
+segment's marker weight, so that it only decides the undetermined direction), and
+``roll_from_reference`` says so. A segment with one valid marker
 or none, or degenerate with no usable reference, is undetermined in that frame (NaN in the before
 state, ``determined`` False); stage 1 still starts it from its reference's orientation (or the
 nearest determined frame) and fixes it through its joints.
@@ -21,10 +22,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocap_fit.fit.problem import Problem
-from mocap_fit.fit.quaternion import attitude_profile, degenerate, q_method, quat_rotate
+from mocap_fit.fit.quaternion import (
+    attitude_profile,
+    degenerate,
+    q_method,
+    quat_rotate,
+    quat_to_matrix,
+)
 
 ROLL_WEIGHT = 1e-6
-E_Y = np.array([0.0, 1.0, 0.0])
 
 
 @dataclass
@@ -56,10 +62,10 @@ def reference_order(prob: Problem) -> list[int]:
     return order
 
 
-def roll_pair(q_ref: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """Attitude-profile term of the weak roll pair (e_y body, R_ref e_y lab), (F, 3, 3)."""
-    return ROLL_WEIGHT * scale[:, None, None] * np.einsum("i,fj->fij", E_Y,
-                                                          quat_rotate(q_ref, E_Y))
+def reference_prior(q_ref: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Attitude-profile term of the weak prior R ≈ R_ref: the pairs (e_a, R_ref e_a), a = x, y,
+    z, whose sum Σ e_a (R_ref e_a)ᵀ is R_refᵀ; (..., 3, 3)."""
+    return ROLL_WEIGHT * scale[..., None, None] * np.swapaxes(quat_to_matrix(q_ref), -1, -2)
 
 
 def independent_fit(prob: Problem) -> IndependentFit:
@@ -86,7 +92,8 @@ def independent_fit(prob: Problem) -> IndependentFit:
         rows = degen[:, s] & ok_ref & (n_valid[:, s] >= 2)
         if rows.any():
             scale = np.einsum("fk,fki,fki->f", w[:, s], ac[:, s], ac[:, s])
-            qs, _ = q_method(bmat[:, s] + roll_pair(q[:, ref], np.where(scale > 0, scale, 1.0)))
+            qs, _ = q_method(bmat[:, s] + reference_prior(q[:, ref],
+                                                          np.where(scale > 0, scale, 1.0)))
             q[rows, s] = qs[rows]
             roll[rows, s] = True
             degen[rows, s] = False
@@ -94,13 +101,17 @@ def independent_fit(prob: Problem) -> IndependentFit:
         q_init[:, s] = np.where(degen[:, s, None], q[:, ref], q[:, s])
     determined = ~degen
     r = bbar - quat_rotate(q, abar)
-    q_init = np.where(determined[..., None], q, q_init)
-    r_init = bbar - quat_rotate(q_init, abar)
+    # starting values: the fit where determined, the reference's orientation where the segment
+    # has one; elsewhere the nearest determined frame (filled below)
+    has_ref = (prob.roll_ref >= 0)[None, :] & np.ones_like(determined)
+    q_init = np.where(determined[..., None], q, np.where(has_ref[..., None], q_init, np.nan))
+    q_fill, _ = fill_gaps(q_init, np.zeros(q_init.shape[:2] + (3,)))
+    r_init = bbar - quat_rotate(q_fill, abar)
     r_init = np.where((n_valid >= 1)[..., None], r_init, np.nan)
-    q_init = np.where(((n_valid >= 1) | determined)[..., None], q_init, np.nan)
+    q_init = q_fill
     q = np.where(determined[..., None], q, np.nan)
     r = np.where(determined[..., None], r, np.nan)
-    q_init, r_init = fill_gaps(q_init, r_init)
+    _, r_init = fill_gaps(q_init, r_init)
     return IndependentFit(q=q, r=r, determined=determined, roll_from_reference=roll,
                           q_init=q_init, r_init=r_init)
 

@@ -12,8 +12,9 @@ Phases
 Reference
 ---------
 - With force plates: r_c*'' = (Σ GRF)/M + g over the whole plate-covered span (in flight Σ GRF = 0,
-  so the acceleration is g there), integrated twice (trapezoid rule at the point rate); the initial
-  position and velocity are fitted by least squares to the raw whole-body CM.
+  so the acceleration is g there), integrated twice (trapezoid rule at the analog rate, sampled at
+  the frame times); the initial position and velocity are fitted by least squares to the raw
+  whole-body CM.
 - Flight without plates: one parabola per flight interval, acceleration g, initial conditions fitted
   by least squares to the raw CM.
 - A reference that disagrees with the raw CM by more than ``MAX_RMS_M`` (RMS; e.g. a foot on the
@@ -133,13 +134,13 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
                      "apply, no CM or momentum constraint")
         return Reference(com, vel, valid, plist, "none", notes)
     if source == "plates":
-        acc = totals[0] / mass + G
-        acc[kind == "flight"] = G
-        v_part = cumtrapz(acc, dt)
-        p_part = cumtrapz(v_part, dt)
+        v_part, p_part = _plate_integrals(trial, mass, kind)
         span = np.ones(n, dtype=bool)
         fitted = _fit_initial(t, p_part, raw_com, ok_raw & span)
-        if fitted is not None:
+        if fitted is None:
+            notes.append("too few frames with a complete body to fit the CM trajectory's initial "
+                         "conditions: no CM or momentum constraint")
+        else:
             r0, v0 = fitted
             com = r0 + v0 * t[:, None] + p_part
             vel = v0 + v_part
@@ -172,6 +173,30 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
     if totals is not None:
         ref.grf, ref.moment_cop = totals
     return ref
+
+
+def _plate_integrals(trial: Trial, mass: float, kind: np.ndarray):
+    """∫ and ∬ of (Σ GRF)/M + g, integrated at the analog rate (trapezoid) where the plates'
+    samples cover the trial, and taken at the frame times; else at the point rate."""
+    n = trial.n_frames
+    plates = trial.force_plates
+    ratio = int(round(plates[0].analog_rate / trial.rate)) if plates else 0
+    if ratio >= 1 and all(len(p.force) >= (n - 1) * ratio + 1 for p in plates):
+        m = (n - 1) * ratio + 1
+        f = sum(p.force[:m] for p in plates)
+        acc = f / mass + G
+        flight_a = np.repeat(kind == "flight", ratio)[:m]
+        acc[flight_a] = G
+        dta = 1.0 / (trial.rate * ratio)
+        v = cumtrapz(acc, dta)
+        pos = cumtrapz(v, dta)
+        return v[::ratio][:n], pos[::ratio][:n]
+    totals = plate_totals(trial)
+    acc = totals[0] / mass + G
+    acc[kind == "flight"] = G
+    dt = 1.0 / trial.rate
+    v = cumtrapz(acc, dt)
+    return v, cumtrapz(v, dt)
 
 
 def _fit_initial(t, p_part, raw, ok):

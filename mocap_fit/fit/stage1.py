@@ -20,9 +20,10 @@ Weight schedule (the paper's symbols are lost in the extraction; method.md 3c): 
 W_m(κ) = ρ^(−γ_m κ), ρ = 0.01, κ = 1..10, with γ = (5, 2, 2) for the three-link example, so every
 weighting iteration multiplies W_m by 100^γ_m. This reading reproduces the paper's rounding-level
 gaps and |P| (< 1e-13 m, < 1e-15 m): from κ = 1 on, W2 and W3 ≥ 1e4 and they reach 1e40, i.e. the
-CM step enforces the constraints to rounding. W1 is capped at ``w1_max`` = 1e8 (relative to unit
-marker weights in m²): beyond that the markers' contribution to K falls below rounding error for a
-segment with one joint, whose roll about that joint would then be decided by noise.
+CM step enforces the constraints to rounding. W1 is capped at ``w1_max`` = 1e4 (relative to unit
+marker weights in m²): the q-method's eigenvector is accurate to about ε W1 / (its eigenvalue gap),
+and the gap of a segment with one joint comes from its markers alone (~0.01-0.1 m²), so beyond
+that its rotation about the joint would be lost to rounding (at 1e4 it keeps ~1e-11 rad).
 """
 
 from __future__ import annotations
@@ -31,9 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mocap_fit.fit.independent import E_Y, ROLL_WEIGHT, IndependentFit, independent_fit
+from mocap_fit.fit.independent import IndependentFit, independent_fit, reference_prior
 from mocap_fit.fit.problem import Problem
-from mocap_fit.fit.quaternion import degenerate, quat_rotate, quat_to_matrix, quest_step
+from mocap_fit.fit.quaternion import degenerate, quat_to_matrix, quest_step
 
 
 @dataclass
@@ -44,7 +45,7 @@ class Schedule:
     gamma: tuple[float, float, float] = (5.0, 2.0, 2.0)
     kappas: tuple[int, ...] = tuple(range(1, 11))
     n_self: int = 15
-    w1_max: float = 1e8
+    w1_max: float = 1e4
     tol_q: float = 1e-12
     tol_r: float = 1e-12
     reading: str = "exponential"  # W = rho**(-gamma*kappa); "power": W = (kappa/rho)**gamma
@@ -162,7 +163,7 @@ class _CMSolver:
 
 def algo_p(prob: Problem, ref_com: np.ndarray | None = None, ref_valid: np.ndarray | None = None,
            schedule: Schedule | None = None, init: IndependentFit | None = None,
-           progress=None) -> Stage1Result:
+           progress=None, record: bool = False) -> Stage1Result:
     """Run stage 1 on a problem.
 
     Parameters
@@ -172,6 +173,7 @@ def algo_p(prob: Problem, ref_com: np.ndarray | None = None, ref_valid: np.ndarr
     schedule : Schedule (default: the paper's, as read in the module docstring)
     init : the independent fit, if already computed
     progress : callable(kappa, iterations) or None
+    record : keep the max joint gap and |P| after each weighting iteration in ``history``
     """
     sch = schedule or Schedule()
     ind = init or independent_fit(prob)
@@ -218,8 +220,7 @@ def algo_p(prob: Problem, ref_com: np.ndarray | None = None, ref_valid: np.ndarr
                 if rr.any():
                     refs = prob.roll_ref[colour]
                     tot = scale[active][:, colour] + w1 * jl_norm[colour][None, :]
-                    ey = quat_rotate(qa[:, np.maximum(refs, 0)], E_Y)
-                    extra = ROLL_WEIGHT * tot[..., None, None] * np.einsum("i,fsj->fsij", E_Y, ey)
+                    extra = reference_prior(qa[:, np.maximum(refs, 0)], tot)
                     bmat = bmat + np.where(rr[..., None, None], extra, 0.0)
                 qa[:, colour] = _solve(bmat, qa[:, colour])
             ra = cm.solve(quat_to_matrix(qa), ra_m, None if ref_com is None else ref_com[active],
@@ -235,6 +236,16 @@ def algo_p(prob: Problem, ref_com: np.ndarray | None = None, ref_valid: np.ndarr
             if active.size == 0:
                 break
         result.iterations.append(its)
+        if record:
+            from mocap_fit.fit.kinematics import com, joint_gaps
+
+            gaps = np.linalg.norm(joint_gaps(prob, quat_to_matrix(q), r), axis=-1)
+            entry = {"kappa": kappa, "W1": w1, "W2": w2, "W3": w3,
+                     "gap_max_m": float(gaps.max()), "self_iterations": its}
+            if ref_com is not None:
+                p = np.linalg.norm(ref_com - com(prob, r), axis=-1)
+                entry["P_max_m"] = float(np.nanmax(np.where(ref_valid, p, np.nan)))
+            result.history.append(entry)
     result.q, result.r = q, r
     result.undetermined = deg & (prob.roll_ref[None, :] < 0)
     return result

@@ -94,9 +94,9 @@ def momentum_frame(res, before_res=None, after_res=None) -> pd.DataFrame:
 def write_tables(res, out: Path, stem: str) -> None:
     """Write the CSV and TRC files into ``out`` (a fresh temporary folder)."""
     rb, ra = res.residuals(res.before), res.residuals(res.after)
-    kinematics_frame(res).to_csv(out / "kinematics.csv", index=False, float_format="%.10g")
-    joints_frame(res, rb, ra).to_csv(out / "joints.csv", index=False, float_format="%.10g")
-    momentum_frame(res, rb, ra).to_csv(out / "momentum.csv", index=False, float_format="%.10g")
+    kinematics_frame(res).to_csv(out / "kinematics.csv", index=False, float_format="%.17g")
+    joints_frame(res, rb, ra).to_csv(out / "joints.csv", index=False, float_format="%.17g")
+    momentum_frame(res, rb, ra).to_csv(out / "momentum.csv", index=False, float_format="%.17g")
     labels, pos = res.fitted_markers()
     tr = res.trial
     (out / "markers_fit.csv").write_text(wide_csv_text(labels, pos, tr.rate, tr.first_frame))

@@ -44,8 +44,8 @@ def standing_markers(height: float = REF_HEIGHT, medial: bool = True, extra: boo
     offset) on the trunk markers; the limbs hang vertically below them, with lateral and medial
     markers at half the joint widths (plus the marker radius) on either side of each joint centre
     and the wands in the plane of the chord rule, so the midpoint and chord rules agree exactly.
-    With ``extra``, each hand gets a 5th-metacarpal marker (MH5) and each foot a 5th-metatarsal
-    one (MT5), so that every segment can be oriented by its own markers.
+    With ``extra``, each hand gets 2nd and 5th metacarpal markers (MH2, MH5) and each foot a
+    5th-metatarsal one (MT5), so that every segment can be oriented by its own markers.
     """
     k = height / REF_HEIGHT
     out = {n: np.array(p) * k for n, p in _MID.items()}
@@ -85,6 +85,7 @@ def standing_markers(height: float = REF_HEIGHT, medial: bool = True, extra: boo
         m["UPA"] = m["ELB"] + 0.5 * (sjc - m["ELB"]) + 0.03 * k * lat
         if extra:
             m["MH5"] = wjc + down * 0.07 * k - 0.03 * k * lat - 0.01 * k * fwd
+            m["MH2"] = wjc + down * 0.075 * k + 0.025 * k * lat + 0.015 * k * fwd
             m["MT5"] = ajc + (0.08 * fwd + 0.06 * down + 0.035 * lat) * k
         for n, v in m.items():
             if medial or side + n not in MEDIAL:

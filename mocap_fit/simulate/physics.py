@@ -1,0 +1,488 @@
+"""Physically consistent motions of the synthetic 14-segment body: flight and a jump.
+
+Joint rotations are prescribed (smooth, with analytic rates); the root's orientation follows from
+the physics where it must:
+
+- Flight: the whole-body angular momentum about the CM is constant and the CM is a parabola with
+  the lab's gravity. With the body's shape known in the root frame, H = R0 (Ĩ R0ᵀ Ω + h_rel), so
+  the root's body-frame angular velocity is Ω_b = Ĩ⁻¹ (R0ᵀ H0 − h_rel), integrated (DOP853, rtol
+  1e-12) as a quaternion ODE.
+- Contact (the jump's stance, countermovement and landing): the CM follows a prescribed smooth
+  path and the root a prescribed rotation; the force plates then carry exactly what the motion
+  requires: total GRF F = M (a_c − g), split between the two feet's plates, and centres of
+  pressure and free moments such that dH/dt = Σ (COP_k − r_c) × F_k + T_k e_z.
+
+Quantities are exact up to the integration tolerance; derivatives come from analytic rates (joint
+rotation vectors are sums of sinusoids), never from finite differences of sampled positions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from mocap_fit.fit.quaternion import matrix_to_quat, quat_mul, quat_to_matrix
+from mocap_fit.simulate.body14 import Body, joint_order, rotvec_to_matrix
+
+G = np.array([0.0, 0.0, -9.80665])
+
+
+def _skew(v):
+    s = np.zeros(v.shape[:-1] + (3, 3))
+    s[..., 0, 1], s[..., 0, 2] = -v[..., 2], v[..., 1]
+    s[..., 1, 0], s[..., 1, 2] = v[..., 2], -v[..., 0]
+    s[..., 2, 0], s[..., 2, 1] = -v[..., 1], v[..., 0]
+    return s
+
+
+def left_jacobian(v: np.ndarray) -> np.ndarray:
+    """J_l(v) (..., 3, 3): d exp([v]×)/dt exp(−[v]×) = [J_l(v) v̇]×."""
+    th = np.linalg.norm(v, axis=-1)[..., None, None]
+    k = _skew(v)
+    small = th < 1e-6
+    ts = np.where(small, 1.0, th)
+    a = np.where(small, 0.5, (1 - np.cos(ts)) / ts**2)
+    b = np.where(small, 1.0 / 6.0, (ts - np.sin(ts)) / ts**3)
+    return np.eye(3) + a * k + b * k @ k
+
+
+@dataclass
+class JointMotion:
+    """Rotation vectors v_j(t) = Σ_k A_k sin(2π f_k t + φ_k) − offset, per joint and axis."""
+
+    amp: np.ndarray  # (J, K, 3)
+    freq: np.ndarray  # (J, K, 3)
+    phase: np.ndarray  # (J, K, 3)
+    offset: np.ndarray  # (J, 3)
+    envelope: object = None  # callable t -> (scale, dscale) applied to all joints, or None
+
+    def at(self, t: np.ndarray):
+        t = np.atleast_1d(t)[:, None, None, None]
+        arg = 2 * np.pi * self.freq * t + self.phase
+        v = (self.amp * np.sin(arg)).sum(axis=2) - self.offset
+        vd = (self.amp * 2 * np.pi * self.freq * np.cos(arg)).sum(axis=2)
+        if self.envelope is not None:
+            s, ds = self.envelope(t[:, 0, 0, 0])
+            v, vd = v * s[:, None, None], vd * s[:, None, None] + v * ds[:, None, None]
+        return v, vd
+
+
+def random_joint_motion(body: Body, seed: int, scale: float = 1.0, freq=(0.4, 1.2),
+                        amplitude=None) -> JointMotion:
+    from mocap_fit.simulate.body14 import JOINT_AMPLITUDE
+
+    rng = np.random.default_rng(seed)
+    joints = body.model.joints
+    amp = np.zeros((len(joints), 2, 3))
+    for j, jt in enumerate(joints):
+        a = np.array((amplitude or JOINT_AMPLITUDE).get(jt.name.split("_")[0], (0.2, 0.2, 0.2)))
+        amp[j] = np.stack([0.7 * a, 0.3 * a]) * scale
+    f = rng.uniform(*freq, size=amp.shape)
+    ph = rng.uniform(0, 2 * np.pi, size=amp.shape)
+    offset = (amp * np.sin(ph)).sum(axis=1)  # standing pose at t = 0
+    return JointMotion(amp=amp, freq=f, phase=ph, offset=offset)
+
+
+def shape(body: Body, motion: JointMotion, t: np.ndarray):
+    """The body in its root frame (root at the origin, orientation rest_R[root]).
+
+    Returns S (T, N, 3, 3) segment orientations, p (T, N, 3) CMs, w (T, N, 3) angular velocities
+    and pd (T, N, 3) CM velocities, all relative to the root frame (the root fixed)."""
+    model = body.model
+    names = model.names
+    idx = {n: i for i, n in enumerate(names)}
+    n_t = len(np.atleast_1d(t))
+    v, vd = motion.at(t)
+    D = rotvec_to_matrix(v)
+    wD = np.einsum("tjab,tjb->tja", left_jacobian(v), vd)
+    S = np.zeros((n_t, len(names), 3, 3))
+    p = np.zeros((n_t, len(names), 3))
+    w = np.zeros((n_t, len(names), 3))
+    pd = np.zeros((n_t, len(names), 3))
+    k = idx[model.root]
+    S[:, k] = body.rest_R[k]
+    jidx = {jt.name: j for j, jt in enumerate(model.joints)}
+    for jt in joint_order(model):
+        pi, ci = idx[jt.parent], idx[jt.child]
+        j = jidx[jt.name]
+        rel = body.rest_R[pi].T @ body.rest_R[ci]
+        S[:, ci] = S[:, pi] @ D[:, j] @ rel
+        w[:, ci] = w[:, pi] + np.einsum("tab,tb->ta", S[:, pi], wD[:, j])
+        lp = np.einsum("tab,b->ta", S[:, pi], jt.in_parent)
+        lc = np.einsum("tab,b->ta", S[:, ci], jt.in_child)
+        p[:, ci] = p[:, pi] + lp - lc
+        pd[:, ci] = pd[:, pi] + np.cross(w[:, pi], lp) - np.cross(w[:, ci], lc)
+    return S, p, w, pd
+
+
+def _shape_terms(body: Body, motion: JointMotion, t):
+    """Whole-body inertia Ĩ (T, 3, 3) about the CM and relative momentum h_rel (T, 3), in the
+    root's rest-aligned frame; plus the shape itself."""
+    S, p, w, pd = shape(body, motion, t)
+    m = body.model.masses
+    mtot = m.sum()
+    sig = p - np.einsum("n,tna->ta", m, p)[:, None] / mtot
+    sigd = pd - np.einsum("n,tna->ta", m, pd)[:, None] / mtot
+    jw = np.einsum("tnab,nbc,tndc->tnad", S, body.model.inertias, S)
+    itot = (np.einsum("n,tnab->tab", m, np.einsum("tna,tnb->tnab", sig, sig) * -1.0
+                      + np.einsum("tna,tna->tn", sig, sig)[..., None, None] * np.eye(3))
+            + jw.sum(axis=1))
+    hrel = (np.einsum("n,tna->ta", m, np.cross(sig, sigd))
+            + np.einsum("tnab,tnb->ta", jw, w))
+    return itot, hrel, S, sig, sigd, w
+
+
+@dataclass
+class Truth14:
+    """Exact ground truth of a 14-segment simulation (lab frame, SI units)."""
+
+    time: np.ndarray
+    q: np.ndarray  # (F, S, 4)
+    r: np.ndarray  # (F, S, 3)
+    w: np.ndarray  # (F, S, 3)
+    v: np.ndarray  # (F, S, 3)
+    com: np.ndarray  # (F, 3)
+    com_vel: np.ndarray  # (F, 3)
+    com_acc: np.ndarray  # (F, 3)
+    H: np.ndarray  # (F, 3)
+    phase: np.ndarray  # (F,) 0 contact, 1 flight
+    grf: np.ndarray  # (F, P, 3) per plate, N
+    cop: np.ndarray  # (F, P, 3), m (NaN when unloaded)
+    free: np.ndarray  # (F, P) free moment about the vertical, N m
+
+    def save(self, path) -> None:
+        np.savez_compressed(path, **{k: getattr(self, k) for k in self.__dataclass_fields__})
+
+    @classmethod
+    def load(cls, path) -> Truth14:
+        with np.load(path) as d:
+            return cls(**{k: d[k] for k in cls.__dataclass_fields__})
+
+
+def _assemble(body: Body, motion, t, R0, omega_b, rc, vc, phase, ac=None):
+    """Lab-frame truth from the root orientation R0 (T, 3, 3), its body-frame rate, and the CM."""
+    _, _, S, sig, sigd, w_rel = _shape_terms(body, motion, t)
+    R = np.einsum("tab,tnbc->tnac", R0, S)
+    rho = np.einsum("tab,tnb->tna", R0, sig)
+    Om = np.einsum("tab,tb->ta", R0, omega_b)
+    r = rc[:, None] + rho
+    v = vc[:, None] + np.cross(Om[:, None], rho) + np.einsum("tab,tnb->tna", R0, sigd)
+    w = Om[:, None] + np.einsum("tab,tnb->tna", R0, w_rel)
+    m = body.model.masses
+    jw = np.einsum("tnab,nbc,tndc->tnad", R, body.model.inertias, R)
+    H = (np.einsum("n,tna->ta", m, np.cross(r - rc[:, None], v - vc[:, None]))
+         + np.einsum("tnab,tnb->ta", jw, w))
+    n = len(t)
+    ac = np.broadcast_to(G, rc.shape).copy() if ac is None else ac
+    return Truth14(time=t, q=matrix_to_quat(R), r=r, w=w, v=v, com=rc, com_vel=vc, com_acc=ac,
+                   H=H,
+                   phase=phase, grf=np.zeros((n, 0, 3)), cop=np.zeros((n, 0, 3)),
+                   free=np.zeros((n, 0)))
+
+
+def integrate_flight(body: Body, motion: JointMotion, t: np.ndarray, q0: np.ndarray,
+                     H0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Root quaternions (T, 4) and body-frame rates (T, 3) with H = H0 constant over ``t``."""
+
+    def rates(tt, q):
+        itot, hrel, *_ = _shape_terms(body, motion, np.array([tt]))
+        R0 = quat_to_matrix(q)
+        return np.linalg.solve(itot[0], R0.T @ H0 - hrel[0])
+
+    def rhs(tt, y):
+        q = y / np.linalg.norm(y)
+        om = rates(tt, q)
+        return 0.5 * quat_mul(q, np.concatenate([om, [0.0]]))
+
+    sol = solve_ivp(rhs, (t[0], t[-1]), q0, method="DOP853", t_eval=t, rtol=1e-12, atol=1e-13)
+    qs = sol.y.T / np.linalg.norm(sol.y.T, axis=1, keepdims=True)
+    om = np.stack([rates(tt, q) for tt, q in zip(t, qs, strict=True)])
+    return qs, om
+
+
+def flight(body: Body, duration: float = 0.8, rate: float = 200.0, seed: int = 0,
+           com0=(0.0, 0.0, 1.2), vel0=(0.8, 0.0, 3.0), spin=(0.0, 6.0, 0.0),
+           tuck: float = 1.0) -> Truth14:
+    """A free flight: a somersault (initial root rate ``spin``, rad/s, root frame) with a tuck."""
+    t = np.arange(int(round(duration * rate)) + 1) / rate
+    motion = _tuck_motion(body, seed, duration, tuck)
+    R0_init = np.eye(3)
+    itot, hrel, *_ = _shape_terms(body, motion, t[:1])
+    H0 = R0_init @ (itot[0] @ np.asarray(spin, dtype=float) + hrel[0])
+    q0 = matrix_to_quat(R0_init)
+    qs, om = integrate_flight(body, motion, t, q0, H0)
+    rc = np.asarray(com0) + np.outer(t, vel0) + 0.5 * np.outer(t**2, G)
+    vc = np.asarray(vel0) + np.outer(t, G)
+    return _assemble(body, motion, t, quat_to_matrix(qs), om, rc, vc, np.ones(len(t)))
+
+
+def _tuck_motion(body: Body, seed: int, duration: float, tuck: float) -> JointMotion:
+    """Joint motion: small random movements plus a tuck (hip and knee flexion) mid-flight."""
+    base = random_joint_motion(body, seed, scale=0.25)
+    names = [j.name for j in body.model.joints]
+    amp = np.concatenate([base.amp, np.zeros((len(names), 1, 3))], axis=1)
+    freq = np.concatenate([base.freq, np.full((len(names), 1, 3), 0.5 / duration)], axis=1)
+    phase = np.concatenate([base.phase, np.zeros((len(names), 1, 3))], axis=1)
+    for j, n in enumerate(names):
+        # a half sine over the flight: flex, then open before landing (about the segment y axis)
+        if n.startswith("hip"):
+            amp[j, 2, 1] = -1.2 * tuck
+        elif n.startswith("knee"):
+            amp[j, 2, 1] = 1.6 * tuck
+        elif n.startswith("shoulder"):
+            amp[j, 2, 1] = -0.8 * tuck
+    offset = (amp * np.sin(phase)).sum(axis=1)
+    return JointMotion(amp=amp, freq=freq, phase=phase, offset=offset)
+
+
+# ---------------------------------------------------------------------------------------------
+# The jump: stance on two plates, countermovement, take-off, flight with a tuck, landing
+
+
+def _quintic(t0, t1, a, b):
+    """Coefficients of the quintic on [t0, t1] with (pos, vel, acc) a at t0 and b at t1."""
+    h = t1 - t0
+    m = np.array([[1, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0], [0, 0, 2, 0, 0, 0],
+                  [1, h, h**2, h**3, h**4, h**5], [0, 1, 2 * h, 3 * h**2, 4 * h**3, 5 * h**4],
+                  [0, 0, 2, 6 * h, 12 * h**2, 20 * h**3]], dtype=float)
+    return np.linalg.solve(m, np.concatenate([a, b]))
+
+
+def _poly_eval(c, tau, deriv):
+    out = np.zeros_like(tau)
+    for k in range(deriv, 6):
+        fac = np.prod(np.arange(k - deriv + 1, k + 1)) if deriv else 1.0
+        out = out + c[k] * fac * tau ** (k - deriv)
+    return out
+
+
+class Piecewise:
+    """A C² piecewise-quintic (with ballistic pieces) scalar function of time."""
+
+    def __init__(self, pieces):
+        self.pieces = pieces  # list of (t0, t1, coeffs)
+
+    def __call__(self, t, deriv=0):
+        t = np.asarray(t, dtype=float)
+        out = np.zeros_like(t)
+        for k, (t0, t1, c) in enumerate(self.pieces):
+            last = k == len(self.pieces) - 1
+            sel = (t >= t0) & ((t < t1) | (last & (t <= t1 + 1e-12)))
+            if k == 0:
+                sel |= t < t0
+            if last:
+                sel |= t > t1
+            tau = np.clip(t[sel], t0, t1) - t0
+            out[sel] = _poly_eval(c, tau, deriv)
+        return out
+
+
+def _bump(t, a, b):
+    """sin² bump on [a, b] with its rate: 0 outside, 1 at the middle, C¹."""
+    x = np.clip((t - a) / (b - a), 0.0, 1.0)
+    inside = (t > a) & (t < b)
+    p = np.sin(np.pi * x) ** 2
+    dp = np.where(inside, np.pi / (b - a) * np.sin(2 * np.pi * x), 0.0)
+    return p, dp
+
+
+class ProfileMotion:
+    """Joint rotation vectors Σ_k amp_k (J, 3) · profile_k(t), with analytic rates."""
+
+    def __init__(self, terms):
+        self.terms = terms  # list of (amp (J, 3), fn t -> (p, dp))
+
+    def at(self, t):
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        v = 0.0
+        vd = 0.0
+        for amp, fn in self.terms:
+            p, dp = fn(t)
+            v = v + p[:, None, None] * amp[None]
+            vd = vd + dp[:, None, None] * amp[None]
+        return v, vd
+
+
+@dataclass
+class JumpPlan:
+    rate: float = 200.0
+    analog_ratio: int = 5
+    stance: float = 0.5
+    bottom: float = 0.95
+    takeoff: float = 1.3
+    depth: float = 0.15
+    heel_raise: float = 0.05
+    v_takeoff: float = 2.6
+    v_forward: float = 0.3
+    landing_time: float = 0.45
+    rest: float = 0.3
+    cop_shift: float = -0.06  # COP behind the CM during push-off: a forward rotation
+    tuck: float = 1.0
+    plate_half: float = 0.3
+
+
+def _jump_profiles(body: Body, plan: JumpPlan):
+    m = body.model.masses
+    t_to = plan.takeoff
+    g = -G[2]
+    t_land = t_to + 2 * plan.v_takeoff / g
+    t_rest = t_land + plan.landing_time
+    t_end = t_rest + plan.rest
+    # CM at stance: the standing pose's CM
+    standing_cm = np.einsum("n,na->a", m, body.rest_r) / m.sum()
+    z0, x0 = standing_cm[2], standing_cm[0]
+    zt = z0 + plan.heel_raise
+    z_pieces = [
+        (0.0, plan.stance, np.array([z0, 0, 0, 0, 0, 0.0])),
+        (plan.stance, plan.bottom, _quintic(plan.stance, plan.bottom, [z0, 0, 0],
+                                            [z0 - plan.depth, 0, 14.0])),
+        (plan.bottom, t_to, _quintic(plan.bottom, t_to, [z0 - plan.depth, 0, 14.0],
+                                     [zt, plan.v_takeoff, -g])),
+        (t_to, t_land, np.array([zt, plan.v_takeoff, -g / 2, 0, 0, 0])),
+        (t_land, t_rest, _quintic(t_land, t_rest, [zt, -plan.v_takeoff, -g],
+                                  [z0 - 0.8 * plan.depth, 0, 0])),
+        (t_rest, t_end, np.array([z0 - 0.8 * plan.depth, 0, 0, 0, 0, 0.0])),
+    ]
+    x_to = x0 + 0.12
+    x_land = x_to + plan.v_forward * (t_land - t_to)
+    x_pieces = [
+        (0.0, plan.stance, np.array([x0, 0, 0, 0, 0, 0.0])),
+        (plan.stance, t_to, _quintic(plan.stance, t_to, [x0, 0, 0], [x_to, plan.v_forward, 0])),
+        (t_to, t_land, np.array([x_to, plan.v_forward, 0, 0, 0, 0])),
+        (t_land, t_rest, _quintic(t_land, t_rest, [x_land, plan.v_forward, 0],
+                                  [x_land + 0.08, 0, 0])),
+        (t_rest, t_end, np.array([x_land + 0.08, 0, 0, 0, 0, 0.0])),
+    ]
+    return Piecewise(x_pieces), Piecewise(z_pieces), (t_to, t_land, t_rest, t_end), x0
+
+
+def jump(body: Body, plan: JumpPlan | None = None, seed: int = 0):
+    """A countermovement jump with a tucked flight, on two force plates (left, right foot).
+
+    Returns (truth, plates) where plates is a list of dicts with ``corners``, ``origin`` (m) and
+    the analog-rate ``force`` (N), ``cop`` (m) and ``free`` (N m) the plate carries.
+    """
+    plan = plan or JumpPlan()
+    m = body.model.masses
+    mass = m.sum()
+    xf, zf, (t_to, t_land, t_rest, t_end), x0 = _jump_profiles(body, plan)
+    names = [j.name for j in body.model.joints]
+
+    def amp(pattern):
+        a = np.zeros((len(names), 3))
+        for j, n in enumerate(names):
+            for key, val in pattern.items():
+                if n.startswith(key):
+                    a[j] = val
+        return a
+
+    squat = amp({"hip": (0, -0.9, 0), "knee": (0, 1.3, 0), "ankle": (0, -0.45, 0),
+                 "shoulder": (0, 0.7, 0)})
+    tuck = amp({"hip": (0, -1.2 * plan.tuck, 0), "knee": (0, 1.5 * plan.tuck, 0),
+                "shoulder": (0, -0.9 * plan.tuck, 0), "elbow": (0, 0.6 * plan.tuck, 0)})
+    land = amp({"hip": (0, -0.6, 0), "knee": (0, 0.9, 0), "ankle": (0, -0.3, 0)})
+    rng = np.random.default_rng(seed)
+    sway = rng.normal(scale=0.04, size=(len(names), 3))
+    motion = ProfileMotion([
+        (squat, lambda t: _bump(t, plan.stance, t_to)),
+        (tuck, lambda t: _bump(t, t_to + 0.03, t_land - 0.03)),
+        (land, lambda t: _bump(t, t_land, t_end)),
+        (sway, lambda t: _bump(t, plan.stance * 0.5, t_end)),
+    ])
+    # plates: left and right of the midline, surface at z = 0, axes along the lab's
+    h = plan.plate_half
+    foot_y = float(abs(body.rest_r[body.model.names.index("foot_l"), 1]))
+    plates = []
+    for sgn in (1.0, -1.0):
+        cy = sgn * (foot_y + 0.0)
+        centre = np.array([x0 + 0.05, sgn * h, 0.0])
+        hx = h * 4.0 / 3.0  # 0.8 m long (x), 0.6 m wide (y)
+        corners = np.array([centre + [hx, h, 0], centre + [-hx, h, 0], centre + [-hx, -h, 0],
+                            centre + [hx, -h, 0]])
+        plates.append({"corners": corners, "origin": np.zeros(3), "foot_y": cy})
+
+    def in_contact(t):
+        return (t < t_to) | (t >= t_land)
+
+    def grf_total(t):
+        a = np.stack([xf(t, 2), np.zeros_like(t), zf(t, 2)], axis=-1)
+        f = mass * (a - G)
+        return np.where(in_contact(t)[..., None], f, 0.0)
+
+    def cop_x(t):
+        # behind the CM during push-off (forward rotation), in front during landing (braking)
+        p1, _ = _bump(t, plan.bottom - 0.1, t_to)
+        p2, _ = _bump(t, t_land, t_rest)
+        return xf(t) + plan.cop_shift * p1 + cop_land[0] * p2
+
+    def hdot(t):
+        f = grf_total(t)
+        rc = np.stack([xf(t), np.zeros_like(t), zf(t)], axis=-1)
+        out = np.zeros_like(f)
+        for p in plates:
+            c = np.stack([cop_x(t), np.full_like(t, p["foot_y"]), np.zeros_like(t)], axis=-1)
+            out += np.cross(c - rc, 0.5 * f)
+        return out
+
+    # choose the landing COP shift so that the body ends at rest (H back to 0)
+    fine = np.linspace(0.0, t_end, int(t_end * 4000) + 1)
+    cop_land = [0.0]
+    h_base = np.trapezoid(hdot(fine), fine, axis=0)
+    cop_land[0] = 1.0
+    h_unit = np.trapezoid(hdot(fine), fine, axis=0) - h_base
+    cop_land[0] = -h_base[1] / h_unit[1] if abs(h_unit[1]) > 1e-12 else 0.0
+
+    def rhs(tt, y):
+        q = y[:4] / np.linalg.norm(y[:4])
+        H = y[4:]
+        itot, hrel, *_ = _shape_terms(body, motion, np.array([tt]))
+        R0 = quat_to_matrix(q)
+        om = np.linalg.solve(itot[0], R0.T @ H - hrel[0])
+        return np.concatenate([0.5 * quat_mul(q, np.concatenate([om, [0.0]])),
+                               hdot(np.array([tt]))[0]])
+
+    n = int(round(t_end * plan.rate)) + 1
+    t = np.arange(n) / plan.rate
+    y0 = np.concatenate([[0.0, 0.0, 0.0, 1.0], np.zeros(3)])
+    # integrate piecewise so the solver never steps across a phase boundary
+    knots = [0.0, plan.stance, plan.bottom, t_to, t_land, t_rest, t[-1]]
+    qs, hs = [], []
+    y = y0
+    ts_all = []
+    for a, b in zip(knots[:-1], knots[1:], strict=True):
+        sel = (t >= a - 1e-12) & (t < b - 1e-12) if b < t[-1] else (t >= a - 1e-12)
+        te = t[sel]
+        sol = solve_ivp(rhs, (a, b), y, method="DOP853", t_eval=te, rtol=1e-12, atol=1e-13,
+                        dense_output=True)
+        qs.append(sol.y[:4].T)
+        hs.append(sol.y[4:].T)
+        ts_all.append(te)
+        y = sol.sol(b)
+    qs = np.concatenate(qs)
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+    hs = np.concatenate(hs)
+    itot, hrel, *_ = _shape_terms(body, motion, t)
+    R0 = quat_to_matrix(qs)
+    om = np.linalg.solve(itot, (np.einsum("tba,tb->ta", R0, hs) - hrel)[..., None])[..., 0]
+    rc = np.stack([xf(t), np.zeros_like(t), zf(t)], axis=-1)
+    vc = np.stack([xf(t, 1), np.zeros_like(t), zf(t, 1)], axis=-1)
+    ac = np.stack([xf(t, 2), np.zeros_like(t), zf(t, 2)], axis=-1)
+    truth = _assemble(body, motion, t, R0, om, rc, vc, (~in_contact(t)).astype(float), ac)
+    # plate data at the analog rate
+    ta = np.arange((n) * plan.analog_ratio) / (plan.rate * plan.analog_ratio)
+    fa = grf_total(ta)
+    loaded = in_contact(ta)
+    out_plates = []
+    for p in plates:
+        cop = np.stack([cop_x(ta), np.full_like(ta, p["foot_y"]), np.zeros_like(ta)], axis=-1)
+        out_plates.append({"corners": p["corners"], "origin": p["origin"], "force": 0.5 * fa,
+                           "cop": np.where(loaded[:, None], cop, np.nan),
+                           "free": np.zeros(len(ta))})
+    truth.grf = np.stack([0.5 * grf_total(t)] * 2, axis=1)
+    cop_pt = np.stack([np.stack([cop_x(t), np.full_like(t, p["foot_y"]), np.zeros_like(t)],
+                                axis=-1) for p in plates], axis=1)
+    truth.cop = np.where(in_contact(t)[:, None, None], cop_pt, np.nan)
+    truth.free = np.zeros((n, 2))
+    return truth, out_plates

@@ -1,0 +1,157 @@
+"""Stage 2 (velocities) and whole fits against ground truth: three-link, 14-segment flight, jump."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocap_fit.fit.kinematics import angular_momentum
+from mocap_fit.pipeline import fit_trial
+from mocap_fit.simulate import body14, physics, planar3
+from mocap_fit.trial import Trial
+
+
+def _omega_rmse(state, truth):
+    return float(np.sqrt(np.nanmean((state.w - truth.w) ** 2)))
+
+
+def _h_error(res, state, truth):
+    h = angular_momentum(res.problem, state.R, state.r, state.w, state.v)
+    return float(np.nanmax(np.linalg.norm(h - truth.H, axis=-1)))
+
+
+@pytest.fixture(scope="module")
+def three_link():
+    truth = planar3.simulate()
+    trial = planar3.noisy_trial(truth)
+    model = planar3.model()
+    fits = {m: fit_trial(trial, model=model, method=m, flight=[(0.0, 1.0)])
+            for m in ("paper", "exact")}
+    return truth, fits
+
+
+@pytest.fixture(scope="module")
+def flight14():
+    body = body14.make_body()
+    truth = physics.flight(body, duration=0.6, rate=200.0, seed=3)
+    from mocap_fit.fit.quaternion import quat_to_matrix
+    from mocap_fit.simulate import _measure
+
+    labels, x = body14.markers_from_poses(body.model, quat_to_matrix(truth.q), truth.r)
+    xm = _measure(labels, x, np.random.default_rng(3))
+    trial = Trial(labels=labels, rate=200.0, markers=xm, subject=body.subject)
+    fits = {m: fit_trial(trial, model=body.model, method=m, flight=[(0.0, 0.6)])
+            for m in ("exact",)}
+    return truth, fits
+
+
+def test_paper_method_meets_paper_figures(three_link):
+    _, fits = three_link
+    s = fits["paper"].summary()["after"]
+    assert s["joint_gap_velocity_max_m_s"] < 0.02
+    assert s["L_max_kg_m_s"] < 1e-11
+    assert s["H_max_kg_m2_s"] < 5e-2
+    assert s["joint_gap_max_m"] < 1e-12 and s["P_max_m"] < 1e-12
+
+
+def _exact_checks(res):
+    s = res.summary()["after"]
+    assert s["joint_gap_max_m"] < 1e-9
+    assert s["joint_gap_velocity_max_m_s"] < 1e-9
+    assert s["P_max_m"] < 1e-9
+    l_scale = np.nanmax(np.linalg.norm(res.ref_L, axis=-1))
+    h_scale = np.nanmax(np.linalg.norm(res.ref_H, axis=-1))
+    assert s["L_max_kg_m_s"] < 1e-9 * l_scale
+    assert s["H_max_kg_m2_s"] < 1e-9 * max(h_scale, 1.0)
+
+
+def test_exact_method_three_link(three_link):
+    _exact_checks(three_link[1]["exact"])
+
+
+def test_exact_method_14_segment_flight(flight14):
+    _exact_checks(flight14[1]["exact"])
+
+
+def test_exact_beats_differentiated_independent_fit(three_link, flight14):
+    for truth, fits in (three_link, flight14):
+        res = fits["exact"]
+        assert _omega_rmse(res.after, truth) < _omega_rmse(res.before, truth)
+        assert _h_error(res, res.after, truth) < _h_error(res, res.before, truth)
+
+
+def test_paper_method_against_truth(three_link):
+    truth, fits = three_link
+    res = fits["paper"]
+    # the whole-body angular momentum error falls by more than an order of magnitude
+    assert _h_error(res, res.after, truth) < 0.1 * _h_error(res, res.before, truth)
+    # (its angular-velocity RMSE on this trial is *worse* than the independent fit's: the
+    # penalty alternation stops far from the joint optimum; see the README's reproduction notes)
+
+
+def test_kinetic_metric_also_exact(three_link):
+    truth = planar3.simulate()
+    trial = planar3.noisy_trial(truth)
+    res = fit_trial(trial, model=planar3.model(), method="exact", metric="kinetic",
+                    flight=[(0.0, 1.0)])
+    _exact_checks(res)
+
+
+@pytest.fixture(scope="module")
+def jump():
+    body = body14.make_body()
+    truth, plates = physics.jump(body, physics.JumpPlan(rate=100.0, analog_ratio=10,
+                                                        stance=0.3, rest=0.1), seed=1)
+    return body, truth, plates
+
+
+def test_jump_ground_truth_physics(jump):
+    body, truth, plates = jump
+    m = body.model.masses
+    flight = truth.phase == 1
+    assert flight.sum() / 100.0 >= 0.4
+    h0 = truth.H[flight][0]
+    assert np.abs(truth.H[flight] - h0).max() < 1e-9 * np.linalg.norm(h0)
+    t = truth.time[flight]
+    c = truth.com[flight]
+    parabola = c[0] + truth.com_vel[flight][0] * (t - t[0])[:, None] + 0.5 * physics.G * (
+        t - t[0])[:, None] ** 2
+    assert np.abs(c - parabola).max() < 1e-9
+    total = truth.grf.sum(axis=1)
+    contact = ~flight
+    assert np.abs(total[contact] - m.sum() * (truth.com_acc[contact] - physics.G)).max() < 1e-6
+    assert np.abs(total[flight]).max() == 0.0
+    assert np.allclose(np.einsum("n,tna->ta", m, truth.r) / m.sum(), truth.com, atol=1e-12)
+
+
+def test_jump_fit_follows_the_impulse(tmp_path, jump):
+    from mocap_fit.simulate import _measure, _plates_to_analog
+
+    body, truth, plates = jump
+    from mocap_fit.fit.quaternion import quat_to_matrix
+    from mocap_fit.io import load_trial
+    from mocap_fit.io.c3d_writer import write_c3d
+
+    labels, x = body14.markers_from_poses(body.model, quat_to_matrix(truth.q), truth.r)
+    trial = Trial(labels=labels, rate=100.0, markers=_measure(labels, x,
+                                                             np.random.default_rng(2)),
+                  subject={"Bodymass": body.model.mass, **body.subject})
+    analog, al, au, specs = _plates_to_analog(plates, trial.n_frames, 10)
+    trial.analog, trial.analog_labels, trial.analog_units = analog, al, au
+    trial.analog_rate = 1000.0
+    path = tmp_path / "jump.c3d"
+    write_c3d(path, trial, plates=specs)
+    res = fit_trial(load_trial(path), model=body.model, method="exact")
+    assert res.reference_source == "plates"
+    kinds = {p.kind for p in res.phases}
+    assert kinds == {"contact", "flight"}
+    # the force-implied CM and momentum references follow the true motion
+    assert np.nanmax(np.linalg.norm(res.ref_com - truth.com, axis=-1)) < 0.005
+    assert np.nanmax(np.linalg.norm(res.ref_H - truth.H, axis=-1)) < 1.0
+    s = res.summary()["after"]
+    assert s["P_max_m"] < 1e-9 and s["L_max_kg_m_s"] < 1e-9 * 75 * 3
+    assert s["H_max_kg_m2_s"] < 1e-9 * 100
+    # and the fit recovers the truth better than the independent fit
+    assert _omega_rmse(res.after, truth) < _omega_rmse(res.before, truth)
+    com_after = np.einsum("n,tna->ta", body.model.masses, res.after.r) / body.model.mass
+    assert np.abs(com_after - truth.com).max() < 0.005
