@@ -21,5 +21,15 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check mocap_fit tests bench
 
+demo: $(STAMP)
+	$(BIN)/mocap-fit sample_trials/jump.c3d --static sample_trials/static.c3d --sex male --force
+	@echo
+	@echo "outputs:   sample_trials/jump.mocapfit/ (summary.json, kinematics.csv, joints.csv, momentum.csv, plots/)"
+	@echo "recording: sample_trials/jump.mocapfit/jump.rrd  (view it: $(BIN)/rerun sample_trials/jump.mocapfit/jump.rrd)"
+
+bench: $(STAMP)
+	$(BIN)/python bench/stage1.py
+	$(BIN)/python bench/pipeline.py
+
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -290,6 +290,53 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, method, f
 
 
 @main.command()
+@click.argument("inputs", nargs=-1, required=True)
+@click.option("-j", "--jobs", type=int, default=None, help="Parallel processes (default: all "
+              "cores).")
+@click.option("--static", type=click.Path(), help="One static trial calibrating every trial.")
+@click.option("--model", "model_path", type=click.Path(), help="One model.json for every trial.")
+@config_option
+@mass_option
+@height_option
+@sex_option
+@subject_option
+@click.option("--method", type=click.Choice(["exact", "paper"]), default="exact",
+              show_default=True)
+@click.option("--phases", type=click.Choice(["auto", "none"]), default="auto", show_default=True)
+@click.option("--out", "out_dir", type=click.Path(), help="Folder for the outputs and "
+              "batch_summary.csv (default: each trial's folder; the summary in the current one).")
+@click.option("--force", is_flag=True, help="Refit trials that are up to date.")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Run on a Dask cluster: tcp://HOST:PORT, or 'dask' for a local one.")
+@click.option("--no-rrd", is_flag=True, help="Do not write Rerun recordings.")
+@click.option("--no-plots", is_flag=True, help="Do not write plots.")
+@click.option("--quiet", is_flag=True, help="Print nothing but errors.")
+@click.option("--debug", is_flag=True, help="Show tracebacks.")
+@_guard
+def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, method, phases,
+          out_dir, force, scheduler, no_rrd, no_plots, quiet, debug):
+    """Fit every trial in INPUTS (files, folders or globs); one bad trial never stops the rest.
+
+    Exit code 1 when any trial failed."""
+    from mocap_fit.batch import format_table, run_batch
+
+    if model_path and static:
+        raise InputError("--model", "give --model or --static, not both")
+    options = {"config": config, "mass": mass, "height": height, "sex": sex,
+               "subject": parse_subject(subject), "method": method, "phases": phases,
+               "rrd": not no_rrd, "plots": not no_plots}
+    rows = run_batch(list(inputs), out=out_dir, jobs=jobs, static=static, model=model_path,
+                     force=force, scheduler=scheduler, options=options, progress=not quiet)
+    if not quiet:
+        click.echo(format_table(rows))
+    for r in rows:
+        if r["status"] == "error":
+            click.echo(f"mocap-fit: {r['error']}", err=True)
+    if any(r["status"] == "error" for r in rows):
+        sys.exit(1)
+
+
+@main.command()
 @click.option("--out", "out", default="paper_reproduction", show_default=True,
               type=click.Path(), help="Folder for paper.md, single_frame.csv and plots.")
 @click.option("--force", is_flag=True, help="Replace an existing folder.")

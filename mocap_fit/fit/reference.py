@@ -120,7 +120,6 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
                   ) -> Reference:
     """The CM reference trajectory for a trial, given the raw whole-body CM (F, 3)."""
     n = trial.n_frames
-    dt = 1.0 / trial.rate
     t = trial.time
     plist, kind, source = make_phases(trial, flight, phases)
     com = np.full((n, 3), np.nan)

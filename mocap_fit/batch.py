@@ -1,0 +1,235 @@
+"""Fitting many trials: ``mocap-fit batch``.
+
+Each trial is one job (load, fit, write its output folder); jobs run in parallel processes on this
+machine (``jobs``, default all cores) or on a Dask distributed cluster (``scheduler``: an address
+``tcp://HOST:PORT``, or ``"dask"`` for a LocalCluster on this machine). A bad trial never stops
+the others: its error is recorded in ``batch_summary.csv``. A trial whose output folder has a
+``summary.json`` newer than the trial (and than the model or static trial) is skipped unless
+``force``. Trials of one subject share a calibration: with ``static`` the model is calibrated once
+and sent to every job.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+from mocap_fit.errors import InputError, MocapFitError
+
+SUMMARY_FIELDS = ["joint_gap_max_m", "joint_gap_rms_m", "joint_gap_velocity_max_m_s", "P_max_m",
+                  "L_max_kg_m_s", "H_max_kg_m2_s", "marker_rms_m"]
+TRIAL_SUFFIXES = (".c3d", ".trc", ".csv")
+
+
+@dataclass
+class Job:
+    trial: Path
+    out: Path
+    options: dict
+
+
+def expand(inputs: list[str]) -> list[Path]:
+    """Paths, globs and folders (their trial files) to a sorted, de-duplicated list."""
+    found: list[Path] = []
+    for item in inputs:
+        matches = glob.glob(item, recursive=True) if any(c in item for c in "*?[") else [item]
+        if not matches:
+            raise InputError(item, "matches no file")
+        for m in matches:
+            p = Path(m)
+            if p.is_dir():
+                found += sorted(q for q in p.iterdir() if q.suffix.lower() in TRIAL_SUFFIXES
+                                and not q.name.startswith("."))
+            else:
+                found.append(p)
+    seen, out = set(), []
+    for p in found:
+        key = p.resolve()
+        if key not in seen:
+            seen.add(key)
+            out.append(p)
+    return out
+
+
+def out_dirs(trials: list[Path], out: Path | None) -> list[Path]:
+    """Output folder per trial: ``<out>/<stem>.mocapfit`` (stems made unique), else beside it."""
+    if out is None:
+        return [t.with_name(f"{t.stem}.mocapfit") for t in trials]
+    names: dict[str, int] = {}
+    result = []
+    for t in trials:
+        stem = t.stem
+        k = names.get(stem, 0)
+        names[stem] = k + 1
+        result.append(out / (f"{stem}.mocapfit" if k == 0 else f"{stem}-{k + 1}.mocapfit"))
+    return result
+
+
+def up_to_date(job: Job, deps: list[Path]) -> bool:
+    s = job.out / "summary.json"
+    if not s.exists():
+        return False
+    t = s.stat().st_mtime
+    return all(not d.exists() or d.stat().st_mtime <= t for d in [job.trial, *deps])
+
+
+def run_job(job: Job) -> dict:
+    """Fit one trial and write its outputs; never raises (errors become the row's status)."""
+    from mocap_fit.pipeline import fit_trial
+
+    t0 = time.perf_counter()
+    row = {"trial": str(job.trial), "out": str(job.out), "status": "ok", "error": ""}
+    try:
+        opts = dict(job.options)
+        rrd = opts.pop("rrd", True)
+        plots = opts.pop("plots", True)
+        res = fit_trial(job.trial, **opts)
+        res.save(job.out, rrd=rrd, plots=plots, force=True)
+        s = res.summary()
+        row["frames"] = s["frames"]
+        row["warnings"] = len(s["warnings"])
+        for block in ("before", "after"):
+            for k in SUMMARY_FIELDS:
+                row[f"{block}_{k}"] = s[block][k]
+    except MocapFitError as exc:
+        row.update(status="error", error=str(exc))
+    except Exception as exc:  # a bug or a file we could not foresee: record it, go on
+        row.update(status="error", error=f"{type(exc).__name__}: {exc}",
+                   traceback=traceback.format_exc(limit=3))
+    row["runtime_s"] = round(time.perf_counter() - t0, 3)
+    return row
+
+
+def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None = None,
+              static: str | Path | None = None, model: str | Path | None = None,
+              force: bool = False, scheduler: str | None = None, options: dict | None = None,
+              progress: bool = True) -> list[dict]:
+    """Run the batch; returns one row per trial (skipped ones included)."""
+    import pandas as pd
+
+    from mocap_fit.io.tables import atomic_write_text
+
+    trials = expand(inputs)
+    if not trials:
+        raise InputError(" ".join(inputs), "no trial files found")
+    out_path = Path(out) if out else None
+    if out_path is not None:
+        out_path.mkdir(parents=True, exist_ok=True)
+    opts = dict(options or {})
+    deps = [Path(p) for p in (static, model) if p]
+    if static:
+        from mocap_fit.io import load_trial
+        from mocap_fit.model import calibrate
+
+        cal = {k: opts.get(k) for k in ("config", "mass", "height", "sex", "subject")}
+        opts["model"] = calibrate(load_trial(static), cal.pop("config"), **cal)
+    elif model:
+        opts["model"] = str(model)
+    for k in ("config", "mass", "height", "sex", "subject"):
+        if static or model:
+            opts.pop(k, None)
+    all_jobs = [Job(t, o, opts) for t, o in zip(trials, out_dirs(trials, out_path), strict=True)]
+    rows: list[dict] = []
+    todo = []
+    for job in all_jobs:
+        if not force and up_to_date(job, deps):
+            rows.append({"trial": str(job.trial), "out": str(job.out), "status": "skipped",
+                         "error": "up to date (use --force to refit)"})
+        else:
+            todo.append(job)
+    if todo:
+        if scheduler:
+            rows += _run_dask(todo, scheduler, progress)
+        else:
+            rows += _run_local(todo, jobs or os.cpu_count() or 1, progress)
+    order = {str(j.trial): k for k, j in enumerate(all_jobs)}
+    rows.sort(key=lambda r: order[r["trial"]])
+    summary_path = (out_path or Path.cwd()) / "batch_summary.csv"
+    cols = ["trial", "status", "error", "frames", "runtime_s", "warnings", "out"] + [
+        f"{b}_{k}" for b in ("before", "after") for k in SUMMARY_FIELDS]
+    frame = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
+    for c in ("frames", "warnings"):
+        frame[c] = frame[c].astype("Int64")
+    atomic_write_text(summary_path, frame.to_csv(index=False))
+    return rows
+
+
+def _bar(total: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="trial", disable=not enabled, desc="mocap-fit batch",
+                leave=False)
+
+
+def _run_local(todo: list[Job], n_jobs: int, progress: bool) -> list[dict]:
+    rows = []
+    bar = _bar(len(todo), progress)
+    if n_jobs <= 1 or len(todo) == 1:
+        for job in todo:
+            rows.append(run_job(job))
+            bar.update()
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(n_jobs, len(todo)), mp_context=ctx) as pool:
+            futures = [pool.submit(run_job, job) for job in todo]
+            for fut in as_completed(futures):
+                rows.append(fut.result())
+                bar.update()
+    bar.close()
+    return rows
+
+
+def _run_dask(todo: list[Job], scheduler: str, progress: bool) -> list[dict]:
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise InputError("--scheduler", "Dask is not installed: pip install 'mocap-fit[dask]'"
+                         ) from None
+    cluster = None
+    if scheduler == "dask":
+        cluster = LocalCluster(processes=True, threads_per_worker=1)
+        client = Client(cluster)
+    else:
+        try:
+            client = Client(scheduler, timeout="20s")
+        except OSError as exc:
+            raise InputError("--scheduler", f"cannot reach {scheduler}: {exc}") from None
+    rows = []
+    bar = _bar(len(todo), progress)
+    try:
+        futures = client.map(run_job, todo, pure=False)
+        for fut in as_completed(futures):
+            rows.append(fut.result())
+            bar.update()
+    finally:
+        bar.close()
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    def g(r, k, unit=""):
+        v = r.get(k)
+        return "" if v is None or v != v else f"{v:.2e}{unit}"
+
+    lines = [f"{'trial':<40} {'status':<8} {'frames':>6} {'gap before':>11} {'gap after':>10} "
+             f"{'|ΔH| after':>11}  error"]
+    for r in rows:
+        name = Path(r["trial"]).name
+        lines.append(f"{name:<40} {r['status']:<8} {r.get('frames') or '':>6} "
+                     f"{g(r, 'before_joint_gap_max_m'):>11} {g(r, 'after_joint_gap_max_m'):>10} "
+                     f"{g(r, 'after_H_max_kg_m2_s'):>11}  {r.get('error', '')[:80]}")
+    ok = sum(r["status"] == "ok" for r in rows)
+    bad = sum(r["status"] == "error" for r in rows)
+    skipped = sum(r["status"] == "skipped" for r in rows)
+    lines.append(f"{ok} fitted, {bad} failed, {skipped} skipped")
+    return "\n".join(lines)

@@ -1,0 +1,80 @@
+"""`mocap-fit batch`: bad trials do not stop the rest, skipping, and the Dask path."""
+
+from __future__ import annotations
+
+import shutil
+
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from mocap_fit.batch import run_batch
+from mocap_fit.cli import main
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    from mocap_fit.simulate import simulate
+
+    d = tmp_path_factory.mktemp("study")
+    simulate("flight", d / "base.c3d", seed=1)
+    trials = d / "trials"
+    trials.mkdir()
+    for k in range(4):
+        shutil.copy(d / "base.c3d", trials / f"good{k}.c3d")
+    (trials / "bad_text.c3d").write_text("this is not a c3d file\n")
+    (trials / "bad_cut.c3d").write_bytes((d / "base.c3d").read_bytes()[:20000])
+    return d, trials
+
+
+def _snapshot(folder):
+    return {p.relative_to(folder).as_posix(): p.stat().st_mtime_ns for p in folder.rglob("*")}
+
+
+def test_batch_with_corrupt_trials(study, tmp_path):
+    d, trials = study
+    out = tmp_path / "out"
+    inputs_before = _snapshot(trials)
+    args = ["batch", str(trials / "*.c3d"), "--model", str(d / "base_model.json"), "--out",
+            str(out), "-j", "2", "--no-rrd", "--no-plots", "--quiet"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 1
+    table = pd.read_csv(out / "batch_summary.csv")
+    assert len(table) == 6
+    assert (table.status == "ok").sum() == 4 and (table.status == "error").sum() == 2
+    errors = table[table.status == "error"]
+    assert errors.trial.str.contains("bad_").all() and errors.error.str.len().min() > 10
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == [
+        f"good{k}.mocapfit" for k in range(4)]
+    assert _snapshot(trials) == inputs_before  # nothing else touched
+    stamp = {k: (out / f"good{k}.mocapfit" / "summary.json").stat().st_mtime_ns
+             for k in range(4)}
+    res = CliRunner().invoke(main, args)
+    table = pd.read_csv(out / "batch_summary.csv")
+    assert (table.status == "skipped").sum() == 4
+    assert all((out / f"good{k}.mocapfit" / "summary.json").stat().st_mtime_ns == stamp[k]
+               for k in range(4))
+    res = CliRunner().invoke(main, args + ["--force"])
+    table = pd.read_csv(out / "batch_summary.csv")
+    assert (table.status == "ok").sum() == 4
+    assert all((out / f"good{k}.mocapfit" / "summary.json").stat().st_mtime_ns > stamp[k]
+               for k in range(4))
+
+
+def test_dask_local_cluster_matches_local_run(study, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    d, trials = study
+    files = [str(trials / "good0.c3d"), str(trials / "good1.c3d"), str(trials / "bad_text.c3d")]
+    opts = {"rrd": False, "plots": False}
+    local = run_batch(files, out=tmp_path / "local", jobs=1, model=d / "base_model.json",
+                      options=opts, progress=False)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        remote = run_batch(files, out=tmp_path / "dask", model=d / "base_model.json",
+                           options=opts, scheduler=cluster.scheduler_address, progress=False)
+    assert [r["status"] for r in local] == [r["status"] for r in remote] == ["ok", "ok",
+                                                                             "error"]
+    for a, b in zip(local, remote, strict=True):
+        for key, value in a.items():
+            if key.startswith(("before_", "after_")) and value is not None:
+                assert b[key] == pytest.approx(value, rel=1e-9, abs=1e-15), key
