@@ -28,8 +28,8 @@ demo: $(STAMP)
 	@echo "recording: sample_trials/jump.mocapfit/jump.rrd  (view it: $(BIN)/rerun sample_trials/jump.mocapfit/jump.rrd)"
 
 bench: $(STAMP)
-	$(BIN)/python bench/stage1.py
-	$(BIN)/python bench/pipeline.py
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(BIN)/python bench/stage1.py
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(BIN)/python bench/pipeline.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -30,7 +30,7 @@ from mocap_fit.fit.quaternion import canonical_sign, quat_mul, quat_normalize, q
 from mocap_fit.fit.stage1 import coupled_degenerate
 
 DAMPING = 1e-9
-CHUNK = 2048
+CHUNK = 4096
 
 
 @dataclass
@@ -107,7 +107,7 @@ def positions(prob: Problem, q: np.ndarray, ref_com, valid_p, amat, a_tilde) -> 
 
 def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
                  ref_valid: np.ndarray | None = None, init: IndependentFit | None = None,
-                 q0: np.ndarray | None = None, max_iter: int = 30, tol: float = 1e-9
+                 q0: np.ndarray | None = None, max_iter: int = 30, tol: float = 1e-7
                  ) -> Exact1Result:
     """Exactly constrained stage 1 (see the module docstring).
 

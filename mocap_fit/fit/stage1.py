@@ -34,7 +34,7 @@ import numpy as np
 
 from mocap_fit.fit.independent import IndependentFit, independent_fit, reference_prior
 from mocap_fit.fit.problem import Problem
-from mocap_fit.fit.quaternion import degenerate, quat_to_matrix, quest_step
+from mocap_fit.fit.quaternion import degenerate, q_method, quat_to_matrix, quest_step
 
 
 @dataclass
@@ -46,8 +46,8 @@ class Schedule:
     kappas: tuple[int, ...] = tuple(range(1, 11))
     n_self: int = 15
     w1_max: float = 1e4
-    tol_q: float = 1e-12
-    tol_r: float = 1e-12
+    tol_q: float = 1e-10
+    tol_r: float = 1e-10
     reading: str = "exponential"  # W = rho**(-gamma*kappa); "power": W = (kappa/rho)**gamma
 
     def weights(self, kappa: int) -> tuple[float, float, float]:
@@ -191,6 +191,8 @@ def algo_p(prob: Problem, ref_com: np.ndarray | None = None, ref_valid: np.ndarr
     jl_norm = (np.einsum("js,j->s", ip, (prob.l_parent ** 2).sum(1))
                + np.einsum("js,j->s", ic, (prob.l_child ** 2).sum(1)))
     cm = _CMSolver(prob)
+    ip_t = [ip[:, c].T.copy() for c in prob.colours]  # (|C|, J) incidence per colour
+    ic_t = [ic[:, c].T.copy() for c in prob.colours]
     result = Stage1Result(q=q, r=r, independent=ind)
     n_f = prob.n_frames
     for kappa in sch.kappas:
@@ -202,7 +204,7 @@ def algo_p(prob: Problem, ref_com: np.ndarray | None = None, ref_valid: np.ndarr
             qa, ra = q[active], r[active]
             q_old, r_old = qa.copy(), ra.copy()
             ra_m = r_meas[active]
-            for colour in prob.colours:
+            for ci, colour in enumerate(prob.colours):
                 Ra = quat_to_matrix(qa)
                 jp = ra[:, prob.parent] + np.einsum("fjab,jb->fja", Ra[:, prob.parent],
                                                     prob.l_parent)
@@ -211,10 +213,15 @@ def algo_p(prob: Problem, ref_com: np.ndarray | None = None, ref_valid: np.ndarr
                 # pairs for the parent side: (L_pj, joint seen from the child − r_p), and v.v.
                 dp = jc - ra[:, prob.parent]
                 dc = jp - ra[:, prob.child]
-                bj = (np.einsum("js,ja,fjb->fsab", ip[:, colour], prob.l_parent, dp)
-                      + np.einsum("js,ja,fjb->fsab", ic[:, colour], prob.l_child, dc))
+                nf = len(active)
+                outer_p = (prob.l_parent[None, :, :, None] * dp[:, :, None, :]).reshape(nf, -1, 9)
+                outer_c = (prob.l_child[None, :, :, None] * dc[:, :, None, :]).reshape(nf, -1, 9)
+                # scatter joints to segments with one BLAS product over all frames
+                bj = (ip_t[ci] @ np.moveaxis(outer_p, 1, 0).reshape(len(prob.parent), -1)
+                      + ic_t[ci] @ np.moveaxis(outer_c, 1, 0).reshape(len(prob.parent), -1))
+                bj = np.moveaxis(bj.reshape(len(colour), nf, 3, 3), 1, 0)
                 bm = (p1[active][:, colour]
-                      - np.einsum("fsa,fsb->fsab", p2[active][:, colour], ra[:, colour]))
+                      - p2[active][:, colour][..., :, None] * ra[:, colour][..., None, :])
                 bmat = bm + w1 * bj
                 rr = roll_rows[active][:, colour]
                 if rr.any():
@@ -251,14 +258,14 @@ def algo_p(prob: Problem, ref_com: np.ndarray | None = None, ref_valid: np.ndarr
     return result
 
 
-SOLVER = "eigh"
-
-
-def _solve(bmat, q0):
-    if SOLVER == "eigh":
-        from mocap_fit.fit.quaternion import q_method
-
-        q, _ = q_method(bmat)
-        sign = np.sign(np.einsum("...i,...i->...", q, q0))
-        return q * np.where(sign == 0, 1.0, sign)[..., None]
-    return quest_step(bmat, q0, iters=2)
+def _solve(bmat: np.ndarray, q0: np.ndarray) -> np.ndarray:
+    """The warm-started q-method (QUEST iteration from the previous sweep); where it moves the
+    orientation by more than 0.1 rad (a start too far for its local iteration), the exact
+    eigen-solution is used instead."""
+    q = quest_step(bmat, q0, iters=2)
+    dot = np.abs(np.einsum("...i,...i->...", q, q0))
+    far = ~(dot > np.cos(0.05)) | ~np.isfinite(dot)
+    if far.any():
+        qe, _ = q_method(bmat[far])
+        q[far] = qe
+    return q

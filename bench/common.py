@@ -1,0 +1,45 @@
+"""Shared set-up of the benchmarks: a long noisy 14-segment trial with exact ground truth."""
+
+from __future__ import annotations
+
+import os
+
+# one core: the targets are per core, and BLAS threads would blur the figures
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from mocap_fit.simulate.body14 import (  # noqa: E402
+    make_body,
+    markers_from_poses,
+    random_motion,
+    trial_from_markers,
+)
+
+
+def long_trial(n_frames: int = 10_000, noise: float = 0.0015, seed: int = 0):
+    """A smooth whole-body movement at 100 Hz, Plug-in Gait markers, 1.5 mm noise."""
+    body = make_body()
+    R, r = random_motion(body, n_frames, rate=100.0, seed=seed)
+    labels, x = markers_from_poses(body.model, R, r)
+    x = x + np.random.default_rng(seed).normal(scale=noise, size=x.shape)
+    trial = trial_from_markers({lab: x[:, i] for i, lab in enumerate(labels)}, 100.0,
+                               body.subject)
+    return body, trial, R, r
+
+
+def timed(fn, *args, **kwargs):
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t0
+
+
+def machine() -> str:
+    import numpy
+
+    return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+            f"Python {platform.python_version()}, numpy {numpy.__version__}")
