@@ -48,15 +48,14 @@ def single_frame(time_s: float = 0.2, shift: float = 0.1, angle_deg: float = 10.
     prob = build_problem(model, trial)
     ref_com = truth.com[k][None]
     out = {"time_s": time_s, "runs": []}
-    for gamma in gammas:
-        res = algo_p(prob, ref_com, np.ones(1, dtype=bool), Schedule(gamma=tuple(map(float,
-                                                                                    gamma))),
-                     record=True)
+    for gamma, with_p in [(g, True) for g in gammas] + [(gammas[0], False)]:
+        res = algo_p(prob, ref_com if with_p else None, np.ones(1, dtype=bool) if with_p
+                     else None, Schedule(gamma=tuple(map(float, gamma))), record=True)
         Rf = quat_to_matrix(res.q)[0]
         ang = np.degrees(2 * np.arccos(np.clip(np.abs(np.einsum(
             "si,si->s", res.q[0], matrix_to_quat(R))), 0, 1)))
         out["runs"].append({
-            "gamma": gamma, "history": res.history,
+            "gamma": gamma, "with_P": with_p, "history": res.history,
             "cm_error_m": np.linalg.norm(res.r[0] - r, axis=-1).tolist(),
             "angle_error_deg": ang.tolist(),
             "final_gap_max_m": float(np.linalg.norm(joint_gaps(prob, Rf[None], res.r),
@@ -145,6 +144,8 @@ def write_report(out_dir: Path) -> str:
     rows = ["gamma,kappa,W1,W2,W3,self_iterations,gap_max_m,P_max_m"]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
     for run in sf["runs"]:
+        if not run["with_P"]:
+            continue
         g = "-".join(str(x) for x in run["gamma"])
         ks = [h["kappa"] for h in run["history"]]
         axes[0].semilogy(ks, [max(h["gap_max_m"], 1e-17) for h in run["history"]], "o-",
@@ -187,8 +188,13 @@ def write_report(out_dir: Path) -> str:
             "100 Hz; `mocap-fit paper` regenerates this file.", "", md, "",
             "Single-frame experiment (t = 0.2 s, CMs shifted 0.1 m in x, links rotated 10°): "
             "see `single_frame.csv` and `plots/`.", ""]
+    text += ["With the CM constraint (the nominal CM) the fit brings the CMs back within about a "
+             "centimetre, but the rigidly shifted markers cannot be matched with the CM held "
+             "there, so the links twist far from their nominal angles; without it (last line) "
+             "the angles stay within the 10° perturbation and the CMs keep the 0.1 m shift.", ""]
     for run in sf["runs"]:
-        text.append(f"- γ = {tuple(run['gamma'])}: final max gap "
+        text.append(f"- γ = {tuple(run['gamma'])}"
+                    f"{'' if run['with_P'] else ', no CM constraint'}: final max gap "
                     f"{run['final_gap_max_m']:.2e} m, CM error vs nominal "
                     f"{max(run['cm_error_m']) * 1000:.1f} mm, angle error "
                     f"{max(run['angle_error_deg']):.2f}°")

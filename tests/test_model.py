@@ -221,3 +221,18 @@ def test_config_loads_and_names_rules():
     assert set(cfg.segments) == set(deleva.SEGMENTS)
     assert cfg.root == "trunk"
     assert re.search("Plug-in Gait", cfg.name)
+
+
+def test_planar3_config_recovers_the_simulator_model():
+    from mocap_fit.simulate import planar3
+    from mocap_fit.trial import Trial
+
+    truth, model = planar3.simulate(), planar3.model()
+    trial = Trial(labels=[lab for s in model.segments for lab in s.markers], rate=100.0,
+                  markers=truth.markers)
+    est = calibrate(trial, "planar3", mass=30.0, height=1.5)
+    assert _compare(model, est)[0] < 1e-9 and _compare(model, est)[1] < 1e-9
+    for a in model.segments:
+        b = est.segment(a.name)
+        assert b.mass == pytest.approx(10.0)
+        assert np.allclose(a.inertia, b.inertia, rtol=1e-5, atol=1e-9)
