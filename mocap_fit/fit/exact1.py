@@ -30,7 +30,7 @@ from mocap_fit.fit.quaternion import canonical_sign, quat_mul, quat_normalize, q
 from mocap_fit.fit.stage1 import coupled_degenerate
 
 DAMPING = 1e-9
-CHUNK = 4096
+CHUNK = 512  # frames per batch: small enough to stay in cache (measured fastest)
 
 
 @dataclass
@@ -248,6 +248,18 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
                     for b, jb in jac.items():
                         h[:, a, :, b, :] += wr[:, None, None] * np.einsum("fca,fcb->fab", ja, jb)
                     g[:, a] += wr[:, None] * np.einsum("fca,fc->fa", ja, rho)
+                # the prior's own second-order terms (it is the only residual in the direction
+                # it decides, so without them Newton converges only linearly there); only near
+                # its minimum (|R − R_ref|_F < 0.7, about 30°), where they keep the Hessian
+                # positive definite
+                near = (np.einsum("fab,fab->f", R[:, s] - R[:, ref_s], R[:, s] - R[:, ref_s])
+                        < 0.5)
+                wn = np.where(near, wr, 0.0)
+                for seg_k, vec, sign in ((s, yi, 1.0), (ref_s, yr, -1.0)):
+                    vr = np.einsum("fa,fb->fab", vec, rho)
+                    nk = sign * (0.5 * (vr + np.swapaxes(vr, -1, -2))
+                                 - np.einsum("fa,fa->f", vec, rho)[:, None, None] * np.eye(3))
+                    h[:, seg_k, :, seg_k, :] += wn[:, None, None] * nk
         hm = h.reshape(-1, n, n)
         diag = np.abs(np.einsum("fii->fi", hm))
         base = DAMPING * diag + 1e-12 * diag.mean(axis=1, keepdims=True) + 1e-30

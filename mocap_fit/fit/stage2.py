@@ -182,9 +182,31 @@ def _schur_solve(a: np.ndarray, b: np.ndarray, x0: np.ndarray, winv: np.ndarray 
     return x0 - np.einsum("fij,fj->fi", wat, lam)
 
 
+CHUNK = 1024
+
+
+def _chunked(fn, prob, R, r, w0, v0, mref, *args):
+    """Run a per-frame solver on frame chunks (they are independent; chunks stay in cache)."""
+    n_f = r.shape[0]
+    if n_f <= CHUNK:
+        return fn(prob, R, r, w0, v0, mref, *args)
+    outs = []
+    for a in range(0, n_f, CHUNK):
+        sl = slice(a, a + CHUNK)
+        sub = None if mref is None else MomentumReference(L=mref.L[sl], H=mref.H[sl],
+                                                          valid=mref.valid[sl], notes=[])
+        outs.append(fn(prob, R[sl], r[sl], w0[sl], v0[sl], sub, *args))
+    return tuple(np.concatenate([o[k] for o in outs]) for k in range(2)) + (
+        () if len(outs[0]) == 2 else (outs[0][2],))
+
+
 def exact_stage2(prob: Problem, R, r, w0, v0, mref: MomentumReference | None,
                  metric: str = "identity") -> tuple[np.ndarray, np.ndarray]:
     """Velocities with Δv_j = 0 and, where the reference applies, ΔL = ΔH = 0 exactly."""
+    return _chunked(_exact_stage2, prob, R, r, w0, v0, mref, metric)
+
+
+def _exact_stage2(prob: Problem, R, r, w0, v0, mref, metric):
     n_f, n_s = r.shape[:2]
     aj, al, ah = constraint_blocks(prob, R, r)
     x0 = np.concatenate([np.nan_to_num(w0), np.nan_to_num(v0)], axis=1).reshape(n_f, -1)
@@ -217,6 +239,10 @@ class VelocitySchedule:
 def algo_v(prob: Problem, R, r, w0, v0, mref: MomentumReference | None,
            schedule: VelocitySchedule | None = None) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """The paper's Algo_v (penalties, alternated ω and v solves, weighting iterations)."""
+    return _chunked(_algo_v, prob, R, r, w0, v0, mref, schedule)
+
+
+def _algo_v(prob: Problem, R, r, w0, v0, mref, schedule):
     sch = schedule or VelocitySchedule()
     n_f, n_s = r.shape[:2]
     aj, al, ah = constraint_blocks(prob, R, r)
