@@ -236,3 +236,28 @@ def test_planar3_config_recovers_the_simulator_model():
         b = est.segment(a.name)
         assert b.mass == pytest.approx(10.0)
         assert np.allclose(a.inertia, b.inertia, rtol=1e-5, atol=1e-9)
+
+
+def test_hand_written_model_is_accepted_by_the_fit(tmp_path):
+    """A model.json written by another program (here: typed by hand) works like ours."""
+    from mocap_fit.pipeline import fit_trial
+    from mocap_fit.simulate import planar3
+
+    rod = [[0.002, 0, 0], [0, 0.2093333, 0], [0, 0, 0.2093333]]
+    markers = {"A": [-0.2, 0, 0], "B": [0.2, 0, 0], "C": [0, 0, 0.08], "D": [0, 0.08, 0]}
+    doc = {"format": "mocap-fit-model", "version": 1, "sex": "male", "mass_kg": 30.0,
+           "height_m": 1.5, "segments": [
+               {"name": f"link{k}", "parent": None if k == 1 else f"link{k - 1}",
+                "mass_kg": 10.0, "inertia_kg_m2": rod, "length_m": 0.5,
+                "markers": {f"L{k}{m}": xyz for m, xyz in markers.items()}}
+               for k in (1, 2, 3)],
+           "joints": [{"name": f"joint{k}", "parent": f"link{k}", "child": f"link{k + 1}",
+                       "in_parent": [0.25, 0, 0], "in_child": [-0.25, 0, 0]} for k in (1, 2)]}
+    path = tmp_path / "handmade.json"
+    path.write_text(json.dumps(doc))
+    truth = planar3.simulate()
+    trial = planar3.noisy_trial(truth, mean=0.0, sd=0.002)
+    res = fit_trial(trial, model=path, flight=[(0.0, 1.0)])
+    s = res.summary()
+    assert s["after"]["joint_gap_max_m"] < 1e-12 and s["after"]["H_max_kg_m2_s"] < 1e-9
+    assert np.abs(res.after.r - truth.r).max() < 0.01

@@ -26,7 +26,7 @@ import numpy as np
 
 from mocap_fit.fit.independent import ROLL_WEIGHT, IndependentFit, independent_fit
 from mocap_fit.fit.problem import Problem
-from mocap_fit.fit.quaternion import canonical_sign, quat_mul, quat_normalize, quat_to_matrix
+from mocap_fit.fit.quaternion import canonical_sign, quat_mul, quat_normalize, quat_to_matrix, skew
 from mocap_fit.fit.stage1 import coupled_degenerate
 
 DAMPING = 1e-9
@@ -39,15 +39,6 @@ class Exact1Result:
     r: np.ndarray  # (F, S, 3)
     iterations: int
     undetermined: np.ndarray  # (F, S)
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """[v]× for vectors (..., 3)."""
-    s = np.zeros(v.shape[:-1] + (3, 3))
-    s[..., 0, 1], s[..., 0, 2] = -v[..., 2], v[..., 1]
-    s[..., 1, 0], s[..., 1, 2] = v[..., 2], -v[..., 0]
-    s[..., 2, 0], s[..., 2, 1] = -v[..., 1], v[..., 0]
-    return s
 
 
 def path_matrix(prob: Problem) -> np.ndarray:

@@ -97,6 +97,15 @@ def matrix_to_quat(r: np.ndarray) -> np.ndarray:
     return canonical_sign(quat_normalize(q))
 
 
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]× (..., 3, 3) of vectors (..., 3): [v]× u = v × u."""
+    s = np.zeros(v.shape[:-1] + (3, 3))
+    s[..., 0, 1], s[..., 0, 2] = -v[..., 2], v[..., 1]
+    s[..., 1, 0], s[..., 1, 2] = v[..., 2], -v[..., 0]
+    s[..., 2, 0], s[..., 2, 1] = -v[..., 1], v[..., 0]
+    return s
+
+
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """R(q) v for vectors (..., 3)."""
     u = q[..., :3]

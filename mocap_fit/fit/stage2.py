@@ -34,10 +34,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import savgol_filter
 
-from mocap_fit.fit.exact1 import skew
 from mocap_fit.fit.kinematics import angular_momentum, com, world_inertia
 from mocap_fit.fit.problem import Problem
-from mocap_fit.fit.quaternion import quat_conj, quat_mul
+from mocap_fit.fit.quaternion import quat_conj, quat_mul, skew
 from mocap_fit.fit.reference import Reference, cumtrapz
 from mocap_fit.inspect import intervals
 

@@ -7,13 +7,12 @@ parameters in PROCESSING (Vicon names and units: mm, kg). The file is written at
 
 from __future__ import annotations
 
-import os
 import struct
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from mocap_fit.io.tables import atomic_write_bytes
 from mocap_fit.trial import Trial
 
 
@@ -150,18 +149,5 @@ def write_c3d(path: str | Path, trial: Trial, plates: list[dict] | None = None) 
         frames.append(an)
     data = np.concatenate(frames, axis=1).astype("<f4").tobytes()
 
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(header)
-            fh.write(params)
-            fh.write(data)
-            pad = (-fh.tell()) % 512
-            fh.write(b"\0" * pad)
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    body = bytes(header) + bytes(params) + data
+    atomic_write_bytes(path, body + b"\0" * ((-len(body)) % 512))

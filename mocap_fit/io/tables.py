@@ -178,13 +178,14 @@ def read_trc(path: str | Path, text: str | None = None, vertical: str = "auto") 
 # Writers (atomic: a temporary file in the target folder, renamed into place)
 
 
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write text to ``path`` atomically (no partial file on failure)."""
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: a temporary file in the same folder, renamed into
+    place when complete (no partial file on failure), with the usual permissions (umask)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
         mask = os.umask(0)
         os.umask(mask)
         os.chmod(tmp, 0o666 & ~mask)
@@ -192,6 +193,11 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write text (UTF-8, LF line ends) to ``path`` atomically."""
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def _fmt(v: float) -> str:

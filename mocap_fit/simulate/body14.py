@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mocap_fit.fit.quaternion import skew
 from mocap_fit.model.body import BodyModel
 from mocap_fit.model.calibrate import calibrate
 from mocap_fit.model.config import Landmarks, load_config
@@ -139,15 +140,7 @@ def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
     kx[..., 2, 0], kx[..., 2, 1] = -k[..., 1], k[..., 0]
     eye = np.broadcast_to(np.eye(3), kx.shape)
     r = eye + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
-    return np.where(th > 1e-12, r, eye + _skew(v))
-
-
-def _skew(v):
-    s = np.zeros(v.shape[:-1] + (3, 3))
-    s[..., 0, 1], s[..., 0, 2] = -v[..., 2], v[..., 1]
-    s[..., 1, 0], s[..., 1, 2] = v[..., 2], -v[..., 0]
-    s[..., 2, 0], s[..., 2, 1] = -v[..., 1], v[..., 0]
-    return s
+    return np.where(th > 1e-12, r, eye + skew(v))
 
 
 def joint_order(model: BodyModel) -> list:

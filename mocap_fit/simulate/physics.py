@@ -23,24 +23,16 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from mocap_fit.fit.quaternion import matrix_to_quat, quat_mul, quat_to_matrix
+from mocap_fit.fit.quaternion import matrix_to_quat, quat_mul, quat_to_matrix, skew
 from mocap_fit.simulate.body14 import Body, joint_order, rotvec_to_matrix
 
 G = np.array([0.0, 0.0, -9.80665])
 
 
-def _skew(v):
-    s = np.zeros(v.shape[:-1] + (3, 3))
-    s[..., 0, 1], s[..., 0, 2] = -v[..., 2], v[..., 1]
-    s[..., 1, 0], s[..., 1, 2] = v[..., 2], -v[..., 0]
-    s[..., 2, 0], s[..., 2, 1] = -v[..., 1], v[..., 0]
-    return s
-
-
 def left_jacobian(v: np.ndarray) -> np.ndarray:
     """J_l(v) (..., 3, 3): d exp([v]×)/dt exp(−[v]×) = [J_l(v) v̇]×."""
     th = np.linalg.norm(v, axis=-1)[..., None, None]
-    k = _skew(v)
+    k = skew(v)
     small = th < 1e-6
     ts = np.where(small, 1.0, th)
     a = np.where(small, 0.5, (1 - np.cos(ts)) / ts**2)
