@@ -34,6 +34,7 @@ def main(argv=None) -> None:
     prob = build_problem(body.model, trial)
     ref_com = com(prob, r)
     valid = np.ones(trial.n_frames, dtype=bool)
+    n = min(args.paper_frames, args.frames)
     s1 = exact_stage1(prob, ref_com, valid)
     (w, v), t_diff = timed(differentiate, s1.q, s1.r, trial.rate)
     Rm = quat_to_matrix(s1.q)
@@ -41,8 +42,9 @@ def main(argv=None) -> None:
                     phases=[], source="flight")
     mref = momentum_reference(prob, ref, Rm, s1.r, w, v, trial.rate)
     _, t_s2 = timed(exact_stage2, prob, Rm, s1.r, w, v, mref)
-    n = min(args.paper_frames, args.frames)
-    _, t_v = timed(algo_v, prob, Rm, s1.r, w, v, mref)
+    sl = slice(0, n)
+    sub_ref = type(mref)(L=mref.L[sl], H=mref.H[sl], valid=mref.valid[sl], notes=[])
+    _, t_v = timed(algo_v, prob, Rm[sl], s1.r[sl], w[sl], v[sl], sub_ref)
     _, t_all = timed(fit_trial, trial, model=body.model, method="exact", phases="none")
     sub_body, sub_trial, _, _ = long_trial(n)
     _, t_paper = timed(fit_trial, sub_trial, model=sub_body.model, method="paper",
@@ -51,7 +53,7 @@ def main(argv=None) -> None:
     print(f"14 segments, {args.frames} frames")
     print(f"differentiator (Savitzky-Golay):  {args.frames / t_diff:10.0f} frames/s")
     print(f"stage 2 exact (KKT, Schur):       {args.frames / t_s2:10.0f} frames/s")
-    print(f"stage 2 Algo_v (paper, 15x10):    {args.frames / t_v:10.0f} frames/s")
+    print(f"stage 2 Algo_v (paper, 15x10):    {n / t_v:10.0f} frames/s (on {n} frames)")
     print(f"whole pipeline, exact:            {args.frames / t_all:10.0f} frames/s")
     print(f"whole pipeline, paper:            {n / t_paper:10.0f} frames/s (on {n} frames)")
 
