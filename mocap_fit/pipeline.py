@@ -249,6 +249,14 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         _warnings.simplefilter("ignore", RuntimeWarning)
         raw = com(prob, ind.r_init)  # the hands of Plug-in Gait have a CM, not a full pose
     ref = com_reference(tr, raw, prob.total_mass, flight, phases)
+    pre = None
+    if method == "exact" and ref.valid.any():
+        # the exact method fits the reference's initial conditions to the CM of an exactly
+        # jointed fit without the CM constraint, which is far less noisy than the independent
+        # fit's (a segment flipped by an occlusion no longer biases the whole trajectory)
+        say("reference", "jointed fit for the CM reference")
+        pre = exact_stage1(prob, None, None, init=ind)
+        ref = com_reference(tr, com(prob, pre.r), prob.total_mass, flight, phases)
     warns += ref.notes
     und = ~ind.determined
     if und.any():
@@ -266,7 +274,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         iterations["stage1_self_per_weighting"] = s1.iterations
     else:
         say("stage 1", "exact (Newton on the joint chain)")
-        s1 = exact_stage1(prob, ref.com, ref.valid, init=ind)
+        s1 = exact_stage1(prob, ref.com, ref.valid, init=ind, q0=None if pre is None else pre.q)
         q1, r1 = s1.q, s1.r
         iterations["stage1_newton"] = s1.iterations
     undetermined = s1.undetermined
