@@ -101,7 +101,7 @@ def table(whole: dict) -> str:
     truth = whole["truth"]
     sp, se = res_p.summary(), res_e.summary()
     bp = sp["before"]
-    rows = [("max joint gap max \\|Δr\\| (m)", "joint_gap_max_m", "< 1e-13"),
+    rows = [("max joint gap \\|Δr\\| (m)", "joint_gap_max_m", "< 1e-13"),
             ("max gap velocity \\|Δv\\| (m/s)", "joint_gap_velocity_max_m_s", "< 0.02"),
             ("max \\|P\\| (m)", "P_max_m", "< 1e-15"),
             ("max \\|ΔL\\| (kg m/s)", "L_max_kg_m_s", "< 1e-11"),
