@@ -56,6 +56,7 @@ def single_frame(time_s: float = 0.2, shift: float = 0.1, angle_deg: float = 10.
             "si,si->s", res.q[0], matrix_to_quat(R))), 0, 1)))
         out["runs"].append({
             "gamma": gamma, "with_P": with_p, "history": res.history,
+            "R": Rf, "r": res.r[0],
             "cm_error_m": np.linalg.norm(res.r[0] - r, axis=-1).tolist(),
             "angle_error_deg": ang.tolist(),
             "final_gap_max_m": float(np.linalg.norm(joint_gaps(prob, Rf[None], res.r),
@@ -63,6 +64,7 @@ def single_frame(time_s: float = 0.2, shift: float = 0.1, angle_deg: float = 10.
     initial = np.linalg.norm(joint_gaps(prob, Rp[None], rp[None]), axis=-1)
     out["initial_gap_max_m"] = float(initial.max())
     out["nominal"] = {"R": R, "r": r}
+    out["perturbed"] = {"R": Rp, "r": rp}
     return out
 
 
@@ -164,17 +166,23 @@ def write_report(out_dir: Path) -> str:
     plt.close(fig)
     (out_dir / "single_frame.csv").write_text("\n".join(rows) + "\n")
     # configuration vs nominal (the paper's figure 4)
-    fig, ax = plt.subplots(figsize=(6, 5), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(8, 5), constrained_layout=True)
     nom = sf["nominal"]
     lens = planar3.Planar3Params().lengths
-    for r_, R_, style, label in ((nom["r"], nom["R"], "k-", "nominal"),):
+    first = sf["runs"][0]
+    free = sf["runs"][-1]
+    configs = ((nom["r"], nom["R"], "k-", "nominal"),
+               (sf["perturbed"]["r"], sf["perturbed"]["R"], "r:", "perturbed (measured)"),
+               (first["r"], first["R"], "b--", f"fitted, γ = {tuple(first['gamma'])}, with P"),
+               (free["r"], free["R"], "g-.", "fitted, no CM constraint"))
+    for r_, R_, style, label in configs:
         for s in range(3):
             u = R_[s] @ np.array([lens[s] / 2, 0, 0])
             ax.plot([r_[s, 0] - u[0], r_[s, 0] + u[0]], [r_[s, 2] - u[2], r_[s, 2] + u[2]], style,
                     lw=3, label=label if s == 0 else None)
     ax.set(xlabel="x (m)", ylabel="z (m)", title="three-link configuration at t = 0.2 s",
            aspect="equal")
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=9, frameon=False)
     fig.savefig(out_dir / "plots" / "single_frame_configuration.png", dpi=110)
     plt.close(fig)
     # whole-trial plots (joint gaps, momentum errors) of both methods
@@ -188,10 +196,12 @@ def write_report(out_dir: Path) -> str:
             "100 Hz; `mocap-fit paper` regenerates this file.", "", md, "",
             "Single-frame experiment (t = 0.2 s, CMs shifted 0.1 m in x, links rotated 10°): "
             "see `single_frame.csv` and `plots/`.", ""]
-    text += ["With the CM constraint (the nominal CM) the fit brings the CMs back within about a "
-             "centimetre, but the rigidly shifted markers cannot be matched with the CM held "
-             "there, so the links twist far from their nominal angles; without it (last line) "
-             "the angles stay within the 10° perturbation and the CMs keep the 0.1 m shift.", ""]
+    text += ["With the CM constraint (the nominal CM) the fit brings the CMs and the in-plane "
+             "link angles back close to the nominal configuration (plots/"
+             "single_frame_configuration.png), but the rigidly shifted markers cannot all be "
+             "matched with the CM held there, so the links roll about their own axes (the angle "
+             "errors below are dominated by that roll); without the constraint (last line) the "
+             "angles stay within the 10° perturbation and the CMs keep the 0.1 m shift.", ""]
     for run in sf["runs"]:
         text.append(f"- γ = {tuple(run['gamma'])}"
                     f"{'' if run['with_P'] else ', no CM constraint'}: final max gap "
