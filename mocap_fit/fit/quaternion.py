@@ -32,7 +32,7 @@ import numpy as np
 
 __all__ = ["quat_mul", "quat_conj", "quat_normalize", "quat_to_matrix", "matrix_to_quat",
            "quat_rotate", "davenport_k", "q_method", "wahba", "attitude_profile",
-           "quest_step", "solve3", "canonical_sign", "degenerate"]
+           "quest_step", "solve3", "canonical_sign", "degenerate", "skew"]
 
 
 def quat_mul(p: np.ndarray, q: np.ndarray) -> np.ndarray:

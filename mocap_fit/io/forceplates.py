@@ -53,13 +53,9 @@ def plate_axes(corners: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, z])
 
 
-def _wrench_plate(ptype: int, ch: np.ndarray, origin: np.ndarray):
-    """Force, moment about the transducer origin, and that origin's offset from the surface
-    centre, all in plate coordinates; plus the surface height in the transducer frame."""
-    if ptype == 1:
-        f = ch[:, 0:3]
-        # Type 1 stores COP (relative to the surface centre) and Tz directly.
-        return f, None, ch[:, 3:5], ch[:, 5]
+def _plate_wrench(ptype: int, ch: np.ndarray, origin: np.ndarray):
+    """Types 2, 3, 4: force and moment (plate coordinates) about the transducer origin, and the
+    surface centre seen from that origin (its z is the surface height)."""
     if ptype == 3:
         a, b, az0 = origin
         fx12, fx34, fy14, fy23, fz1, fz2, fz3, fz4 = ch.T[:8]
@@ -67,13 +63,12 @@ def _wrench_plate(ptype: int, ch: np.ndarray, origin: np.ndarray):
         mx = b * (fz1 + fz2 - fz3 - fz4)
         my = a * (-fz1 + fz2 + fz3 - fz4)
         mz = b * (-fx12 + fx34) + a * (fy14 - fy23)
-        m = np.column_stack([mx, my, mz])
         # Kistler's formulas with a, b as signed in ORIGIN; the moments are about the centre of
         # the sensor plane, and the surface lies at z = az0 from it (negative: z points down).
-        return f, m, np.array([0.0, 0.0, az0]), None
-    w = ch[:, :6]  # type 4: already multiplied by CAL_MATRIX by the caller
-    # Origin: surface centre -> transducer. The surface, seen from the transducer, lies at -origin.
-    return w[:, 0:3], w[:, 3:6], -np.asarray(origin, dtype=float), None
+        return f, np.column_stack([mx, my, mz]), np.array([0.0, 0.0, az0])
+    # types 2 and 4 (type 4 already multiplied by CAL_MATRIX by the caller). ORIGIN goes from
+    # the surface centre to the transducer, so the surface centre lies at -ORIGIN from it.
+    return ch[:, 0:3], ch[:, 3:6], -np.asarray(origin, dtype=float)
 
 
 def compute_plate(index: int, ptype: int, corners: np.ndarray, origin: np.ndarray,
@@ -102,21 +97,19 @@ def compute_plate(index: int, ptype: int, corners: np.ndarray, origin: np.ndarra
     centre = corners.mean(axis=0)
 
     def wrench_to_lab(chan: np.ndarray):
-        f, m, surf, extra = _wrench_plate(ptype, chan, origin)
-        if ptype == 1:
-            extra = chan[:, 3:5]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            if ptype == 1:
-                cop_surface = np.column_stack([extra, np.zeros(len(f))])  # rel. to surface centre
-                tz = chan[:, 5]
-            else:
-                # M = c x F + Tz e_z about the transducer origin, with c on the surface (z = sz).
+        if ptype == 1:  # Fx, Fy, Fz, COPx, COPy (from the surface centre), Tz
+            f = chan[:, 0:3]
+            cop_surface = np.column_stack([chan[:, 3], chan[:, 4], np.zeros(len(f))])
+            tz = chan[:, 5]
+        else:
+            f, m, surf = _plate_wrench(ptype, chan, origin)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                # M = c x F + Tz e_z about the transducer origin, c on the surface (z = sz)
                 sz = surf[2]
                 cx = (sz * f[:, 0] - m[:, 1]) / f[:, 2]
                 cy = (m[:, 0] + sz * f[:, 1]) / f[:, 2]
-                tz = m[:, 2] - cx * f[:, 1] + cy * f[:, 0]
-                # relative to the surface centre (which lies at `surf` from the transducer)
-                cop_surface = np.column_stack([cx - surf[0], cy - surf[1], np.zeros(len(f))])
+            tz = m[:, 2] - cx * f[:, 1] + cy * f[:, 0]
+            cop_surface = np.column_stack([cx - surf[0], cy - surf[1], np.zeros(len(f))])
         grf = f @ rot.T
         cop = centre + cop_surface @ rot.T
         free = tz[:, None] * rot[:, 2][None, :]
