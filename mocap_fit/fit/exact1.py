@@ -156,12 +156,19 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
     def evaluate(qa, sel):
         wa, ma = wgt[sel], meas[sel]
         R = quat_to_matrix(qa)
-        t = best_translation(prob, R, amat, wa, ma) if free_t else ref[sel]
-        r = chain_positions(prob, R, t, amat)
         c = (R[:, :, None, :, 0] * prob.body[None, :, :, 0, None]
              + R[:, :, None, :, 1] * prob.body[None, :, :, 1, None]
              + R[:, :, None, :, 2] * prob.body[None, :, :, 2, None])  # R_k a_s
-        res = np.where(wa[..., None] > 0, r[:, :, None] + c - ma, 0.0)
+        if free_t:  # the least-squares root translation, from the same predictions
+            r0 = chain_positions(prob, R, np.zeros((len(qa), 3)), amat)
+            res0 = np.where(wa[..., None] > 0, r0[:, :, None] + c - ma, 0.0)
+            tot = wa.sum(axis=(1, 2))
+            t = -np.einsum("fsk,fska->fa", wa, res0) / np.where(tot > 0, tot, 1.0)[:, None]
+            r = r0 + t[:, None]
+            res = np.where(wa[..., None] > 0, res0 + t[:, None, None], 0.0)
+        else:
+            r = chain_positions(prob, R, ref[sel], amat)
+            res = np.where(wa[..., None] > 0, r[:, :, None] + c - ma, 0.0)
         cost = 0.5 * np.einsum("fsk,fska,fska->f", wa, res, res)
         rr = roll_rows[sel]
         for s in np.flatnonzero(rr.any(axis=0)):
@@ -187,12 +194,13 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
         if free_t:
             d[:, :, n_s] += np.eye(3)
         wk = wa.sum(axis=-1)
-        csum = np.einsum("fsk,fska->fsa", wa, c)
+        cw = c * wa[..., None]  # X_s R_k a_s
+        csum = cw.sum(axis=2)
         uk = skew(csum)  # Σ X [c]× = [Σ X c]×
-        ccT = np.einsum("fsk,fska,fskb->fsab", wa, c, c)
+        ccT = np.matmul(np.swapaxes(cw, -1, -2), c)
         vk = np.trace(ccT, axis1=-2, axis2=-1)[..., None, None] * np.eye(3) - ccT  # Σ X [c]×ᵀ[c]×
-        sum_res = np.einsum("fsk,fska->fsa", wa, res)
-        crT = np.einsum("fsk,fska,fskb->fsab", wa, c, res)  # Σ X c ρᵀ
+        sum_res = (res * wa[..., None]).sum(axis=2)
+        crT = np.matmul(np.swapaxes(cw, -1, -2), res)  # Σ X c ρᵀ
         sum_cres = np.stack([crT[..., 1, 2] - crT[..., 2, 1], crT[..., 2, 0] - crT[..., 0, 2],
                              crT[..., 0, 1] - crT[..., 1, 0]], axis=-1)  # Σ X c × ρ
         # H = Σ_k W_k D_kᵀ D_k as one batched product: rows (k, a), columns (i, b)
@@ -261,11 +269,17 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
         step = -np.linalg.solve(hm, g.reshape(-1, n, 1))[..., 0]
         delta = step.reshape(-1, nb, 3)[:, :n_s]
         q_new = canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), qa)))
-        cost_new, _ = evaluate(q_new, active)
-        ok = cost_new <= cost * (1 + 1e-12) + 1e-30
+        size = np.abs(delta).max(axis=(1, 2))
+        # the safeguard's check where a step is large (small Newton steps near the solution are
+        # taken as they come: their cost check would cost a full evaluation)
+        check = (size > 1e-3) | (its <= 3)
+        ok = np.ones(len(active), dtype=bool)
+        if check.any():
+            cost_new, _ = evaluate(q_new[check], active[check])
+            ok[check] = cost_new <= cost[check] * (1 + 1e-12) + 1e-30
         q[active[ok]] = q_new[ok]
         mu[active] = np.where(ok, np.maximum(mu[active] / 3.0, 1.0), mu[active] * 10.0)
-        small = np.abs(delta).max(axis=(1, 2)) <= tol
+        small = size <= tol
         stuck = mu[active] > 1e12
         active = active[~((ok & small) | stuck)]
         if active.size == 0:
