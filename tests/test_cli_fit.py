@@ -209,3 +209,13 @@ def test_real_plug_in_gait_trial(tmp_path):
     assert s["before"]["joint_gap_max_m"] > 1e-3
     assert s["after"]["marker_rms_m"] < 0.05
     assert (out / "plots" / "joint_gaps.png").exists()
+
+
+def test_strict_exits_1_on_warnings(tmp_path, fitted):
+    d, _ = fitted
+    res = CliRunner().invoke(main, [str(d / "flight.c3d"), "--model", str(d / "flight_model.json"),
+                                    "--out", str(tmp_path / "s"), "--no-rrd", "--no-plots",
+                                    "--strict", "--quiet"])
+    summary = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert summary["warnings"]  # the Plug-in Gait hands are undetermined in the before state
+    assert res.exit_code == 1
