@@ -4,7 +4,8 @@ A file's vertical axis is taken from an explicit option, else from the C3D POINT
 parameter ("+Y" means Y-up, "+Z" Z-up), else from the markers: over the frames, the axis along
 which the body extends most (head to feet) while standing or moving is vertical. A Y-up trial is
 rotated by +90 degrees about the lab X axis, (x, y, z) -> (x, -z, y), a proper rotation, applied to
-markers, model outputs, plate corners, forces, centres of pressure and free moments.
+markers, plate corners, forces, centres of pressure and free moments (model outputs such as joint
+angles stay as stored).
 """
 
 from __future__ import annotations
@@ -36,7 +37,6 @@ def detect_vertical(markers: np.ndarray) -> str:
 def rotate_trial(trial: Trial, rot: np.ndarray) -> None:
     """Apply a lab rotation (3, 3) in place to every vector quantity of the trial."""
     trial.markers = trial.markers @ rot.T
-    trial.model_outputs = {k: v for k, v in trial.model_outputs.items()}
     for p in trial.force_plates:
         p.corners = p.corners @ rot.T
         for name in ("force", "cop", "free_moment", "force_pt", "cop_pt", "free_moment_pt"):

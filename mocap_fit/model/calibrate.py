@@ -26,7 +26,7 @@ import warnings as _warnings
 import numpy as np
 
 from mocap_fit.errors import InputError
-from mocap_fit.fit.quaternion import quat_rotate, quat_to_matrix
+from mocap_fit.fit.quaternion import quat_to_matrix
 from mocap_fit.fit.rigid import register
 from mocap_fit.model import deleva
 from mocap_fit.model.body import BodyModel, Joint, Segment
@@ -287,12 +287,3 @@ def _height_from_lengths(lm: Landmarks, cfg: Config, sex: str) -> float:
     if ref == 0 or not np.isfinite(total):
         raise InputError(lm.trial.source, "height unknown: give --height")
     return total / ref * deleva.REFERENCE_HEIGHT_MM[sex] / 1000.0
-
-
-def predict_markers(model: BodyModel, q: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
-    """Marker positions (frames, 3) predicted by segment poses q (frames, segs, 4), r (.., 3)."""
-    out = {}
-    for k, seg in enumerate(model.segments):
-        for lab, a in seg.markers.items():
-            out[lab] = r[:, k] + quat_rotate(q[:, k], np.broadcast_to(a, r[:, k].shape))
-    return out
