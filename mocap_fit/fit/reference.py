@@ -21,8 +21,8 @@ Reference
   floor outside the plates) is dropped with a warning: a wrong constraint is worse than none.
 
 Angular momentum reference (for stage 2): in flight a constant H* fitted by least squares to the
-raw H; with plates H*(t) = H*(0) + ∫ M_ext dt, M_ext = Σ (COP − r_c) × GRF + free moment, with
-H*(0) fitted likewise.
+raw H; with plates H*(t) = H*(0) + ∫ M_ext dt, M_ext = Σ (COP − r_c) × GRF + free moment
+(integrated at the analog rate), with H*(0) fitted likewise.
 """
 
 from __future__ import annotations
@@ -58,6 +58,7 @@ class Reference:
     notes: list[str] = field(default_factory=list)
     grf: np.ndarray | None = None  # (F, 3) summed GRF, N
     moment_cop: np.ndarray | None = None  # (F, 3) Σ COP × GRF + free moment about the lab origin
+    plates: list | None = None  # the trial's force plates (analog-rate data for the integrals)
 
 
 def cumtrapz(y: np.ndarray, dt: float) -> np.ndarray:
@@ -171,6 +172,7 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
     ref = Reference(com, vel, valid, plist, source, notes)
     if totals is not None:
         ref.grf, ref.moment_cop = totals
+        ref.plates = trial.force_plates
     return ref
 
 

@@ -105,8 +105,10 @@ def momentum_reference(prob: Problem, ref: Reference, R, r, w, v, rate: float
     if ref.source == "plates" and ref.grf is not None:
         # M_ext about the CM: Σ (COP − r_c) × GRF + free = Σ COP × GRF + free − r_c × Σ GRF
         rc = np.where(np.isfinite(ref.com), ref.com, com(prob, r))
-        m_ext = ref.moment_cop - np.cross(rc, ref.grf)
-        integ = cumtrapz(m_ext, 1.0 / rate)
+        integ = _moment_integral_analog(ref, rc, rate)
+        if integ is None:
+            m_ext = ref.moment_cop - np.cross(rc, ref.grf)
+            integ = cumtrapz(m_ext, 1.0 / rate)
         if ok.any():
             h0 = np.mean(h_raw[ok] - integ[ok], axis=0)
             href = h0 + integ
@@ -118,6 +120,31 @@ def momentum_reference(prob: Problem, ref: Reference, R, r, w, v, rate: float
                 href[sl] = np.mean(h_raw[sl][good], axis=0)
     valid = valid & np.isfinite(href).all(axis=1)
     return MomentumReference(L=lref, H=href, valid=valid, notes=notes)
+
+
+def _moment_integral_analog(ref: Reference, rc: np.ndarray, rate: float) -> np.ndarray | None:
+    """∫ M_ext dt at the analog rate (trapezoid), sampled at the frames, or None without the
+    analog-rate plate data; r_c between frames by a cubic spline of the CM reference."""
+    from scipy.interpolate import CubicSpline
+
+    plates = getattr(ref, "plates", None)
+    if not plates:
+        return None
+    n = rc.shape[0]
+    ratio = int(round(plates[0].analog_rate / rate))
+    m = (n - 1) * ratio + 1
+    if ratio < 1 or any(len(p.force) < m for p in plates):
+        return None
+    ta = np.arange(m) / (rate * ratio)
+    rca = CubicSpline(np.arange(n) / rate, rc, axis=0)(ta)
+    mom = np.zeros((m, 3))
+    for p in plates:
+        f = p.force[:m]
+        cop = np.nan_to_num(p.cop[:m])
+        loaded = np.isfinite(p.cop[:m]).all(axis=1)
+        arm = np.where(loaded[:, None], cop - rca, 0.0)
+        mom += np.cross(arm, np.where(loaded[:, None], f, 0.0)) + p.free_moment[:m]
+    return cumtrapz(mom, 1.0 / (rate * ratio))[::ratio][:n]
 
 
 # ---------------------------------------------------------------------------------------------
