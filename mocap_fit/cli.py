@@ -176,24 +176,25 @@ def parse_flight(values: tuple[str, ...]) -> list[tuple[float, float]]:
 
 
 class Progress:
-    """Stage lines on a terminal (stderr), nothing when quiet or not a terminal."""
+    """The stage, iteration and frames of a fit as a one-line tqdm status on a terminal (stderr);
+    silent with --quiet or when stderr is not a terminal."""
 
     def __init__(self, enabled: bool):
-        self.enabled = enabled and sys.stderr.isatty()
-        self.last = ""
+        self.bar = None
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=0, bar_format="mocap-fit: {desc}", file=sys.stderr,
+                            leave=False)
 
     def __call__(self, stage: str, detail: str = "") -> None:
-        if not self.enabled:
-            return
-        line = f"mocap-fit: {stage}: {detail}"
-        sys.stderr.write("\r" + line[:100].ljust(len(self.last)))
-        sys.stderr.flush()
-        self.last = line[:100]
+        if self.bar is not None:
+            self.bar.set_description_str(f"{stage}: {detail}"[:100])
 
     def done(self) -> None:
-        if self.enabled and self.last:
-            sys.stderr.write("\r" + " " * len(self.last) + "\r")
-            sys.stderr.flush()
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 def default_out_dir(trial: str):
