@@ -285,7 +285,8 @@ def read_raw(path: Path, data: bytes | None = None) -> RawC3D:
     else:
         resid = pts[..., 3]
         valid = resid >= 0
-        pts[..., 3] = np.where(valid, (np.abs(resid).astype(np.int64) & 0xFF) * abs(scale), -1.0)
+        word = np.nan_to_num(np.abs(resid), nan=0.0, posinf=0.0).clip(0, 2**31)
+        pts[..., 3] = np.where(valid, (word.astype(np.int64) & 0xFF) * abs(scale), -1.0)
     analog = words[:, 4 * n_points :]
     if n_analog:
         analog = analog.reshape(n_frames * ratio, n_analog)
