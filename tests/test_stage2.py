@@ -155,3 +155,30 @@ def test_jump_fit_follows_the_impulse(tmp_path, jump):
     assert _omega_rmse(res.after, truth) < _omega_rmse(res.before, truth)
     com_after = np.einsum("n,tna->ta", body.model.masses, res.after.r) / body.model.mass
     assert np.abs(com_after - truth.com).max() < 0.005
+
+
+def test_paper_command_table(tmp_path):
+    from click.testing import CliRunner
+
+    from mocap_fit.cli import main
+
+    out = tmp_path / "paper"
+    res = CliRunner().invoke(main, ["paper", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    import re
+
+    cells = [[c.strip() for c in re.split(r"(?<!\\)\|", ln)[1:-1]]
+             for ln in res.output.splitlines() if ln.startswith("| max")]
+    lines = {row[0]: row[1:] for row in cells}
+    limits = {"max joint gap \\|Δr\\| (m)": 1e-13, "max gap velocity \\|Δv\\| (m/s)": 0.02,
+              "max \\|P\\| (m)": 1e-15, "max \\|ΔL\\| (kg m/s)": 1e-11,
+              "max \\|ΔH\\| (kg m²/s)": 5e-2}
+    for name, limit in limits.items():
+        reported, before, paper_m, exact_m = lines[name]
+        assert float(paper_m) < max(limit, 1e-15)  # the paper's figures are met
+        # and beaten by the exact method (or both at rounding level)
+        assert float(exact_m) <= float(paper_m) or float(exact_m) < 1e-15
+    assert (out / "paper.md").exists() and (out / "single_frame.csv").exists()
+    for png in ("single_frame_convergence.png", "single_frame_configuration.png",
+                "trial_joint_gaps_paper.png", "trial_momentum_exact.png"):
+        assert (out / "plots" / png).exists()
