@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocap_fit.fit.independent import ROLL_WEIGHT, IndependentFit, independent_fit
-from mocap_fit.fit.problem import Problem
+from mocap_fit.fit.problem import Problem, incidence
 from mocap_fit.fit.quaternion import canonical_sign, quat_mul, quat_normalize, quat_to_matrix, skew
 from mocap_fit.fit.stage1 import coupled_degenerate
 
@@ -61,13 +61,22 @@ def chain_positions(prob: Problem, R: np.ndarray, t: np.ndarray, amat: np.ndarra
     return t[:, None] + np.einsum("ij,fja->fia", amat, e)
 
 
-def best_translation(prob: Problem, R, amat, wgt, meas) -> np.ndarray:
-    """The least-squares root translation t (F, 3) for given orientations."""
+def rotated_markers(prob: Problem, R: np.ndarray) -> np.ndarray:
+    """R_k a_s for every marker (F, S, K, 3)."""
+    return (R[:, :, None, :, 0] * prob.body[None, :, :, 0, None]
+            + R[:, :, None, :, 1] * prob.body[None, :, :, 1, None]
+            + R[:, :, None, :, 2] * prob.body[None, :, :, 2, None])
+
+
+def free_translation_fit(prob: Problem, R, c, amat, wgt, meas):
+    """CMs (F, S, 3) with the least-squares root translation, and the marker residuals
+    (F, S, K, 3), for orientations R with rotated markers c = R a."""
     r0 = chain_positions(prob, R, np.zeros((R.shape[0], 3)), amat)
-    pred = r0[:, :, None] + np.einsum("fsab,skb->fska", R, prob.body)
-    res = np.where(wgt[..., None] > 0, meas - pred, 0.0)
+    res0 = np.where(wgt[..., None] > 0, r0[:, :, None] + c - meas, 0.0)
     tot = wgt.sum(axis=(1, 2))
-    return np.einsum("fsk,fska->fa", wgt, res) / np.where(tot > 0, tot, 1.0)[:, None]
+    t = -np.einsum("fsk,fska->fa", wgt, res0) / np.where(tot > 0, tot, 1.0)[:, None]
+    res = np.where(wgt[..., None] > 0, res0 + t[:, None, None], 0.0)
+    return r0 + t[:, None], res
 
 
 def _onehot(idx: np.ndarray, n: int) -> np.ndarray:
@@ -91,8 +100,9 @@ def positions(prob: Problem, q: np.ndarray, ref_com, valid_p, amat, a_tilde) -> 
         r[valid_p] = chain_positions(prob, R[valid_p], ref_com[valid_p], a_tilde)
     rest = ~valid_p
     if rest.any():
-        t = best_translation(prob, R[rest], amat, prob.weight[rest], prob.meas[rest])
-        r[rest] = chain_positions(prob, R[rest], t, amat)
+        Rr = R[rest]
+        r[rest], _ = free_translation_fit(prob, Rr, rotated_markers(prob, Rr), amat,
+                                          prob.weight[rest], prob.meas[rest])
     return r
 
 
@@ -140,10 +150,7 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
     n_j = len(prob.parent)
     free_t = ref is None
     nb = n_s + (1 if free_t else 0)
-    ip = np.zeros((n_j, nb))
-    ic = np.zeros((n_j, nb))
-    ip[np.arange(n_j), prob.parent] = 1.0
-    ic[np.arange(n_j), prob.child] = 1.0
+    ip, ic = incidence(prob, nb)
     # (S·nb, J): the derivative of r_k w.r.t. δ_i collects joint j's lever-arm term
     sel_p2 = np.einsum("kj,ji->kij", amat, ip).reshape(n_s * nb, n_j)
     sel_c2 = np.einsum("kj,ji->kij", amat, ic).reshape(n_s * nb, n_j)
@@ -156,16 +163,9 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
     def evaluate(qa, sel):
         wa, ma = wgt[sel], meas[sel]
         R = quat_to_matrix(qa)
-        c = (R[:, :, None, :, 0] * prob.body[None, :, :, 0, None]
-             + R[:, :, None, :, 1] * prob.body[None, :, :, 1, None]
-             + R[:, :, None, :, 2] * prob.body[None, :, :, 2, None])  # R_k a_s
-        if free_t:  # the least-squares root translation, from the same predictions
-            r0 = chain_positions(prob, R, np.zeros((len(qa), 3)), amat)
-            res0 = np.where(wa[..., None] > 0, r0[:, :, None] + c - ma, 0.0)
-            tot = wa.sum(axis=(1, 2))
-            t = -np.einsum("fsk,fska->fa", wa, res0) / np.where(tot > 0, tot, 1.0)[:, None]
-            r = r0 + t[:, None]
-            res = np.where(wa[..., None] > 0, res0 + t[:, None, None], 0.0)
+        c = rotated_markers(prob, R)
+        if free_t:
+            r, res = free_translation_fit(prob, R, c, amat, wa, ma)
         else:
             r = chain_positions(prob, R, ref[sel], amat)
             res = np.where(wa[..., None] > 0, r[:, :, None] + c - ma, 0.0)

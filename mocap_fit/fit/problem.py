@@ -52,6 +52,17 @@ class Problem:
         return float(self.masses.sum())
 
 
+def incidence(prob: Problem, n_cols: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(J, n_cols) one-hot rows of each joint's parent and child segment (n_cols >= S)."""
+    n_j = len(prob.parent)
+    n_cols = prob.n_segments if n_cols is None else n_cols
+    ip = np.zeros((n_j, n_cols))
+    ic = np.zeros((n_j, n_cols))
+    ip[np.arange(n_j), prob.parent] = 1.0
+    ic[np.arange(n_j), prob.child] = 1.0
+    return ip, ic
+
+
 def build_problem(model: BodyModel, trial: Trial) -> Problem:
     """Match a model's markers to a trial (by label, or bare name of ``Subject:Marker``)."""
     index = trial.index()

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocap_fit.fit.independent import IndependentFit, independent_fit, reference_prior
-from mocap_fit.fit.problem import Problem
+from mocap_fit.fit.problem import Problem, incidence
 from mocap_fit.fit.quaternion import degenerate, q_method, quat_to_matrix, quest_step
 
 
@@ -68,21 +68,12 @@ class Stage1Result:
     undetermined: np.ndarray | None = None  # (F, S) orientation not fixed even with joints
 
 
-def _incidence(prob: Problem) -> tuple[np.ndarray, np.ndarray]:
-    n_j, n_s = len(prob.parent), prob.n_segments
-    ip = np.zeros((n_j, n_s))
-    ic = np.zeros((n_j, n_s))
-    ip[np.arange(n_j), prob.parent] = 1.0
-    ic[np.arange(n_j), prob.child] = 1.0
-    return ip, ic
-
-
 def coupled_degenerate(prob: Problem) -> np.ndarray:
     """(F, S): the segment's markers and joint vectors (unit weights) span < 2 directions.
 
     Computed once per distinct pattern of valid markers (not per frame)."""
     n_frames, n_s, k = prob.weight.shape
-    ip, ic = _incidence(prob)
+    ip, ic = incidence(prob)
     out = np.zeros((n_frames, n_s), dtype=bool)
     bits = (prob.weight > 0).astype(np.int64) @ (1 << np.arange(k, dtype=np.int64))
     for s in range(n_s):
@@ -105,10 +96,8 @@ class _CMSolver:
     def __init__(self, prob: Problem):
         self.prob = prob
         self.cache: dict = {}
-        n_j, n_s = len(prob.parent), prob.n_segments
-        self.c_joint = np.zeros((n_j, n_s))
-        self.c_joint[np.arange(n_j), prob.parent] = 1.0
-        self.c_joint[np.arange(n_j), prob.child] -= 1.0
+        ip, ic = incidence(prob)
+        self.c_joint = ip - ic
 
     def matrix(self, u: tuple, with_p: bool, w2: float, w3: float) -> np.ndarray:
         key = (u, with_p, w2, w3)
@@ -185,7 +174,7 @@ def algo_p(prob: Problem, ref_com: np.ndarray | None = None, ref_valid: np.ndarr
     p1 = np.einsum("fsk,ski,fskj->fsij", w, prob.body, bz)  # Σ w a bᵀ
     p2 = np.einsum("fsk,ski->fsi", w, prob.body)  # Σ w a
     scale = np.einsum("fsk,ski,ski->fs", w, prob.body, prob.body)
-    ip, ic = _incidence(prob)
+    ip, ic = incidence(prob)
     deg = coupled_degenerate(prob)
     roll_rows = deg & (prob.roll_ref[None, :] >= 0)
     jl_norm = (np.einsum("js,j->s", ip, (prob.l_parent ** 2).sum(1))

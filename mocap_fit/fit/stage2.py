@@ -222,8 +222,9 @@ def _chunked(fn, prob, R, r, w0, v0, mref, *args):
         sub = None if mref is None else MomentumReference(L=mref.L[sl], H=mref.H[sl],
                                                           valid=mref.valid[sl], notes=[])
         outs.append(fn(prob, R[sl], r[sl], w0[sl], v0[sl], sub, *args))
-    return tuple(np.concatenate([o[k] for o in outs]) for k in range(2)) + (
-        () if len(outs[0]) == 2 else (outs[0][2],))
+    # arrays are joined along the frames; anything else (iteration counts) is the first chunk's
+    return tuple(np.concatenate(parts) if isinstance(parts[0], np.ndarray) else parts[0]
+                 for parts in zip(*outs, strict=True))
 
 
 def exact_stage2(prob: Problem, R, r, w0, v0, mref: MomentumReference | None,

@@ -190,7 +190,9 @@ def integrate_flight(body: Body, motion: JointMotion, t: np.ndarray, q0: np.ndar
 
     sol = solve_ivp(rhs, (t[0], t[-1]), q0, method="DOP853", t_eval=t, rtol=1e-12, atol=1e-13)
     qs = sol.y.T / np.linalg.norm(sol.y.T, axis=1, keepdims=True)
-    om = np.stack([rates(tt, q) for tt, q in zip(t, qs, strict=True)])
+    itot, hrel, *_ = _shape_terms(body, motion, t)  # the same rates, batched over the samples
+    rhs_b = np.einsum("tba,b->ta", quat_to_matrix(qs), H0) - hrel
+    om = np.linalg.solve(itot, rhs_b[..., None])[..., 0]
     return qs, om
 
 
