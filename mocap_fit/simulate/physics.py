@@ -25,6 +25,7 @@ from scipy.integrate import solve_ivp
 
 from mocap_fit.fit.quaternion import matrix_to_quat, quat_mul, quat_to_matrix, skew
 from mocap_fit.simulate.body14 import Body, joint_order, rotvec_to_matrix
+from mocap_fit.simulate.record import NpzRecord
 
 G = np.array([0.0, 0.0, -9.80665])
 
@@ -127,7 +128,7 @@ def _shape_terms(body: Body, motion: JointMotion, t):
 
 
 @dataclass
-class Truth14:
+class Truth14(NpzRecord):
     """Exact ground truth of a 14-segment simulation (lab frame, SI units)."""
 
     time: np.ndarray
@@ -144,13 +145,6 @@ class Truth14:
     cop: np.ndarray  # (F, P, 3), m (NaN when unloaded)
     free: np.ndarray  # (F, P) free moment about the vertical, N m
 
-    def save(self, path) -> None:
-        np.savez_compressed(path, **{k: getattr(self, k) for k in self.__dataclass_fields__})
-
-    @classmethod
-    def load(cls, path) -> Truth14:
-        with np.load(path) as d:
-            return cls(**{k: d[k] for k in cls.__dataclass_fields__})
 
 
 def _assemble(body: Body, motion, t, R0, omega_b, rc, vc, phase, ac=None):

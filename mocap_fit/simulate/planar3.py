@@ -29,6 +29,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from mocap_fit.model.body import BodyModel, Joint, Segment
+from mocap_fit.simulate.record import NpzRecord
 from mocap_fit.trial import Trial
 
 G = 9.80665
@@ -52,7 +53,7 @@ class Planar3Params:
 
 
 @dataclass
-class Truth:
+class Truth(NpzRecord):
     """Exact ground truth sampled at the trial's frames (SI units, lab frame, Z up)."""
 
     time: np.ndarray  # (F,)
@@ -66,13 +67,6 @@ class Truth:
     H: np.ndarray  # (F, 3) angular momentum about the system CM
     markers: np.ndarray  # (F, M, 3) noise-free
 
-    def save(self, path) -> None:
-        np.savez_compressed(path, **{k: getattr(self, k) for k in self.__dataclass_fields__})
-
-    @classmethod
-    def load(cls, path) -> Truth:
-        with np.load(path) as d:
-            return cls(**{k: d[k] for k in cls.__dataclass_fields__})
 
 
 def model(p: Planar3Params | None = None) -> BodyModel:

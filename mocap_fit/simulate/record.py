@@ -1,0 +1,17 @@
+"""Ground-truth records saved as compressed npz, one array per dataclass field."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class NpzRecord:
+    """Mixin for array dataclasses: ``save(path)`` and ``Class.load(path)``."""
+
+    def save(self, path) -> None:
+        np.savez_compressed(path, **{k: getattr(self, k) for k in self.__dataclass_fields__})
+
+    @classmethod
+    def load(cls, path):
+        with np.load(path) as d:
+            return cls(**{k: d[k] for k in cls.__dataclass_fields__})
