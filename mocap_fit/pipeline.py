@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from mocap_fit.errors import InputError
+from mocap_fit.fit.determination import WEAK_M2, determination
 from mocap_fit.fit.exact1 import exact_stage1
 from mocap_fit.fit.independent import independent_fit
 from mocap_fit.fit.kinematics import (
@@ -92,6 +93,14 @@ class FitResult:
     runtime_s: float
     warnings: list[str] = field(default_factory=list)
     before_valid: np.ndarray | None = None  # (F, S) determined in the independent fit
+    determination: np.ndarray | None = None  # (F, S) λ_min of the normal-equation block, m²
+    roll_prior: np.ndarray | None = None  # (F, S) roll taken from the roll reference
+    gravity: float = 9.80665
+
+    def determined(self) -> np.ndarray:
+        """(F, S) orientation determined by the data (λ_min ≥ WEAK_M2) or by the roll rule."""
+        det = self.determination >= WEAK_M2
+        return det | self.roll_prior if self.roll_prior is not None else det
 
     # -- derived arrays -----------------------------------------------------------------------
     @property
@@ -165,10 +174,27 @@ class FitResult:
                         "end_s": float(t[p.stop - 1])} for p in self.phases],
             "reference": self.reference_source,
             "before": block(self.before), "after": block(self.after),
+            "gravity_m_s2": self.gravity,
+            "determination": self.determination_summary(),
             "iterations": self.iterations, "runtime_s": self.runtime_s,
             "frames_per_s": self.trial.n_frames / self.runtime_s if self.runtime_s else None,
             "warnings": self.warnings,
         }
+
+    def determination_summary(self) -> dict:
+        """Per segment: % of frames determined, weak frames, roll-rule frames, min λ (m²)."""
+        if self.determination is None:
+            return {}
+        ok = self.determined()
+        out = {}
+        for s, name in enumerate(self.problem.names):
+            lam = self.determination[:, s]
+            out[name] = {"determined_pct": float(100.0 * ok[:, s].mean()),
+                         "weak_frames": int((~ok[:, s]).sum()),
+                         "roll_from_reference_frames": int(self.roll_prior[:, s].sum())
+                         if self.roll_prior is not None else 0,
+                         "min_m2": float(lam.min()) if lam.size else None}
+        return out
 
     def save(self, out_dir: str | Path, rrd: bool = True, plots: bool = True,
              force: bool = False) -> Path:
@@ -189,6 +215,27 @@ def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subje
         st = static if isinstance(static, Trial) else load_trial(static)
         return calibrate(st, config, mass=mass, height=height, sex=sex, subject=subject)
     return calibrate(trial, config, mass=mass, height=height, sex=sex, subject=subject)
+
+
+def rule_joint_centres(trial: Trial, model: BodyModel, config, subject: dict | None,
+                       warns: list[str]) -> np.ndarray | None:
+    """The model's joint centres in every frame by its configuration's rules (``config``, else
+    the one the model was calibrated with), or None when neither is known."""
+    from mocap_fit.model.config import Config, joint_centres, load_config
+
+    source = config if config is not None else model.config
+    if source is None:
+        return None
+    try:
+        cfg = source if isinstance(source, Config) else load_config(source)
+    except InputError as exc:
+        warns.append(f"joint-centre rules not used ({exc})")
+        return None
+    sub = {**cfg.defaults, **trial.subject, **model.measurements}
+    sub.update({k: float(v) for k, v in (subject or {}).items() if v is not None})
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("ignore", RuntimeWarning)
+        return joint_centres(trial, cfg, [j.name for j in model.joints], sub, model.sex)
 
 
 def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = None,
@@ -234,8 +281,9 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                                              f"(0 to {tr.duration:.3f} s)")
     say("model", "calibrating" if model is None else "reading the model")
     mdl = _resolve_model(tr, model, static, config, mass, height, sex, subject)
-    prob = build_problem(mdl, tr)
     warns = list(tr.warnings)
+    jmeas = rule_joint_centres(tr, mdl, config, subject, warns)
+    prob = build_problem(mdl, tr, joint_meas=jmeas)
     warns += [n for n in mdl.notes if n.startswith(("sex not given", "height not given"))]
     if prob.unused_markers:
         warns.append(f"{len(prob.unused_markers)} trial markers are not in the model and were "
@@ -277,6 +325,19 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         s1 = exact_stage1(prob, ref.com, ref.valid, init=ind, q0=None if pre is None else pre.q)
         q1, r1 = s1.q, s1.r
         iterations["stage1_newton"] = s1.iterations
+    R1 = quat_to_matrix(q1)
+    det = determination(prob, R1, r1)
+    roll_prior = getattr(s1, "roll_prior", None)
+    if roll_prior is None:
+        roll_prior = np.zeros(det.shape, dtype=bool)
+    weak = ~((det >= WEAK_M2) | roll_prior)
+    if weak.any():
+        counts = weak.sum(axis=0)
+        parts = [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
+        warns.append(f"orientation weakly determined (normal-equation λ_min < {WEAK_M2:g} m²) "
+                     f"for: {', '.join(parts)}; see determination.csv")
+    if getattr(s1, "reseeded", 0):
+        iterations["stage1_frames_reseeded"] = s1.reseeded
     undetermined = s1.undetermined
     if undetermined is not None and undetermined.any():
         counts = undetermined.sum(axis=0)
@@ -285,7 +346,6 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                      f"frame): {', '.join(parts)}")
     say("stage 2", "velocities")
     w0, v0 = differentiate(q1, r1, tr.rate)
-    R1 = quat_to_matrix(q1)
     mref = momentum_reference(prob, ref, R1, r1, w0, v0, tr.rate)
     if method == "paper":
         w2, v2, its = algo_v(prob, R1, r1, w0, v0, mref, velocity_schedule)
@@ -305,4 +365,4 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                      ref_valid=ref.valid.copy(), ref_L=mref.L, ref_H=mref.H,
                      mom_valid=mref.valid, phases=ref.phases, reference_source=ref.source,
                      iterations=iterations, runtime_s=runtime, warnings=warns,
-                     before_valid=ind.determined)
+                     before_valid=ind.determined, determination=det, roll_prior=roll_prior)

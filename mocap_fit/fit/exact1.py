@@ -11,26 +11,87 @@ batched over frames: the normal equations are assembled from per-segment sums (n
 Jacobian is stored) and solved for all frames at once. A frame leaves the iteration when its
 largest step is below ``tol`` rad.
 
-A segment whose markers and joints span a single direction (a Plug-in Gait hand: FIN and the wrist
-on its long axis) gets the same weak prior as in the independent fit: R ≈ R_ref of its
-``roll_reference``, weight 1e-6 of its marker weight. A direction no residual fixes (a leaf
-segment without a valid marker) keeps its starting value thanks to the damping and is reported
-as undetermined.
+Roll prior. A segment whose markers lie on one line (a Plug-in Gait foot: HEE and TOE; a hand: FIN
+and the wrist) has its roll about that line fixed by nothing, or only by a joint centre a short
+lever away from the line (the foot's ankle centre, 1-3 cm off the heel-toe line): a few
+millimetres of soft-tissue error at that joint would swing the segment by tens of degrees. Such a
+segment, if it names a ``roll_reference``, takes its roll from it, as Plug-in Gait takes the foot's
+and the hand's from the shank and the wrist bar: the scalar residual
+
+    e = (R_ref e_y) · (R_s w),   w = unit(u × e_y)   (u: the marker line, body frame)
+
+vanishes when the reference's lateral axis lies in the plane of the segment's line and its own
+lateral axis. Any orientation of the line can zero it by a roll alone, so at the solution it
+biases nothing the markers determine; its weight (``ROLL_PRIOR_WEIGHT`` per valid marker, m²) is
+that of a marker 10 cm off the line, so it outweighs a short joint lever. Where the joints hold the
+roll with a lever of ``ROLL_LEVER_M`` or more (a thigh's hip centre, 13 cm off THI-KNE), the
+joints decide and no prior applies. A direction no residual fixes (a leaf segment without a valid
+marker) keeps its starting value thanks to the damping and is reported as undetermined.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from mocap_fit.fit.independent import ROLL_WEIGHT, IndependentFit, independent_fit
+from mocap_fit.fit.independent import IndependentFit, independent_fit, segment_points
 from mocap_fit.fit.problem import Problem, incidence
 from mocap_fit.fit.quaternion import canonical_sign, quat_mul, quat_normalize, quat_to_matrix, skew
 from mocap_fit.fit.stage1 import coupled_degenerate
 
 DAMPING = 1e-9
 CHUNK = 512  # frames per batch: small enough to stay in cache (measured fastest)
+ROLL_PRIOR_WEIGHT = 0.1**2  # m² per valid marker: a marker 10 cm off the segment's line
+ROLL_LEVER_M = 0.04  # joints at least this far off the marker line fix the roll themselves
+
+
+def roll_axes(prob: Problem) -> tuple[np.ndarray, np.ndarray]:
+    """Where the roll prior applies (F, S) and its body vector w = unit(u × e_y) (F, S, 3).
+
+    Computed once per segment and pattern of valid markers (see the module docstring)."""
+    n_f, n_s, k = prob.weight.shape
+    ip, ic = incidence(prob)
+    use = np.zeros((n_f, n_s), dtype=bool)
+    wvec = np.zeros((n_f, n_s, 3))
+    bits = (prob.weight > 0).astype(np.int64) @ (1 << np.arange(k, dtype=np.int64))
+    for s in range(n_s):
+        if prob.roll_ref[s] < 0:
+            continue
+        joints = np.array([prob.l_parent[j] for j in np.flatnonzero(ip[:, s])]
+                          + [prob.l_child[j] for j in np.flatnonzero(ic[:, s])]).reshape(-1, 3)
+        for pat in np.unique(bits[:, s]):
+            mask = ((int(pat) >> np.arange(k)) & 1).astype(bool)
+            pts = prob.body[s][mask]
+            if len(pts) >= 2:
+                u, spread = _line(pts)
+                if spread:
+                    continue  # the markers fix the roll
+                off = joints - pts.mean(axis=0)
+                lever = np.linalg.norm(off - np.outer(off @ u, u), axis=1)
+                if lever.size and lever.max() >= ROLL_LEVER_M:
+                    continue  # the joints fix it with a long lever
+            elif len(pts) == 1:
+                u, spread = _line(np.concatenate([pts, joints]))
+                if spread:
+                    continue
+            else:
+                continue
+            w = np.cross(u, [0.0, 1.0, 0.0])
+            if np.linalg.norm(w) < 0.1:
+                continue  # the line is the lateral axis itself: no roll to take
+            rows = bits[:, s] == pat
+            use[rows, s] = True
+            wvec[rows, s] = w / np.linalg.norm(w)
+    return use, wvec
+
+
+def _line(pts: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Principal direction of points (n, 3), and whether they spread off that line (> 1 mm)."""
+    c = pts - pts.mean(axis=0)
+    _, sv, vt = np.linalg.svd(c, full_matrices=False)
+    spread = len(sv) > 1 and sv[1] / np.sqrt(len(pts)) > 1e-3
+    return vt[0], bool(spread)
 
 
 @dataclass
@@ -39,6 +100,8 @@ class Exact1Result:
     r: np.ndarray  # (F, S, 3)
     iterations: int
     undetermined: np.ndarray  # (F, S)
+    reseeded: int = 0  # frames solved again from a neighbour's solution (follow_motion)
+    roll_prior: np.ndarray | None = None  # (F, S) roll taken from the roll reference
 
 
 def path_matrix(prob: Problem) -> np.ndarray:
@@ -77,6 +140,15 @@ def free_translation_fit(prob: Problem, R, c, amat, wgt, meas):
     t = -np.einsum("fsk,fska->fa", wgt, res0) / np.where(tot > 0, tot, 1.0)[:, None]
     res = np.where(wgt[..., None] > 0, res0 + t[:, None, None], 0.0)
     return r0 + t[:, None], res
+
+
+def _roll_residual(R: np.ndarray, s: int, ref: int, w: np.ndarray):
+    """The roll prior's residual e = (R_ref e_y)·(R_s w) (F,) and its gradient with respect to
+    the lab-frame increment of segment s, (R_s w) × (R_ref e_y) (F, 3); that of the reference is
+    its negative."""
+    c = np.einsum("fab,fb->fa", R[:, s], w)
+    y = R[:, ref, :, 1]
+    return np.einsum("fa,fa->f", c, y), np.cross(c, y)
 
 
 def _onehot(idx: np.ndarray, n: int) -> np.ndarray:
@@ -121,30 +193,105 @@ def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
     ind = init or independent_fit(prob)
     q = (ind.q_init if q0 is None else q0).copy()
     n_f = q.shape[0]
+    marker_prob = prob
+    if prob.joint_meas is not None:
+        # the configuration's joint centres observed like markers (one per joint)
+        body, meas, weight = segment_points(prob, both_sides=False)
+        prob = replace(prob, body=body, meas=meas, weight=weight)
     valid_p = (np.zeros(n_f, dtype=bool) if ref_valid is None or ref_com is None
                else np.asarray(ref_valid, dtype=bool))
     amat = path_matrix(prob)
     mu = prob.masses / prob.total_mass
     a_tilde = amat - (mu @ amat)[None, :]
     deg = coupled_degenerate(prob)
-    roll_rows = deg & (prob.roll_ref[None, :] >= 0)
-    n_iter = 0
-    for with_p in (True, False):
-        rows = np.flatnonzero(valid_p == with_p)
-        for start in range(0, len(rows), CHUNK):
-            sl = rows[start:start + CHUNK]
-            qs, its = _gauss_newton(prob, q[sl], prob.meas[sl], prob.weight[sl],
-                                    ref_com[sl] if with_p else None,
-                                    a_tilde if with_p else amat, roll_rows[sl], max_iter, tol)
-            q[sl] = qs
-            n_iter = max(n_iter, its)
+    roll_rows, roll_w = roll_axes(prob)
+    its_max = [0]
+
+    def solve(rows: np.ndarray, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gauss-Newton from ``seed`` (len(rows), S, 4) on frames ``rows``: q and final cost."""
+        q_out, c_out = seed.copy(), np.zeros(len(rows))
+        for with_p in (True, False):
+            pos = np.flatnonzero(valid_p[rows] == with_p)
+            for start in range(0, len(pos), CHUNK):
+                pp = pos[start:start + CHUNK]
+                sl = rows[pp]
+                qs, its, cs = _gauss_newton(prob, seed[pp], prob.meas[sl], prob.weight[sl],
+                                            ref_com[sl] if with_p else None,
+                                            a_tilde if with_p else amat, roll_rows[sl],
+                                            roll_w[sl], max_iter, tol)
+                q_out[pp], c_out[pp] = qs, cs
+                its_max[0] = max(its_max[0], its)
+        return q_out, c_out
+
+    every = np.arange(n_f)
+    q, cost = solve(every, q)
+    q, n_fixed = follow_motion(q, cost, solve)
     r = positions(prob, q, ref_com, valid_p, amat, a_tilde)
-    no_markers = prob.weight.sum(-1) == 0
+    no_markers = marker_prob.weight.sum(-1) == 0
     undetermined = deg & (prob.roll_ref[None, :] < 0) & no_markers
-    return Exact1Result(q=q, r=r, iterations=n_iter, undetermined=undetermined)
+    return Exact1Result(q=q, r=r, iterations=its_max[0], undetermined=undetermined,
+                        reseeded=n_fixed, roll_prior=roll_rows)
 
 
-def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, tol,
+STEP_RAD = np.radians(20.0)  # a larger rotation between frames is a jump to another minimum
+COST_SLACK = 0.0  # a continuous candidate must cost no more than the frame's own solution
+MAX_PASSES = 25
+
+
+def step_angles(q: np.ndarray) -> np.ndarray:
+    """(F-1, S) rotation angle between consecutive frames, rad."""
+    d = np.abs(np.einsum("fsa,fsa->fs", q[1:], q[:-1]))
+    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+
+
+def follow_motion(q: np.ndarray, cost: np.ndarray, solve) -> tuple[np.ndarray, int]:
+    """Make the solution continuous where a frame landed in another minimum than its neighbours.
+
+    A frame on either side of a step larger than ``STEP_RAD`` (any segment) is solved again from
+    each neighbour's solution; a candidate that is continuous with the neighbour it started from
+    replaces the frame's solution unless it costs more than (1 + ``COST_SLACK``) times as much
+    (then the jump is in the data). Repeated, so that a run of frames in the wrong minimum is
+    taken back from both ends; each pass is one batched solve of the frames concerned.
+    Returns the orientations and the number of frames changed."""
+    n_f = q.shape[0]
+    changed = np.zeros(n_f, dtype=bool)
+    refused = np.zeros((n_f, 2), dtype=bool)  # (frame, from previous / from next) tried, lost
+    for _ in range(MAX_PASSES):
+        if n_f < 2:
+            break
+        jump = np.nanmax(step_angles(q), axis=1) > STEP_RAD  # between f and f + 1
+        cand_rows, seeds, sides = [], [], []
+        for side, rows in ((0, np.flatnonzero(jump) + 1), (1, np.flatnonzero(jump))):
+            rows = rows[~refused[rows, side]]
+            nb = rows - 1 if side == 0 else rows + 1
+            cand_rows.append(rows)
+            seeds.append(q[nb])
+            sides.append(np.full(len(rows), side))
+        rows = np.concatenate(cand_rows)
+        if rows.size == 0:
+            break
+        side = np.concatenate(sides)
+        qc, cc = solve(rows, np.concatenate(seeds))
+        nb = np.where(side == 0, rows - 1, rows + 1)
+        d = np.abs(np.einsum("fsa,fsa->fs", qc, q[nb]))
+        smooth = (2.0 * np.arccos(np.clip(d, 0.0, 1.0))).max(axis=1) <= STEP_RAD
+        ok = smooth & (cc <= cost[rows] * (1.0 + COST_SLACK) + 1e-12)
+        refused[rows[~ok], side[~ok]] = True
+        # one candidate per frame: the cheaper where both sides offer one
+        order = np.lexsort((cc, ~ok))
+        take = order[ok[order]]
+        _, first = np.unique(rows[take], return_index=True)
+        take = take[first]
+        if take.size == 0:
+            break
+        q[rows[take]] = qc[take]
+        cost[rows[take]] = cc[take]
+        changed[rows[take]] = True
+        refused[rows[take]] = False
+    return q, int(changed.sum())
+
+
+def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max_iter, tol,
                   newton: bool = True):
     n_s = prob.n_segments
     n_j = len(prob.parent)
@@ -154,7 +301,8 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
     # (S·nb, J): the derivative of r_k w.r.t. δ_i collects joint j's lever-arm term
     sel_p2 = np.einsum("kj,ji->kij", amat, ip).reshape(n_s * nb, n_j)
     sel_c2 = np.einsum("kj,ji->kij", amat, ic).reshape(n_s * nb, n_j)
-    scale = np.einsum("fsk,ski,ski->fs", wgt, prob.body, prob.body)
+    prior_w = ROLL_PRIOR_WEIGHT * np.maximum((wgt > 0).sum(axis=-1), 1) * roll_rows
+    roll_segs = np.flatnonzero(roll_rows.any(axis=0))
     q = q.copy()
     active = np.arange(q.shape[0])
     mu = np.full(q.shape[0], 1.0)  # Marquardt multiplier (relative), adapted per frame
@@ -170,11 +318,9 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
             r = chain_positions(prob, R, ref[sel], amat)
             res = np.where(wa[..., None] > 0, r[:, :, None] + c - ma, 0.0)
         cost = 0.5 * np.einsum("fsk,fska,fska->f", wa, res, res)
-        rr = roll_rows[sel]
-        for s in np.flatnonzero(rr.any(axis=0)):
-            wr = ROLL_WEIGHT * np.where(rr[:, s], np.maximum(scale[sel, s], 1e-6), 0.0)
-            d = R[:, s] - R[:, int(prob.roll_ref[s])]  # the prior R ≈ R_ref, column by column
-            cost = cost + 0.5 * wr * np.einsum("fab,fab->f", d, d)
+        for s in roll_segs:
+            e, _ = _roll_residual(R, s, int(prob.roll_ref[s]), roll_w[sel, s])
+            cost = cost + 0.5 * prior_w[sel, s] * e**2
         return cost, (R, r, c, res, wa, ma)
 
     cost_all = np.zeros(q.shape[0])
@@ -234,31 +380,17 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
         g = np.matmul(np.swapaxes(dm, 1, 2), sum_res.reshape(nf, n_s * 3, 1)).reshape(nf, nb, 3)
         g[:, :n_s] += sum_cres
         h = h.reshape(nf, nb, 3, nb, 3)
-        rr = roll_rows[active]
-        for s in np.flatnonzero(rr.any(axis=0)):
+        for s in roll_segs:
             ref_s = int(prob.roll_ref[s])
-            wr = ROLL_WEIGHT * np.where(rr[:, s], np.maximum(scale[active, s], 1e-6), 0.0)
-            for axis in range(3):
-                yi = R[:, s, :, axis]
-                yr = R[:, ref_s, :, axis]
-                jac = {s: -skew(yi), ref_s: skew(yr)}
-                rho = yi - yr
-                for a, ja in jac.items():
-                    for b, jb in jac.items():
-                        h[:, a, :, b, :] += wr[:, None, None] * np.einsum("fca,fcb->fab", ja, jb)
-                    g[:, a] += wr[:, None] * np.einsum("fca,fc->fa", ja, rho)
-                # the prior's own second-order terms (it is the only residual in the direction
-                # it decides, so without them Newton converges only linearly there); only near
-                # its minimum (|R − R_ref|_F < 0.7, about 30°), where they keep the Hessian
-                # positive definite
-                near = (np.einsum("fab,fab->f", R[:, s] - R[:, ref_s], R[:, s] - R[:, ref_s])
-                        < 0.5)
-                wn = np.where(near, wr, 0.0)
-                for seg_k, vec, sign in ((s, yi, 1.0), (ref_s, yr, -1.0)):
-                    vr = np.einsum("fa,fb->fab", vec, rho)
-                    nk = sign * (0.5 * (vr + np.swapaxes(vr, -1, -2))
-                                 - np.einsum("fa,fa->f", vec, rho)[:, None, None] * np.eye(3))
-                    h[:, seg_k, :, seg_k, :] += wn[:, None, None] * nk
+            e, js = _roll_residual(R, s, ref_s, roll_w[active, s])
+            wr = prior_w[active, s]
+            jj = wr[:, None, None] * np.einsum("fa,fb->fab", js, js)
+            h[:, s, :, s, :] += jj
+            h[:, ref_s, :, ref_s, :] += jj
+            h[:, s, :, ref_s, :] -= jj
+            h[:, ref_s, :, s, :] -= jj
+            g[:, s] += (wr * e)[:, None] * js
+            g[:, ref_s] -= (wr * e)[:, None] * js
         hm = h.reshape(-1, n, n)
         diag = np.abs(np.einsum("fii->fi", hm))
         base = DAMPING * diag + 1e-12 * diag.mean(axis=1, keepdims=True) + 1e-30
@@ -284,4 +416,5 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, max_iter, t
         active = active[~((ok & small) | stuck)]
         if active.size == 0:
             break
-    return q, its
+    final, _ = evaluate(q, np.arange(q.shape[0]))
+    return q, its, final

@@ -13,6 +13,11 @@ segment's marker weight, so that it only decides the undetermined direction), an
 or none, or degenerate with no usable reference, is undetermined in that frame (NaN in the before
 state, ``determined`` False); stage 1 still starts it from its reference's orientation (or the
 nearest determined frame) and fixes it through its joints.
+
+Where the problem carries rule-based joint centres (``Problem.joint_meas``: the model's
+configuration places them in every frame, as Plug-in Gait does), each segment's rigid fit uses its
+joint centres as points too, with the weight of a marker: an upper arm with one marker (``ELB``)
+is then fixed by its shoulder and elbow centres, a forearm with a wrist bar by its elbow centre.
 """
 
 from __future__ import annotations
@@ -68,15 +73,42 @@ def reference_prior(q_ref: np.ndarray, scale: np.ndarray) -> np.ndarray:
     return ROLL_WEIGHT * scale[..., None, None] * np.swapaxes(quat_to_matrix(q_ref), -1, -2)
 
 
+def segment_points(prob: Problem, both_sides: bool = True
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each segment's fitting points: its markers, then its rule-based joint centres where the
+    problem has them (on both segments of a joint, or on the parent only: one observation per
+    joint). Returns body (S, K', 3), meas (F, S, K', 3) and weight (F, S, K')."""
+    jm = prob.joint_meas
+    if jm is None or not np.isfinite(jm).any():
+        return prob.body, prob.meas, prob.weight
+    n_f, n_s, k = prob.weight.shape
+    ends = [[] for _ in range(n_s)]  # (joint, body coordinates) per segment
+    for j in range(len(prob.parent)):
+        if np.isfinite(jm[:, j, 0]).any():
+            ends[int(prob.parent[j])].append((j, prob.l_parent[j]))
+            if both_sides:
+                ends[int(prob.child[j])].append((j, prob.l_child[j]))
+    extra = max(len(e) for e in ends)
+    body = np.concatenate([prob.body, np.zeros((n_s, extra, 3))], axis=1)
+    meas = np.concatenate([prob.meas, np.full((n_f, n_s, extra, 3), np.nan)], axis=2)
+    for s, lst in enumerate(ends):
+        for m, (j, a) in enumerate(lst):
+            body[s, k + m] = a
+            meas[:, s, k + m] = jm[:, j]
+    weight = np.isfinite(meas).all(axis=-1).astype(float)
+    weight[:, :, :k] = prob.weight
+    return body, meas, weight
+
+
 def independent_fit(prob: Problem) -> IndependentFit:
     """Per-segment q-method with the CM from the same rigid fit (batched over frames)."""
-    w = prob.weight
+    body, meas, w = segment_points(prob)
     tot = w.sum(axis=-1)
     safe = np.where(tot > 0, tot, 1.0)
-    bz = np.where(w[..., None] > 0, prob.meas, 0.0)
-    abar = np.einsum("fsk,ski->fsi", w, prob.body) / safe[..., None]
+    bz = np.where(w[..., None] > 0, meas, 0.0)
+    abar = np.einsum("fsk,ski->fsi", w, body) / safe[..., None]
     bbar = np.einsum("fsk,fski->fsi", w, bz) / safe[..., None]
-    ac = np.where(w[..., None] > 0, prob.body[None] - abar[:, :, None], 0.0)
+    ac = np.where(w[..., None] > 0, body[None] - abar[:, :, None], 0.0)
     bc = np.where(w[..., None] > 0, bz - bbar[:, :, None], 0.0)
     bmat = attitude_profile(ac, bc, w)
     n_valid = (w > 0).sum(axis=-1)

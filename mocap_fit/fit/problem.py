@@ -4,7 +4,9 @@ Conventions: segment order is the model's; arrays are (frames, segments, ...). M
 per segment to the largest marker count: ``body`` (S, K, 3) body coordinates relative to the CM,
 ``meas`` (F, S, K, 3) lab positions (NaN where missing or padding) and ``weight`` (F, S, K), 0
 where missing or padding. Joints: ``parent``/``child`` indices (J,), ``l_parent``/``l_child``
-(J, 3) the paper's L_ij and L_ji.
+(J, 3) the paper's L_ij and L_ji. ``joint_meas`` (F, J, 3), where the model's configuration can
+place them, holds the joint centres given by its rules in every frame (Plug-in Gait's way of
+locating a segment whose markers alone cannot); NaN where a rule's inputs are absent.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ class Problem:
     colours: list[np.ndarray]  # segment index sets of a two-colouring of the tree
     unused_markers: list[str]
     missing_markers: list[str]  # model markers the trial does not have
+    joint_meas: np.ndarray | None = None  # (F, J, 3) rule-based joint centres, NaN if unknown
 
     @property
     def n_frames(self) -> int:
@@ -63,8 +66,11 @@ def incidence(prob: Problem, n_cols: int | None = None) -> tuple[np.ndarray, np.
     return ip, ic
 
 
-def build_problem(model: BodyModel, trial: Trial) -> Problem:
-    """Match a model's markers to a trial (by label, or bare name of ``Subject:Marker``)."""
+def build_problem(model: BodyModel, trial: Trial, joint_meas: np.ndarray | None = None
+                  ) -> Problem:
+    """Match a model's markers to a trial (by label, or bare name of ``Subject:Marker``).
+
+    ``joint_meas``: optional (F, J, 3) joint centres from the configuration's rules."""
     index = trial.index()
     names = model.names
     kmax = max(max((len(s.markers) for s in model.segments), default=1), 1)
@@ -108,5 +114,6 @@ def build_problem(model: BodyModel, trial: Trial) -> Problem:
                    child=child, l_parent=np.stack([j.in_parent for j in model.joints]),
                    l_child=np.stack([j.in_child for j in model.joints]),
                    joint_names=[j.name for j in model.joints], roll_ref=roll, rate=trial.rate,
-                   colours=colours, unused_markers=unused, missing_markers=missing)
+                   colours=colours, unused_markers=unused, missing_markers=missing,
+                   joint_meas=joint_meas)
     return prob

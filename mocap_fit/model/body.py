@@ -15,7 +15,10 @@ inertia tensor is about the segment CM, in the segment frame (kg m²).
                  "in_parent": [x, y, z], "in_child": [x, y, z]}, ...]}
 
 Optional per-segment key: ``"roll_reference"`` (a segment whose orientation fixes this segment's
-roll about its long axis when its markers cannot, e.g. a hand with one marker).
+roll about its long axis when its markers cannot, e.g. a hand with one marker). Optional top-level
+keys: ``"config"`` (the marker-set configuration the model was calibrated with, a shipped name or a
+path) and ``"measurements"`` (the subject measurements used, SI units): with them the fit can place
+the configuration's joint centres in every frame of a trial, as Plug-in Gait does.
 """
 
 from __future__ import annotations
@@ -72,6 +75,8 @@ class BodyModel:
     segments: list[Segment]
     joints: list[Joint]
     notes: list[str] = field(default_factory=list)
+    config: str | None = None  # the marker-set configuration of the calibration
+    measurements: dict[str, float] = field(default_factory=dict)  # subject measurements, SI
 
     # -- lookups ------------------------------------------------------------------------------
     @property
@@ -109,6 +114,9 @@ class BodyModel:
             "joints": [{"name": j.name, "parent": j.parent, "child": j.child,
                         "in_parent": np.asarray(j.in_parent).tolist(),
                         "in_child": np.asarray(j.in_child).tolist()} for j in self.joints],
+            **({"config": self.config} if self.config else {}),
+            **({"measurements": {k: float(v) for k, v in self.measurements.items()}}
+               if self.measurements else {}),
         }
 
     def to_json(self, path: str | Path | None = None) -> str:
@@ -190,7 +198,19 @@ class BodyModel:
                         in_parent=vec(need(j, "in_parent", "a joint"), f"joint {j.get('name')}"),
                         in_child=vec(need(j, "in_child", "a joint"), f"joint {j.get('name')}"))
                   for j in need(d, "joints", "the model")]
-        model = cls(sex=sex, mass=mass, height=height, segments=segments, joints=joints)
+        config = d.get("config")
+        if config is not None and not isinstance(config, str):
+            raise InputError(label, "config must be a configuration name or path")
+        meas_raw = d.get("measurements", {})
+        if not isinstance(meas_raw, dict):
+            raise InputError(label, "measurements must be an object of name: value")
+        measurements = {}
+        for k, v in meas_raw.items():
+            if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+                raise InputError(label, f"measurement {k} must be a finite number, not {v!r}")
+            measurements[str(k)] = float(v)
+        model = cls(sex=sex, mass=mass, height=height, segments=segments, joints=joints,
+                    config=config, measurements=measurements)
         model.validate(label)
         return model
 

@@ -226,8 +226,10 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         joints.append(Joint(name=jname, parent=p, child=c, in_parent=vals[0], in_child=vals[1]))
     rules = sorted({f"{k}: {v}" for k, v in lm.used_rule.items() if k in cfg.topology})
     notes.append("joint-centre rules used: " + "; ".join(rules))
+    measurements = {k: float(v) for k, v in sub.items()
+                    if isinstance(v, int | float) and np.isfinite(v)}
     model = BodyModel(sex=sex, mass=mass, height=height, segments=segments, joints=joints,
-                      notes=notes)
+                      notes=notes, config=cfg.ident, measurements=measurements)
     model.validate(src)
     return (model, poses) if return_poses else model
 

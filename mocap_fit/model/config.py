@@ -16,7 +16,13 @@ Rules
 - ``chord`` (Plug-in Gait, Kadaba 1990): the joint centre P lies in the plane of the joint marker
   I (``marker``), the proximal joint centre J (``proximal``) and the wand marker K (``plane``), at
   distance (width + marker diameter) / 2 from I, with (J - P) ⟂ (I - P), on the side of the line
-  IJ away from K.
+  IJ away from K. With ``plane_normal = [A, B]`` in place of ``plane``, K is I + unit((A - I) x
+  (B - I)): Plug-in Gait's elbow, whose centre lies off the plane of the shoulder centre, the
+  elbow marker and the wrist (the arm's plane), along the flexion axis normal to it; NaN where
+  the limb is within ``min_angle_deg`` (15) of straight, where that plane is lost.
+- ``normal_offset``: ``marker`` + d * unit((a1 - a0) x (b1 - b0)) for ``normal_of = [[a0, a1],
+  [b0, b1]]``, d as for ``offset``: Plug-in Gait's wrist centre, offset from the wrist bar's
+  midpoint normal to the bar and to the forearm's axis by (wrist width + marker diameter) / 2.
 - ``davis`` (Davis 1991, as in Plug-in Gait) and ``harrington`` (Harrington 2007; the full form
   with leg length, else the pelvis-width-only form of pyCGM2 / Sangeux 2015): hip joint centres
   from LASI, RASI and MPSI (formulas in deleva.md).
@@ -68,6 +74,7 @@ class Config:
     topology: dict[str, tuple[str, str]]
     defaults: dict[str, float] = field(default_factory=dict)
     root: str = "trunk"
+    ident: str | None = None  # how to load it again: a shipped name, or the file's path
 
 
 def _rules(value, where, path) -> list[dict]:
@@ -86,7 +93,9 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
     if name_or_path is None:
         name_or_path = DEFAULT_CONFIG
     path = Path(name_or_path)
+    ident = str(path.resolve())
     if not path.suffix and not path.exists():
+        ident = str(name_or_path)
         path = CONFIG_DIR / f"{name_or_path}.toml"
     if not path.is_file():
         raise InputError(path, "no such configuration file")
@@ -129,7 +138,7 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
                           for k, v in data.get("points", {}).items()},
                   joints=joints, segments=segs, topology=topology,
                   defaults={k: float(v) for k, v in data.get("defaults", {}).items()},
-                  root=roots[0])
+                  root=roots[0], ident=ident)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,14 +207,22 @@ class Landmarks:
             self._stack.append(name)
             try:
                 missing = []
+                value = None
                 for rule in rules:
                     try:
-                        value = RULES[rule["rule"]](self, rule)
-                        self.used_rule[name] = rule["rule"]
-                        break
+                        v = RULES[rule["rule"]](self, rule)
                     except _Missing as exc:
                         missing.append(str(exc))
-                else:
+                        continue
+                    if value is None:
+                        value = v
+                        self.used_rule[name] = rule["rule"]
+                    else:  # frames the earlier rules leave undefined
+                        gap = ~np.isfinite(value).all(axis=-1)
+                        value = np.where(gap[..., None], v, value)
+                    if np.isfinite(value).all(axis=-1).all():
+                        break
+                if value is None:
                     alts = list(dict.fromkeys(missing))
                     raise _Missing(f"{name} (needs {' or '.join(alts)})")
             finally:
@@ -231,14 +248,25 @@ def _rule_mean(lm: Landmarks, r):
     return np.mean(pts, axis=0)
 
 
-def _rule_offset(lm: Landmarks, r):
-    base = lm.get(r["marker"])
-    a, b = (lm.get(n) for n in r["axis"])
+def _distance(lm: Landmarks, r) -> float:
     d = r["distance"]
     dist = (float(d) if isinstance(d, int | float) else lm.measure(d)) * float(r.get("factor", 1))
     if r.get("add_marker_radius"):
         dist += 0.5 * lm.measure("MarkerDiameter")
-    return base + dist * _unit(b - a)
+    return dist
+
+
+def _rule_offset(lm: Landmarks, r):
+    base = lm.get(r["marker"])
+    a, b = (lm.get(n) for n in r["axis"])
+    return base + _distance(lm, r) * _unit(b - a)
+
+
+def _rule_normal_offset(lm: Landmarks, r):
+    base = lm.get(r["marker"])
+    (a0, a1), (b0, b1) = r["normal_of"]
+    n = np.cross(lm.get(a1) - lm.get(a0), lm.get(b1) - lm.get(b0))
+    return base + _distance(lm, r) * _unit(n)
 
 
 def chord(i: np.ndarray, j: np.ndarray, k: np.ndarray, dist: float) -> np.ndarray:
@@ -256,7 +284,16 @@ def chord(i: np.ndarray, j: np.ndarray, k: np.ndarray, dist: float) -> np.ndarra
 
 def _rule_chord(lm: Landmarks, r):
     i = lm.get(r["marker"])
-    k = lm.get(r["plane"])
+    if "plane_normal" in r:
+        a, b = (lm.get(n) for n in r["plane_normal"])
+        n = np.cross(a - i, b - i)
+        # the plane is lost as the limb straightens: no centre within 15° of straight
+        sin_ab = np.linalg.norm(n, axis=-1) / (np.linalg.norm(a - i, axis=-1)
+                                               * np.linalg.norm(b - i, axis=-1))
+        k = i + _unit(n)
+        k[~(sin_ab >= np.sin(np.radians(float(r.get("min_angle_deg", 15.0)))))] = np.nan
+    else:
+        k = lm.get(r["plane"])
     width = lm.measure(r["width"])
     j = lm.get(r["proximal"])
     return chord(i, j, k, 0.5 * (width + lm.measure("MarkerDiameter")))
@@ -331,8 +368,25 @@ def _rule_extend(lm: Landmarks, r):
 
 
 RULES = {"marker": _rule_marker, "midpoint": _rule_mean, "centroid": _rule_mean,
-         "offset": _rule_offset, "chord": _rule_chord, "davis": _rule_davis,
+         "offset": _rule_offset, "normal_offset": _rule_normal_offset, "chord": _rule_chord,
+         "davis": _rule_davis,
          "harrington": _rule_harrington, "extend": _rule_extend, "normal": _rule_normal}
+
+
+def joint_centres(trial: Trial, config: Config, joints: list[str], subject: dict,
+                  sex: str = "male") -> np.ndarray:
+    """(frames, J, 3) joint centres of a trial by the configuration's rules, m; NaN for a joint
+    whose rule inputs are absent (in that frame, or in the whole trial)."""
+    lm = Landmarks(trial, config, subject, sex)
+    out = np.full((trial.n_frames, len(joints), 3), np.nan)
+    for j, name in enumerate(joints):
+        if name not in config.joints:
+            continue
+        try:
+            out[:, j] = lm.get(name)
+        except _Missing:
+            continue
+    return out
 
 
 def segment_axes(lm: Landmarks, spec: SegmentSpec) -> np.ndarray:

@@ -34,6 +34,52 @@ def _shade_phases(ax, res) -> None:
             ax.axvspan(t[p.start], t[p.stop - 1], color=PHASE_COLOURS[p.kind], lw=0, zorder=0)
 
 
+def _shade_weak(ax, res, k: int) -> None:
+    """Grey bands where segment k's orientation is weakly determined."""
+    if res.determination is None:
+        return
+    from mocap_fit.inspect import intervals
+
+    t = res.time
+    for a, b in intervals(~res.determined()[:, k]):
+        ax.axvspan(t[a], t[max(b - 1, a)] + 0.5 / res.trial.rate, color="#999999", alpha=0.35,
+                   lw=0, zorder=0)
+
+
+def plot_determination(res, path: Path) -> None:
+    """λ_min per segment (log scale), the weak threshold, weak stretches shaded."""
+    from mocap_fit.fit.determination import WEAK_M2
+
+    t = res.time
+    names = res.problem.names
+    n = len(names)
+    cols = 4 if n > 6 else n
+    rows = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.2 * rows + 0.8), sharex=True,
+                             sharey=True, squeeze=False, constrained_layout=True)
+    for k, name in enumerate(names):
+        ax = axes[k // cols][k % cols]
+        _shade_phases(ax, res)
+        _shade_weak(ax, res, k)
+        lam = np.maximum(res.determination[:, k], 1e-12)
+        ax.semilogy(t, lam, color="#1f77b4", lw=1.2)
+        ax.axhline(WEAK_M2, color="#d62728", lw=0.8, ls="--")
+        pct = 100.0 * res.determined()[:, k].mean()
+        roll = " (roll from reference)" if res.roll_prior[:, k].any() else ""
+        ax.set_title(f"{name}: {pct:.0f} % determined{roll}", fontsize=8)
+        ax.grid(True, alpha=0.3)
+        if k % cols == 0:
+            ax.set_ylabel("λ_min (m²)")
+    for k in range(n, rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    fig.suptitle(_title(res, "how well each orientation is determined (dashed: weak below; "
+                             "grey: weak stretches)"), fontsize=11)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def _title(res, what: str) -> str:
     name = Path(str(res.trial.source)).name if res.trial.source else "trial"
     return f"{name}: {what} ({res.method} method)"
@@ -121,6 +167,7 @@ def plot_marker_residuals(res, path: Path, before=None, after=None) -> None:
                 warnings.simplefilter("ignore", RuntimeWarning)
                 b = np.sqrt(np.nanmean(before["marker"][:, k] ** 2, axis=-1)) * 1000
                 a = np.sqrt(np.nanmean(after["marker"][:, k] ** 2, axis=-1)) * 1000
+        _shade_weak(ax, res, k)
         ax.plot(t, b, color="#d62728", lw=1.0, label="before")
         ax.plot(t, a, color="#1f77b4", lw=1.3, label="after")
         ax.set_title(f"{name}: RMS {np.nanmean(a):.1f} mm", fontsize=9)
@@ -144,3 +191,5 @@ def write_plots(res, folder: Path) -> None:
     plot_joint_gaps(res, folder / "joint_gaps.png", before, after)
     plot_momentum_errors(res, folder / "momentum_errors.png", before, after)
     plot_marker_residuals(res, folder / "marker_residuals.png", before, after)
+    if res.determination is not None:
+        plot_determination(res, folder / "determination.png")

@@ -7,6 +7,9 @@
   Lref_y,Lref_z,Hx,Hy,Hz,Href_x,Href_y,Href_z,P_before,P_after,L_before,L_after,H_before,H_after
 - ``markers_fit.csv``: the readers' wide CSV of the fitted marker positions (m)
 - ``<stem>_fit.trc``: fitted markers plus joint centres, mm, for OpenSim
+- ``determination.csv``: frame,time,segment,determination_m2,roll_from_reference,determined
+  (λ_min of the segment's block of the stage-1 normal equations, m²; see
+  :mod:`mocap_fit.fit.determination`)
 
 Empty cells are NaN (a quantity that does not exist in that frame).
 """
@@ -91,12 +94,27 @@ def momentum_frame(res, before_res=None, after_res=None) -> pd.DataFrame:
     return pd.DataFrame(data)[MOMENTUM_COLUMNS]
 
 
+DETERMINATION_COLUMNS = ["frame", "time", "segment", "determination_m2", "roll_from_reference",
+                         "determined"]
+
+
+def determination_frame(res) -> pd.DataFrame:
+    cols = {"determination_m2": res.determination,
+            "roll_from_reference": res.roll_prior.astype(int),
+            "determined": res.determined().astype(int)}
+    return _long(res.frames, res.time, res.problem.names, "segment",
+                 cols)[DETERMINATION_COLUMNS]
+
+
 def write_tables(res, out: Path, stem: str) -> None:
     """Write the CSV and TRC files into ``out`` (a fresh temporary folder)."""
     rb, ra = res.residuals(res.before), res.residuals(res.after)
     kinematics_frame(res).to_csv(out / "kinematics.csv", index=False, float_format="%.17g")
     joints_frame(res, rb, ra).to_csv(out / "joints.csv", index=False, float_format="%.17g")
     momentum_frame(res, rb, ra).to_csv(out / "momentum.csv", index=False, float_format="%.17g")
+    if res.determination is not None:
+        determination_frame(res).to_csv(out / "determination.csv", index=False,
+                                        float_format="%.17g")
     labels, pos = res.fitted_markers()
     tr = res.trial
     (out / "markers_fit.csv").write_text(wide_csv_text(labels, pos, tr.rate, tr.first_frame))
