@@ -165,6 +165,8 @@ def calibrate(static, config, mass, height, sex, subject, output, force, quiet, 
 def parse_flight(values: tuple[str, ...]) -> list[tuple[float, float]]:
     out = []
     for item in values:
+        if item.strip().lower() == "auto":
+            continue
         a, sep, b = item.partition(":")
         try:
             if not sep:
@@ -217,6 +219,13 @@ def format_summary(s: dict, out) -> str:
              f"{s['runtime_s']:.2f} s ({s['frames_per_s']:.0f} frames/s)",
              f"  {'':<18} {'before':>14} {'after':>14}"]
     lines += [f"  {name:<18} {f(b[k], u):>14} {f(a[k], u):>14}" for name, k, u in rows]
+    fl = [p for p in s.get("phases", []) if p["kind"] == "flight"]
+    lines.append("  flight: " + (", ".join(f"{p['start_s']:.3f}-{p['end_s']:.3f} s" for p in fl)
+                                 if fl else "none"))
+    refs = s.get("reference_intervals", [])
+    lines.append("  CM/momentum reference: " + (", ".join(
+        f"{r['start_s']:.3f}-{r['end_s']:.3f} s ({r['kind']})" for r in refs) if refs else "none")
+        + f"; g = {s.get('gravity_m_s2', 9.80665):g} m/s²")
     return "\n".join(lines)
 
 
@@ -233,9 +242,12 @@ def format_summary(s: dict, out) -> str:
               show_default=True, help="exact: constraints met exactly; paper: Lee et al.'s "
                                       "penalty iterations.")
 @click.option("--flight", multiple=True, metavar="T0:T1",
-              help="A flight interval in seconds (repeatable).")
+              help="A flight interval in seconds (repeatable); default 'auto': flight where no "
+                   "plate is loaded and no foot is on the floor, found from the markers.")
 @click.option("--phases", type=click.Choice(["auto", "none"]), default="auto", show_default=True,
               help="auto: phases from force plates or --flight; none: no CM/momentum constraint.")
+@click.option("--gravity", type=float, default=None, metavar="G",
+              help="Local g, m/s² (default: the configuration's, else 9.80665).")
 @click.option("--metric", type=click.Choice(["identity", "kinetic"]), default="identity",
               show_default=True, help="Stage-2 metric of the exact method.")
 @click.option("--out", "out_dir", type=click.Path(), help="Output folder "
@@ -249,7 +261,7 @@ def format_summary(s: dict, out) -> str:
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def fit(trial, config, model_path, static, mass, height, sex, subject, method, flight, phases,
-        metric, out_dir, force, no_rrd, no_plots, view, strict, quiet, debug):
+        gravity, metric, out_dir, force, no_rrd, no_plots, view, strict, quiet, debug):
     """Fit TRIAL (C3D, CSV or TRC) and write tables, plots and a Rerun recording."""
     from pathlib import Path
 
@@ -269,7 +281,7 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, method, f
         res = fit_trial(trial, model=model_path, static=static, config=config, mass=mass,
                         height=height, sex=sex, subject=parse_subject(subject), method=method,
                         flight=parse_flight(flight), phases=phases, metric=metric,
-                        progress=progress)
+                        gravity=gravity, progress=progress)
         progress("writing", str(out))
         res.save(out, rrd=not no_rrd, plots=not no_plots, force=force)
     finally:

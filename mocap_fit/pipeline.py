@@ -41,7 +41,7 @@ from mocap_fit.fit.kinematics import (
 )
 from mocap_fit.fit.problem import Problem, build_problem
 from mocap_fit.fit.quaternion import quat_to_matrix
-from mocap_fit.fit.reference import Phase, com_reference
+from mocap_fit.fit.reference import G0, Phase, com_reference
 from mocap_fit.fit.stage1 import Schedule, algo_p
 from mocap_fit.fit.stage2 import (
     VelocitySchedule,
@@ -95,7 +95,8 @@ class FitResult:
     before_valid: np.ndarray | None = None  # (F, S) determined in the independent fit
     determination: np.ndarray | None = None  # (F, S) λ_min of the normal-equation block, m²
     roll_prior: np.ndarray | None = None  # (F, S) roll taken from the roll reference
-    gravity: float = 9.80665
+    gravity: float = G0
+    reference_intervals: list = field(default_factory=list)  # [(start, stop, kind)]
 
     def determined(self) -> np.ndarray:
         """(F, S) orientation determined by the data (λ_min ≥ WEAK_M2) or by the roll rule."""
@@ -173,6 +174,8 @@ class FitResult:
             "phases": [{"kind": p.kind, "start_s": float(t[p.start]),
                         "end_s": float(t[p.stop - 1])} for p in self.phases],
             "reference": self.reference_source,
+            "reference_intervals": [{"kind": k, "start_s": float(t[a]), "end_s": float(t[b - 1])}
+                                    for a, b, k in self.reference_intervals],
             "before": block(self.before), "after": block(self.after),
             "gravity_m_s2": self.gravity,
             "determination": self.determination_summary(),
@@ -217,6 +220,49 @@ def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subje
     return calibrate(trial, config, mass=mass, height=height, sex=sex, subject=subject)
 
 
+BLEND_S = 0.25
+
+
+def blended_cm_target(ref_com: np.ndarray, valid: np.ndarray, free_com: np.ndarray, rate: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The CM stage 1 holds: the reference where it applies; elsewhere the unconstrained
+    jointed fit's CM plus the reference's offset from it, interpolated between referenced
+    intervals and faded out (cosine, ``BLEND_S`` s) beyond the outermost ones. Without it the
+    body would jump at an interval's ends by the offset (up to the 3 cm the reference may depart
+    from the markers). Returns the target (F, 3) and where it is held (F,)."""
+    n = len(valid)
+    idx = np.arange(n)
+    good = np.flatnonzero(valid & np.isfinite(free_com).all(axis=1))
+    if good.size == 0:
+        return ref_com, valid
+    bias = ref_com[good] - free_com[good]
+    b = np.stack([np.interp(idx, good, bias[:, a]) for a in range(3)], axis=1)
+    dist = np.where(idx < good[0], good[0] - idx, np.where(idx > good[-1], idx - good[-1], 0))
+    span = BLEND_S * rate
+    w = np.where(dist < span, 0.5 * (1.0 + np.cos(np.pi * dist / span)), 0.0)
+    on = (w > 0) & np.isfinite(free_com).all(axis=1)
+    target = np.where(valid[:, None], ref_com, free_com + w[:, None] * b)
+    return target, on | valid
+
+
+def _gravity(gravity, config, model: BodyModel) -> float:
+    """--gravity, else the configuration's ``gravity``, else 9.80665 m/s²."""
+    if gravity is None:
+        from mocap_fit.model.config import Config, load_config
+
+        source = config if config is not None else model.config
+        try:
+            cfg = (source if isinstance(source, Config) else load_config(source)
+                   ) if source is not None else None
+        except InputError:
+            cfg = None
+        gravity = cfg.gravity if cfg is not None and cfg.gravity is not None else G0
+    g = float(gravity)
+    if not (np.isfinite(g) and 9.7 <= g <= 9.9):
+        raise InputError("--gravity", f"must be a local g in m/s² between 9.7 and 9.9, not {g}")
+    return g
+
+
 def rule_joint_centres(trial: Trial, model: BodyModel, config, subject: dict | None,
                        warns: list[str]) -> np.ndarray | None:
     """The model's joint centres in every frame by its configuration's rules (``config``, else
@@ -242,7 +288,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
               static: str | Path | Trial | None = None, config=None, mass: float | None = None,
               height: float | None = None, sex: str | None = None, subject: dict | None = None,
               method: str = "exact", flight: list[tuple[float, float]] | None = None,
-              phases: str = "auto", metric: str = "identity",
+              phases: str = "auto", metric: str = "identity", gravity: float | None = None,
               schedule: Schedule | None = None, velocity_schedule: VelocitySchedule | None = None,
               progress=None) -> FitResult:
     """Fit a trial: the independent fit, stage 1 and stage 2.
@@ -257,6 +303,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     flight : explicit flight intervals in seconds [(t0, t1), ...]
     phases : "auto" (from force plates or ``flight``) or "none" (no CM/momentum constraint)
     metric : stage-2 metric of the exact method, "identity" or "kinetic"
+    gravity : local g, m/s² (default: the configuration's ``gravity``, else 9.80665)
     progress : callable(stage: str, detail: str) or None
 
     Examples
@@ -292,11 +339,13 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     if prob.missing_markers:
         warns.append("model markers missing from the trial: " + ", ".join(prob.missing_markers))
     say("independent fit", f"{tr.n_frames} frames")
+    g = _gravity(gravity, config, mdl)
+    feet = [prob.meas[:, s] for s, name in enumerate(prob.names) if name.startswith("foot")]
     ind = independent_fit(prob)
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore", RuntimeWarning)
         raw = com(prob, ind.r_init)  # the hands of Plug-in Gait have a CM, not a full pose
-    ref = com_reference(tr, raw, prob.total_mass, flight, phases)
+    ref = com_reference(tr, raw, prob.total_mass, flight, phases, feet, g)
     pre = None
     if method == "exact" and ref.valid.any():
         # the exact method fits the reference's initial conditions to the CM of an exactly
@@ -304,7 +353,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         # fit's (a segment flipped by an occlusion no longer biases the whole trajectory)
         say("reference", "jointed fit for the CM reference")
         pre = exact_stage1(prob, None, None, init=ind)
-        ref = com_reference(tr, com(prob, pre.r), prob.total_mass, flight, phases)
+        ref = com_reference(tr, com(prob, pre.r), prob.total_mass, flight, phases, feet, g)
     warns += ref.notes
     und = ~ind.determined
     if und.any():
@@ -322,7 +371,11 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         iterations["stage1_self_per_weighting"] = s1.iterations
     else:
         say("stage 1", "exact (Newton on the joint chain)")
-        s1 = exact_stage1(prob, ref.com, ref.valid, init=ind, q0=None if pre is None else pre.q)
+        if pre is not None and ref.valid.any():
+            target, on = blended_cm_target(ref.com, ref.valid, com(prob, pre.r), tr.rate)
+        else:
+            target, on = ref.com, ref.valid
+        s1 = exact_stage1(prob, target, on, init=ind, q0=None if pre is None else pre.q)
         q1, r1 = s1.q, s1.r
         iterations["stage1_newton"] = s1.iterations
     R1 = quat_to_matrix(q1)
@@ -365,4 +418,5 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                      ref_valid=ref.valid.copy(), ref_L=mref.L, ref_H=mref.H,
                      mom_valid=mref.valid, phases=ref.phases, reference_source=ref.source,
                      iterations=iterations, runtime_s=runtime, warnings=warns,
-                     before_valid=ind.determined, determination=det, roll_prior=roll_prior)
+                     before_valid=ind.determined, determination=det, roll_prior=roll_prior,
+                     gravity=g, reference_intervals=list(ref.intervals))

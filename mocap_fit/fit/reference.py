@@ -2,31 +2,41 @@
 
 Phases
 ------
-- From force plates (``phases="auto"``): contact while the summed vertical GRF of all plates is at
-  least ``CONTACT_THRESHOLD_N`` (50 N), flight otherwise.
-- Given explicitly: ``flight`` intervals in seconds; the rest of the trial is then contact when the
-  trial has plates, and unconstrained ("none") when it has not.
-- ``phases="none"``, or a trial with neither plates nor flight intervals: no CM constraint (only
-  the integrity constraints apply; the summary says so).
+Every frame is ``flight`` or ``contact`` (measured or not); ``none`` only with
+``phases="none"``.
+
+- Flight is where the plates (if any) read less than ``CONTACT_THRESHOLD_N`` (50 N) in total *and*
+  no foot is on a support, judged from the foot markers (:func:`foot_contacts`): a marker is on
+  the floor where it is within ``FLOOR_TOL_M`` of its standing height above the floor (the
+  plates' surface, else z = 0) and slower than ``CONTACT_SPEED`` m/s, or where it stays still
+  (below ``STILL_SPEED`` m/s over ``STILL_S`` s: a foot on a raised platform). A walk therefore
+  has no flight: a foot on the floor outside the plates is contact, not flight.
+- Explicit ``flight`` intervals (seconds, ``--flight T0:T1``) override the detection.
+- Phases shorter than ``MIN_PHASE_S`` (and 3 frames) are merged into their neighbours, so that a
+  single frame under a threshold makes no phase.
 
 Reference
 ---------
-- With force plates: r_c*'' = (Σ GRF)/M + g over the whole plate-covered span (in flight Σ GRF = 0,
-  so the acceleration is g there), integrated twice (trapezoid rule at the analog rate, sampled at
-  the frame times); the initial position and velocity are fitted by least squares to the raw
-  whole-body CM.
-- Flight without plates: one parabola per flight interval, acceleration g, initial conditions fitted
-  by least squares to the raw CM.
-- A reference that disagrees with the raw CM by more than ``MAX_RMS_M`` (RMS; e.g. a foot on the
-  floor outside the plates) is dropped with a warning: a wrong constraint is worse than none.
+The CM and momentum reference applies on every interval where all contacts are measured: flight,
+or contact in which every foot on a support is over a loaded plate (``measured``). Each such
+interval of at least ``MIN_REFERENCE_FRAMES`` frames has its own constants:
 
-Angular momentum reference (for stage 2): in flight a constant H* fitted by least squares to the
-raw H; with plates H*(t) = H*(0) + ∫ M_ext dt, M_ext = Σ (COP − r_c) × GRF + free moment
-(integrated at the analog rate), with H*(0) fitted likewise.
+- r_c*'' = (Σ GRF)/M + g (g alone in flight), integrated twice at the analog rate (trapezoid) and
+  sampled at the frames; per interval the initial position and velocity are fitted by least
+  squares to the raw whole-body CM. Without plates a flight interval is a parabola.
+- An interval whose reference departs from the raw CM by more than ``MAX_RMS_M`` (RMS) is dropped
+  with a note: a wrong constraint is worse than none.
+- The angular-momentum reference (stage 2) uses the same analog-rate wrench
+  (:attr:`Reference.wrench`): H*(t) = H*_k + ∫ M_ext dt with one constant per interval (constant
+  H* in flight).
+
+g is a parameter (``gravity``, m/s², default ``G0`` = 9.80665): labs know their local value
+(9.78-9.83).
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,9 +44,22 @@ import numpy as np
 from mocap_fit.inspect import intervals
 from mocap_fit.trial import Trial
 
-G = np.array([0.0, 0.0, -9.80665])
+G0 = 9.80665
+G = np.array([0.0, 0.0, -G0])
 CONTACT_THRESHOLD_N = 50.0
 MAX_RMS_M = 0.03
+FLOOR_TOL_M = 0.03
+CONTACT_SPEED = 1.0
+STILL_SPEED = 0.15
+STILL_S = 0.1
+MAX_STANDING_HEIGHT_M = 0.12
+MIN_PHASE_S = 0.03
+MIN_REFERENCE_FRAMES = 5
+PLATE_MARGIN_M = 0.02
+
+
+def gravity_vector(g: float = G0) -> np.ndarray:
+    return np.array([0.0, 0.0, -float(g)])
 
 
 @dataclass
@@ -59,6 +82,9 @@ class Reference:
     grf: np.ndarray | None = None  # (F, 3) summed GRF, N
     moment_cop: np.ndarray | None = None  # (F, 3) Σ COP × GRF + free moment about the lab origin
     plates: list | None = None  # the trial's force plates (analog-rate data for the integrals)
+    intervals: list = field(default_factory=list)  # [(start, stop, "flight" | "plates")]
+    wrench: tuple | None = None  # (ratio, F (m, 3), Σ COP × F + free (m, 3)) at the analog rate
+    gravity: float = G0
 
 
 def cumtrapz(y: np.ndarray, dt: float) -> np.ndarray:
@@ -66,10 +92,6 @@ def cumtrapz(y: np.ndarray, dt: float) -> np.ndarray:
     out = np.zeros_like(y)
     out[1:] = np.cumsum(0.5 * (y[1:] + y[:-1]) * dt, axis=0)
     return out
-
-
-def _segments_of(mask: np.ndarray) -> list[tuple[int, int]]:
-    return intervals(mask)
 
 
 def plate_totals(trial: Trial) -> tuple[np.ndarray, np.ndarray] | None:
@@ -87,114 +109,203 @@ def plate_totals(trial: Trial) -> tuple[np.ndarray, np.ndarray] | None:
     return f, m
 
 
-def make_phases(trial: Trial, flight: list[tuple[float, float]] | None, phases: str
-                ) -> tuple[list[Phase], np.ndarray, str]:
-    """Phases and a per-frame kind array ("flight", "contact", "none")."""
+def foot_contacts(trial: Trial, feet: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per foot and frame: on a support (F, n_feet), and every supporting marker over a loaded
+    plate (F, n_feet). ``feet``: the foot segments' marker trajectories, each (F, K, 3)."""
     n = trial.n_frames
-    kind = np.full(n, "none", dtype=object)
+    if not feet:
+        return np.zeros((n, 0), dtype=bool), np.zeros((n, 0), dtype=bool)
+    plates = trial.force_plates
+    floor = float(np.mean([p.corners[:, 2].mean() for p in plates])) if plates else 0.0
+    win = max(1, int(round(STILL_S * trial.rate)))
+    on, measured = np.zeros((n, len(feet)), dtype=bool), np.ones((n, len(feet)), dtype=bool)
+    for i, x in enumerate(feet):
+        z = x[..., 2]
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            if np.isfinite(z).any(axis=0).any():
+                h0 = np.clip(np.nanpercentile(np.where(np.isfinite(z), z, np.nan), 2, axis=0)
+                             - floor, 0.0, MAX_STANDING_HEIGHT_M)
+            else:
+                h0 = np.zeros(z.shape[1])
+            speed = np.full(z.shape, np.inf)
+            if n > 1:
+                d = np.linalg.norm(np.gradient(x, axis=0), axis=-1) * trial.rate
+                speed = np.where(np.isfinite(d), d, np.inf)
+            low = (z - floor < h0 + FLOOR_TOL_M) & (speed < CONTACT_SPEED)
+            pad = np.pad(speed, ((win, win), (0, 0)), mode="edge")
+            slid = np.lib.stride_tricks.sliding_window_view(pad, 2 * win + 1, axis=0)
+            still = slid.max(axis=-1) < STILL_SPEED
+        touch = low | still  # (F, K)
+        on[:, i] = touch.any(axis=1)
+        over = np.zeros(z.shape, dtype=bool)
+        for p in plates:
+            lo, hi = p.corners[:, :2].min(axis=0), p.corners[:, :2].max(axis=0)
+            inside = ((x[..., 0] >= lo[0] - PLATE_MARGIN_M) & (x[..., 0] <= hi[0] + PLATE_MARGIN_M)
+                      & (x[..., 1] >= lo[1] - PLATE_MARGIN_M)
+                      & (x[..., 1] <= hi[1] + PLATE_MARGIN_M))
+            over |= inside & p.loaded()[:n, None]
+        measured[:, i] = ~(touch & ~over).any(axis=1)
+    return on, measured
+
+
+def _min_duration(kind: np.ndarray, min_len: int) -> np.ndarray:
+    """Merge runs shorter than ``min_len`` frames into their neighbours (iteratively, shortest
+    first), so that no phase is shorter."""
+    kind = kind.copy()
+    while True:
+        runs = [(a, b) for a, b in _runs(kind)]
+        short = [(b - a, a, b) for a, b in runs if b - a < min_len]
+        if not short or len(runs) == 1:
+            return kind
+        _, a, b = min(short)
+        left = kind[a - 1] if a > 0 else None
+        right = kind[b] if b < len(kind) else None
+        kind[a:b] = left if left is not None else right
+
+
+def _runs(kind: np.ndarray) -> list[tuple[int, int]]:
+    if len(kind) == 0:
+        return []
+    edges = np.flatnonzero(kind[1:] != kind[:-1]) + 1
+    starts = np.concatenate([[0], edges])
+    stops = np.concatenate([edges, [len(kind)]])
+    return list(zip(starts.tolist(), stops.tolist(), strict=True))
+
+
+def make_phases(trial: Trial, flight: list[tuple[float, float]] | None, phases: str,
+                feet: list[np.ndarray] | None = None
+                ) -> tuple[list[Phase], np.ndarray, np.ndarray]:
+    """Phases, a per-frame kind array ("flight", "contact", "none") and the frames where every
+    contact is measured (flight, or every supporting foot over a loaded plate)."""
+    n = trial.n_frames
     t = trial.time
     if phases == "none":
-        return [Phase("none", 0, n)], kind, "none"
+        return [Phase("none", 0, n)], np.full(n, "none", dtype=object), np.zeros(n, dtype=bool)
     totals = plate_totals(trial)
+    on, over = foot_contacts(trial, feet or [])
     if flight:
-        if totals is not None:
-            kind[:] = "contact"
+        in_flight = np.zeros(n, dtype=bool)
         for a, b in flight:
-            kind[(t >= a - 1e-9) & (t <= b + 1e-9)] = "flight"
-        source = "plates" if totals is not None else "flight"
-    elif totals is not None:
-        loaded = totals[0][:, 2] >= CONTACT_THRESHOLD_N
-        kind[:] = np.where(loaded, "contact", "flight")
-        source = "plates"
+            in_flight |= (t >= a - 1e-9) & (t <= b + 1e-9)
     else:
-        return [Phase("none", 0, n)], kind, "none"
-    out = []
-    for k in ("flight", "contact", "none"):
-        for a, b in _segments_of(kind == k):
-            out.append(Phase(k, a, b))
-    out.sort(key=lambda p: p.start)
-    return out, kind, source
+        unloaded = (totals[0][:, 2] < CONTACT_THRESHOLD_N) if totals is not None else \
+            np.ones(n, dtype=bool)
+        in_flight = unloaded & ~on.any(axis=1) if on.shape[1] else \
+            (unloaded if totals is not None else np.zeros(n, dtype=bool))
+    kind = np.where(in_flight, "flight", "contact").astype(object)
+    if not flight:
+        kind = _min_duration(kind, max(3, int(np.ceil(MIN_PHASE_S * trial.rate))))
+    if totals is not None and on.shape[1]:
+        measured_contact = over.all(axis=1) & (totals[0][:, 2] >= CONTACT_THRESHOLD_N)
+    elif totals is not None:
+        measured_contact = totals[0][:, 2] >= CONTACT_THRESHOLD_N
+    else:
+        measured_contact = np.zeros(n, dtype=bool)
+    measured = (kind == "flight") | ((kind == "contact") & measured_contact)
+    out = [Phase(str(kind[a]), a, b) for a, b in _runs(kind)]
+    return out, kind, measured
 
 
 def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
-                  flight: list[tuple[float, float]] | None = None, phases: str = "auto"
-                  ) -> Reference:
+                  flight: list[tuple[float, float]] | None = None, phases: str = "auto",
+                  feet: list[np.ndarray] | None = None, gravity: float = G0) -> Reference:
     """The CM reference trajectory for a trial, given the raw whole-body CM (F, 3)."""
     n = trial.n_frames
     t = trial.time
-    plist, kind, source = make_phases(trial, flight, phases)
+    g = gravity_vector(gravity)
+    plist, kind, measured = make_phases(trial, flight, phases, feet)
     com = np.full((n, 3), np.nan)
     vel = np.full((n, 3), np.nan)
     valid = np.zeros(n, dtype=bool)
     notes: list[str] = []
     ok_raw = np.isfinite(raw_com).all(axis=1)
     totals = plate_totals(trial)
-    if source == "none":
-        notes.append("no force plates and no flight phase: only the joint (integrity) constraints "
-                     "apply, no CM or momentum constraint")
-        return Reference(com, vel, valid, plist, "none", notes)
-    if source == "plates":
-        v_part, p_part = _plate_integrals(trial, mass, kind)
-        span = np.ones(n, dtype=bool)
-        fitted = _fit_initial(t, p_part, raw_com, ok_raw & span)
-        if fitted is None:
-            notes.append("too few frames with a complete body to fit the CM trajectory's initial "
-                         "conditions: no CM or momentum constraint")
+    source = "none"
+    ref_intervals: list[tuple[int, int, str]] = []
+    wrench = _analog_wrench(trial, kind) if totals is not None else None
+    if phases != "none":
+        if totals is not None:
+            v_part, p_part = _plate_integrals(trial, mass, kind, g, wrench)
         else:
-            r0, v0 = fitted
-            com = r0 + v0 * t[:, None] + p_part
-            vel = v0 + v_part
-            valid[:] = True
-    else:
-        for ph in plist:
-            if ph.kind != "flight":
+            v_part = g * t[:, None]
+            p_part = 0.5 * g * t[:, None] ** 2
+        for a, b in intervals(measured):
+            if b - a < MIN_REFERENCE_FRAMES:
                 continue
-            sl = slice(ph.start, ph.stop)
-            tt = t[sl] - t[ph.start]
-            p_part = 0.5 * G * tt[:, None] ** 2
-            fitted = _fit_initial(tt, p_part, raw_com[sl], ok_raw[sl])
+            sl = slice(a, b)
+            what = "flight" if (kind[sl] == "flight").all() else "plates"
+            fitted = _fit_initial(t[sl], p_part[sl], raw_com[sl], ok_raw[sl])
+            span = f"{t[a]:.3f}-{t[b - 1]:.3f} s"
             if fitted is None:
-                notes.append(f"flight {t[ph.start]:.3f}-{t[ph.stop - 1]:.3f} s: too few frames "
-                             "with a complete body to fit the parabola; not constrained")
+                notes.append(f"{span}: too few frames with a complete body to fit the CM "
+                             "reference's constants; not constrained")
                 continue
             r0, v0 = fitted
-            com[sl] = r0 + v0 * tt[:, None] + p_part
-            vel[sl] = v0 + G * tt[:, None]
-            valid[sl] = True
-    if valid.any():
-        d = np.linalg.norm(com - raw_com, axis=1)
-        rms = float(np.sqrt(np.nanmean(d[valid & ok_raw] ** 2))) if (valid & ok_raw).any() else 0
-        if rms > MAX_RMS_M:
-            notes.append(f"the raw CM departs from the force-implied trajectory by {rms * 1000:.0f}"
-                         " mm RMS (a contact outside the plates?): CM and momentum constraints "
-                         "not applied")
-            valid[:] = False
-    ref = Reference(com, vel, valid, plist, source, notes)
+            c = r0 + v0 * t[sl, None] + p_part[sl]
+            d = np.linalg.norm(c - raw_com[sl], axis=1)[ok_raw[sl]]
+            rms = float(np.sqrt(np.mean(d**2))) if d.size else 0.0
+            if rms > MAX_RMS_M:
+                notes.append(f"{span}: the raw CM departs from the force-implied trajectory by "
+                             f"{rms * 1000:.0f} mm RMS (a contact not measured?): no CM or "
+                             "momentum constraint there")
+                continue
+            com[sl], vel[sl], valid[sl] = c, v0 + v_part[sl], True
+            ref_intervals.append((a, b, what))
+        if ref_intervals:
+            source = "plates" if totals is not None else "flight"
+        elif totals is None and not (kind == "flight").any():
+            notes.append("no force plates and no flight phase: only the joint (integrity) "
+                         "constraints apply, no CM or momentum constraint")
+        elif not notes:
+            notes.append("no interval in which every contact is measured: only the joint "
+                         "(integrity) constraints apply")
+    ref = Reference(com, vel, valid, plist, source, notes, intervals=ref_intervals,
+                    wrench=wrench, gravity=float(gravity))
     if totals is not None:
         ref.grf, ref.moment_cop = totals
         ref.plates = trial.force_plates
     return ref
 
 
-def _plate_integrals(trial: Trial, mass: float, kind: np.ndarray):
-    """∫ and ∬ of (Σ GRF)/M + g, integrated at the analog rate (trapezoid) where the plates'
-    samples cover the trial, and taken at the frame times; else at the point rate."""
+def _analog_wrench(trial: Trial, kind: np.ndarray):
+    """(ratio, ΣF (m, 3), Σ COP × F + free moment (m, 3)) at the analog rate over the trial's
+    frames, zero in flight samples; None where the plates' analog samples do not cover it."""
     n = trial.n_frames
     plates = trial.force_plates
     ratio = int(round(plates[0].analog_rate / trial.rate)) if plates else 0
-    if ratio >= 1 and all(len(p.force) >= (n - 1) * ratio + 1 for p in plates):
-        m = (n - 1) * ratio + 1
-        f = sum(p.force[:m] for p in plates)
-        acc = f / mass + G
-        flight_a = np.repeat(kind == "flight", ratio)[:m]
-        acc[flight_a] = G
+    m = (n - 1) * ratio + 1
+    if ratio < 1 or any(len(p.force) < m for p in plates):
+        return None
+    f = np.zeros((m, 3))
+    mo = np.zeros((m, 3))
+    for p in plates:
+        fp = p.force[:m]
+        loaded = np.isfinite(p.cop[:m]).all(axis=1)
+        cop = np.where(loaded[:, None], p.cop[:m], 0.0)
+        fl = np.where(loaded[:, None], fp, 0.0)
+        f += fp
+        mo += np.cross(cop, fl) + p.free_moment[:m]
+    flight_a = np.repeat(kind == "flight", ratio)[:m]
+    f[flight_a] = 0.0
+    mo[flight_a] = 0.0
+    return ratio, f, mo
+
+
+def _plate_integrals(trial: Trial, mass: float, kind: np.ndarray, g: np.ndarray, wrench):
+    """∫ and ∬ of (Σ GRF)/M + g from the analog-rate wrench (trapezoid), taken at the frame
+    times; at the point rate where the analog samples do not cover the trial."""
+    if wrench is not None:
+        ratio, f, _ = wrench
+        acc = f / mass + g
         dta = 1.0 / (trial.rate * ratio)
         v = cumtrapz(acc, dta)
         pos = cumtrapz(v, dta)
+        n = trial.n_frames
         return v[::ratio][:n], pos[::ratio][:n]
     totals = plate_totals(trial)
-    acc = totals[0] / mass + G
-    acc[kind == "flight"] = G
+    acc = totals[0] / mass + g
+    acc[kind == "flight"] = g
     dt = 1.0 / trial.rate
     v = cumtrapz(acc, dt)
     return v, cumtrapz(v, dt)

@@ -93,7 +93,8 @@ class MomentumReference:
 
 def momentum_reference(prob: Problem, ref: Reference, R, r, w, v, rate: float
                        ) -> MomentumReference:
-    """L* = M v_c* and H* (constant in each flight phase; with plates H*(0) + ∫ M_ext dt)."""
+    """L* = M v_c* and H*: per referenced interval, H*_k + ∫ M_ext dt (constant in flight),
+    H*_k fitted by least squares to the raw H (reference.py, "Reference")."""
     n_f = R.shape[0]
     mass = prob.total_mass
     lref = mass * ref.vel
@@ -102,49 +103,38 @@ def momentum_reference(prob: Problem, ref: Reference, R, r, w, v, rate: float
     valid = ref.valid.copy()
     notes: list[str] = []
     ok = valid & np.isfinite(h_raw).all(axis=1)
-    if ref.source == "plates" and ref.grf is not None:
+    integ = np.zeros((n_f, 3))
+    if ref.grf is not None:
         # M_ext about the CM: Σ (COP − r_c) × GRF + free = Σ COP × GRF + free − r_c × Σ GRF
         rc = np.where(np.isfinite(ref.com), ref.com, com(prob, r))
         integ = _moment_integral_analog(ref, rc, rate)
         if integ is None:
             m_ext = ref.moment_cop - np.cross(rc, ref.grf)
+            m_ext[~np.isfinite(m_ext)] = 0.0
             integ = cumtrapz(m_ext, 1.0 / rate)
-        if ok.any():
-            h0 = np.mean(h_raw[ok] - integ[ok], axis=0)
-            href = h0 + integ
-    else:
-        for a, b in intervals(valid):
-            sl = slice(a, b)
-            good = ok[sl]
-            if good.any():
-                href[sl] = np.mean(h_raw[sl][good], axis=0)
+    spans = [(a, b) for a, b, _ in ref.intervals] if ref.intervals else intervals(valid)
+    for a, b in spans:
+        sl = slice(a, b)
+        good = ok[sl]
+        if good.any():
+            href[sl] = np.mean(h_raw[sl][good] - integ[sl][good], axis=0) + integ[sl]
     valid = valid & np.isfinite(href).all(axis=1)
     return MomentumReference(L=lref, H=href, valid=valid, notes=notes)
 
 
 def _moment_integral_analog(ref: Reference, rc: np.ndarray, rate: float) -> np.ndarray | None:
-    """∫ M_ext dt at the analog rate (trapezoid), sampled at the frames, or None without the
-    analog-rate plate data; r_c between frames by a cubic spline of the CM reference."""
+    """∫ M_ext dt at the analog rate (trapezoid) from the same wrench as the CM reference,
+    sampled at the frames, or None without it; r_c between frames by a cubic spline."""
     from scipy.interpolate import CubicSpline
 
-    plates = getattr(ref, "plates", None)
-    if not plates:
+    if ref.wrench is None:
         return None
+    ratio, f, mo = ref.wrench
     n = rc.shape[0]
-    ratio = int(round(plates[0].analog_rate / rate))
-    m = (n - 1) * ratio + 1
-    if ratio < 1 or any(len(p.force) < m for p in plates):
-        return None
+    m = f.shape[0]
     ta = np.arange(m) / (rate * ratio)
     rca = CubicSpline(np.arange(n) / rate, rc, axis=0)(ta)
-    mom = np.zeros((m, 3))
-    for p in plates:
-        f = p.force[:m]
-        cop = np.nan_to_num(p.cop[:m])
-        loaded = np.isfinite(p.cop[:m]).all(axis=1)
-        arm = np.where(loaded[:, None], cop - rca, 0.0)
-        mom += np.cross(arm, np.where(loaded[:, None], f, 0.0)) + p.free_moment[:m]
-    return cumtrapz(mom, 1.0 / (rate * ratio))[::ratio][:n]
+    return cumtrapz(mo - np.cross(rca, f), 1.0 / (rate * ratio))[::ratio][:n]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -22,7 +22,36 @@ from mocap_fit.trial import Trial
 
 LENGTH_UNITS = {"mm": 1e-3, "millimeters": 1e-3, "millimetres": 1e-3, "cm": 1e-2, "m": 1.0,
                 "meters": 1.0, "metres": 1.0}
+_LONG_UNITS = {"millimeters": 1e-3, "millimetres": 1e-3, "centimeters": 1e-2, "centimetres": 1e-2,
+               "meters": 1.0, "metres": 1.0}
+
+
+def length_unit_scale(value) -> float | None:
+    """Metres per unit of a POINT:UNITS value as files store it, or None if unknown.
+
+    Accepts any case, surrounding blanks and NULs, a one-element array (``['mm']``), the short
+    forms mm, cm, m, and the long forms (millimeters, millimetres, centimeters, meters, metres)
+    and their truncations to a parameter's dimension (``mete``, ``milli``, ``centim``); a bare
+    ``m`` is metres."""
+    if value is not None and not isinstance(value, str):
+        items = [str(v) for v in np.ravel(np.asarray(value, dtype=object))]
+        items = [v for v in items if v.strip(" \x00")]
+        if len(items) != 1:
+            return None
+        value = items[0]
+    u = (value or "").strip(" \x00").lower().rstrip(".")
+    if not u:
+        return None
+    if u in LENGTH_UNITS:
+        return LENGTH_UNITS[u]
+    hits = {scale for name, scale in _LONG_UNITS.items() if len(u) >= 2 and name.startswith(u)}
+    return hits.pop() if len(hits) == 1 else None
 MODEL_OUTPUT_GROUPS = ("ANGLES", "FORCES", "MOMENTS", "POWERS", "SCALARS", "REACTIONS")
+
+
+def zero_warning(n_samples: int, n_markers: int) -> str:
+    return (f"{n_samples} marker samples of {n_markers} markers stored as exactly (0, 0, 0) "
+            "read as missing (how several systems write a gap)")
 
 
 def read_raw_c3d(path: Path) -> RawC3D:
@@ -159,13 +188,13 @@ def _load_c3d(path: str | Path, vertical: str = "auto") -> Trial:
         raise InputError(path, "the C3D file holds zero frames")
     if not (raw.point_rate > 0 and np.isfinite(raw.point_rate)):
         raise InputError(path, f"invalid point rate {raw.point_rate}")
-    unit = str(raw.get("POINT:UNITS", "") or "").strip()
-    if not unit:
+    unit = raw.get("POINT:UNITS", "")
+    blank = not [v for v in _strings(unit) if v.strip(" \x00")] if unit is not None else True
+    if blank:
         warns.append("POINT:UNITS is empty; millimetres assumed (the C3D default)")
         scale = 1e-3
         unit_name = "mm"
-    elif unit.lower() in LENGTH_UNITS:
-        scale = LENGTH_UNITS[unit.lower()]
+    elif (scale := length_unit_scale(unit)) is not None:
         unit_name = {1e-3: "mm", 1e-2: "cm", 1.0: "m"}[scale]
     else:
         raise InputError(path, f"unknown POINT:UNITS {unit!r} (expected mm, cm or m)")
@@ -173,6 +202,8 @@ def _load_c3d(path: str | Path, vertical: str = "auto") -> Trial:
     labels_all = _labels(raw, n_points)
     xyz = raw.points[..., :3].astype(np.float64)
     missing = (raw.points[..., 3] < 0) | ~np.isfinite(xyz).all(axis=-1)
+    zeros = ~missing & (xyz == 0.0).all(axis=-1)
+    missing |= zeros
     xyz = np.where(missing[..., None], np.nan, xyz)
 
     outputs = set()
@@ -182,6 +213,9 @@ def _load_c3d(path: str | Path, vertical: str = "auto") -> Trial:
     model_outputs = {lab: xyz[:, i] for i, lab in enumerate(labels_all) if not is_marker[i]}
     labels = [lab for lab, m in zip(labels_all, is_marker, strict=True) if m]
     markers = xyz[:, is_marker] * scale
+    n_zero = int(zeros[:, is_marker].sum())
+    if n_zero:
+        warns.append(zero_warning(n_zero, int(zeros[:, is_marker].any(axis=0).sum())))
     labels, dup = make_unique(labels)
     warns += dup
 

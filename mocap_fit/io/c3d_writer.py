@@ -68,7 +68,8 @@ def _entry(name: str, gid: int, value, desc: str):
     return name.upper(), gid, body + struct.pack("<B", len(d)) + d
 
 
-def write_c3d(path: str | Path, trial: Trial, plates: list[dict] | None = None) -> None:
+def write_c3d(path: str | Path, trial: Trial, plates: list[dict] | None = None,
+              point_units: str | list[str] = "mm") -> None:
     """Write a trial as C3D.
 
     Parameters
@@ -79,7 +80,14 @@ def write_c3d(path: str | Path, trial: Trial, plates: list[dict] | None = None) 
         ``analog_rate``; an integer multiple of the point rate).
     plates : list of dicts with ``corners`` (4, 3) m, ``origin`` (3,) m and ``channels`` (six
         1-based analog channel numbers Fx, Fy, Fz, Mx, My, Mz), written as type-2 plates.
+    point_units : POINT:UNITS as written (any spelling :func:`length_unit_scale` reads, or a
+        list of one string); the points are stored in that unit.
     """
+    from mocap_fit.io.c3d_reader import length_unit_scale
+
+    unit_scale = length_unit_scale(point_units)
+    if unit_scale is None:
+        raise ValueError(f"unknown point unit {point_units!r}")
     path = Path(path)
     n_frames, n_points = trial.markers.shape[:2]
     n_an = trial.analog.shape[1] if trial.analog.size else 0
@@ -91,7 +99,7 @@ def write_c3d(path: str | Path, trial: Trial, plates: list[dict] | None = None) 
     p.add(point, "RATE", np.float32(trial.rate))
     p.add(point, "FRAMES", np.int16(min(n_frames, 32767)))
     p.add(point, "DATA_START", np.int16(0))  # set below, once the parameter size is known
-    p.add(point, "UNITS", "mm")
+    p.add(point, "UNITS", point_units)
     p.add(point, "LABELS", list(trial.labels) or [""])
     p.add(point, "DESCRIPTIONS", [""] * max(n_points, 1))
     p.add(point, "X_SCREEN", "+X")
@@ -138,7 +146,7 @@ def write_c3d(path: str | Path, trial: Trial, plates: list[dict] | None = None) 
                      -0.1)
     struct.pack_into("<hhf", header, 16, data_start, ratio, trial.rate)
 
-    xyz = trial.markers * 1000.0
+    xyz = trial.markers / unit_scale
     missing = ~np.isfinite(xyz).all(axis=-1)
     pts = np.zeros((n_frames, n_points, 4), dtype="<f4")
     pts[..., :3] = np.where(missing[..., None], 0.0, xyz)

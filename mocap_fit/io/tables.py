@@ -23,16 +23,16 @@ from pathlib import Path
 import numpy as np
 
 from mocap_fit.errors import InputError
-from mocap_fit.io.c3d_reader import LENGTH_UNITS, make_unique
+from mocap_fit.io.c3d_reader import LENGTH_UNITS, length_unit_scale, make_unique, zero_warning
 from mocap_fit.io.vertical import Y_UP_TO_Z_UP, to_z_up
 from mocap_fit.trial import Trial
 
 
 def _unit_scale(path, unit: str) -> float:
-    u = unit.strip().lower()
-    if u not in LENGTH_UNITS:
+    scale = length_unit_scale(unit)
+    if scale is None:
         raise InputError(path, f"unknown length unit {unit!r} (expected mm, cm or m)")
-    return LENGTH_UNITS[u]
+    return scale
 
 
 def _float_table(path, rows: list[list[str]], ncol: int) -> np.ndarray:
@@ -59,6 +59,10 @@ def _make_trial(path, labels, xyz_m, rate, first_frame, stored, vertical, warns)
     if xyz_m.shape[0] == 0:
         raise InputError(path, "the file holds zero frames")
     labels, dup = make_unique([lab.strip() for lab in labels])
+    zeros = (xyz_m == 0.0).all(axis=-1)
+    if zeros.any():
+        xyz_m = np.where(zeros[..., None], np.nan, xyz_m)
+        dup = dup + [zero_warning(int(zeros.sum()), int(zeros.any(axis=0).sum()))]
     trial = Trial(labels=labels, rate=float(rate), markers=xyz_m, first_frame=int(first_frame),
                   source=Path(path), units_stored=stored, warnings=list(warns) + dup)
     return to_z_up(trial, vertical)

@@ -75,6 +75,7 @@ class Config:
     defaults: dict[str, float] = field(default_factory=dict)
     root: str = "trunk"
     ident: str | None = None  # how to load it again: a shipped name, or the file's path
+    gravity: float | None = None  # local g, m/s² (top-level ``gravity``), else the default
 
 
 def _rules(value, where, path) -> list[dict]:
@@ -138,7 +139,16 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
                           for k, v in data.get("points", {}).items()},
                   joints=joints, segments=segs, topology=topology,
                   defaults={k: float(v) for k, v in data.get("defaults", {}).items()},
-                  root=roots[0], ident=ident)
+                  root=roots[0], ident=ident, gravity=_gravity_value(data, path))
+
+
+def _gravity_value(data: dict, path) -> float | None:
+    g = data.get("gravity")
+    if g is None:
+        return None
+    if isinstance(g, bool) or not isinstance(g, int | float) or not 9.7 <= float(g) <= 9.9:
+        raise InputError(path, f"gravity must be a local g in m/s² between 9.7 and 9.9, not {g!r}")
+    return float(g)
 
 
 # ---------------------------------------------------------------------------------------------
