@@ -128,3 +128,45 @@ def test_y_up_file_is_rotated_to_z_up():
     # the rotation (x, y, z) -> (x, -z, y)
     assert np.allclose(trial.markers[..., 2], as_z.markers[..., 1], equal_nan=True)
     assert np.allclose(trial.markers[..., 1], -as_z.markers[..., 2], equal_nan=True)
+
+
+UNIT_SPELLINGS = [("mm", 1e-3), ("MM", 1e-3), (" mm ", 1e-3), ("millimeters", 1e-3),
+                  ("Millimetres", 1e-3), ("milli", 1e-3), ("cm", 1e-2), ("centim", 1e-2),
+                  ("m", 1.0), ("mete", 1.0), ("meters", 1.0), ("metres", 1.0), (["mm"], 1e-3),
+                  (["m"], 1.0)]
+
+
+@pytest.mark.parametrize("spelling,scale", UNIT_SPELLINGS)
+def test_point_units_spellings_against_ezc3d(tmp_path, spelling, scale):
+    """Every POINT:UNITS spelling ezc3d or BTK reads: ours (m) equal ezc3d's stored numbers
+    times the unit."""
+    import ezc3d
+
+    from mocap_fit.io.c3d_writer import write_c3d
+    from mocap_fit.trial import Trial
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1.0, 2.0, (20, 3, 3))
+    path = tmp_path / "u.c3d"
+    write_c3d(path, Trial(labels=["A", "B", "C"], rate=100.0, markers=x), point_units=spelling)
+    ours = load_trial(path)
+    ez = ezc3d.c3d(str(path))["data"]["points"][:3]  # (3, points, frames), as stored
+    assert np.allclose(ours.markers, np.transpose(ez, (2, 1, 0)) * scale, rtol=0, atol=1e-9)
+    assert np.allclose(ours.markers, x, atol=2e-3 * max(scale, 1e-3))
+
+
+def test_zeros_are_missing_in_c3d_and_csv(tmp_path):
+    from mocap_fit.io.c3d_writer import write_c3d
+    from mocap_fit.io.tables import write_wide_csv
+    from mocap_fit.trial import Trial
+
+    x = np.ones((10, 2, 3))
+    x[3:6, 1] = 0.0  # three samples written as (0, 0, 0), the way several systems mark a gap
+    for path in (tmp_path / "z.c3d", tmp_path / "z.csv"):
+        if path.suffix == ".c3d":
+            write_c3d(path, Trial(labels=["A", "B"], rate=100.0, markers=x))
+        else:
+            write_wide_csv(path, ["A", "B"], x, 100.0)
+        t = load_trial(path)
+        assert np.isnan(t.markers[3:6, 1]).all() and np.isfinite(t.markers[:3]).all()
+        assert any("3 marker samples" in w and "(0, 0, 0)" in w for w in t.warnings)

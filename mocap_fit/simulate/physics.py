@@ -192,8 +192,9 @@ def integrate_flight(body: Body, motion: JointMotion, t: np.ndarray, q0: np.ndar
 
 def flight(body: Body, duration: float = 0.8, rate: float = 200.0, seed: int = 0,
            com0=(0.0, 0.0, 1.2), vel0=(0.8, 0.0, 3.0), spin=(0.0, 6.0, 0.0),
-           tuck: float = 1.0) -> Truth14:
-    """A free flight: a somersault (initial root rate ``spin``, rad/s, root frame) with a tuck."""
+           tuck: float = 1.0, gravity: float | None = None) -> Truth14:
+    """A free flight: a somersault (initial root rate ``spin``, rad/s, root frame) with a tuck,
+    under g = ``gravity`` m/s² (default 9.80665)."""
     t = np.arange(int(round(duration * rate)) + 1) / rate
     motion = _tuck_motion(body, seed, duration, tuck)
     R0_init = np.eye(3)
@@ -201,9 +202,11 @@ def flight(body: Body, duration: float = 0.8, rate: float = 200.0, seed: int = 0
     H0 = R0_init @ (itot[0] @ np.asarray(spin, dtype=float) + hrel[0])
     q0 = matrix_to_quat(R0_init)
     qs, om = integrate_flight(body, motion, t, q0, H0)
-    rc = np.asarray(com0) + np.outer(t, vel0) + 0.5 * np.outer(t**2, G)
-    vc = np.asarray(vel0) + np.outer(t, G)
-    return _assemble(body, motion, t, quat_to_matrix(qs), om, rc, vc, np.ones(len(t)))
+    g = G if gravity is None else np.array([0.0, 0.0, -float(gravity)])
+    rc = np.asarray(com0) + np.outer(t, vel0) + 0.5 * np.outer(t**2, g)
+    vc = np.asarray(vel0) + np.outer(t, g)
+    return _assemble(body, motion, t, quat_to_matrix(qs), om, rc, vc, np.ones(len(t)),
+                     ac=np.broadcast_to(g, rc.shape).copy())
 
 
 def _tuck_motion(body: Body, seed: int, duration: float, tuck: float) -> JointMotion:

@@ -1,0 +1,136 @@
+"""Issue 11 on the shared real trials: continuity, determination, phases and references; and the
+local g on a synthetic flight."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from conftest import C3D_DIR, require_shared
+
+from mocap_fit.fit.exact1 import step_angles
+from mocap_fit.fit.reference import make_phases, plate_totals
+from mocap_fit.io import load_trial
+from mocap_fit.pipeline import fit_trial
+
+WALKS = {"pycgm": ("pycgm/Movement_trial.c3d", "pycgm/Static_trial.c3d"),
+         "btk": ("btk/PiG_Motion-FlatFoot-Full.c3d", "btk/PiG_Calibration-FlatFoot-Full.c3d")}
+TENNIS_SUBJECT = {"LeftLegLength": 0.9, "RightLegLength": 0.9, "LeftKneeWidth": 0.1,
+                  "RightKneeWidth": 0.1, "LeftAnkleWidth": 0.07, "RightAnkleWidth": 0.07,
+                  "LeftElbowWidth": 0.07, "RightElbowWidth": 0.07, "LeftWristWidth": 0.05,
+                  "RightWristWidth": 0.05}
+
+
+@pytest.fixture(scope="module")
+def walks():
+    require_shared()
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name, (trial, static) in WALKS.items():
+            out[name] = fit_trial(C3D_DIR / trial, static=C3D_DIR / static, sex="male")
+    return out
+
+
+@pytest.mark.parametrize("name", list(WALKS))
+def test_walk_is_continuous(walks, name):
+    res = walks[name]
+    steps = np.degrees(step_angles(res.after.q))
+    worst = {n: float(steps[:, s].max()) for s, n in enumerate(res.problem.names)}
+    assert max(worst.values()) < 20.0, worst  # 100-120 Hz walks
+    w = np.linalg.norm(res.after.w, axis=-1)
+    assert np.nanmax(w) <= 40.0
+
+
+@pytest.mark.parametrize("name", list(WALKS))
+def test_every_segment_determined(walks, name):
+    res = walks[name]
+    pct = res.determined().mean(axis=0)
+    assert pct.min() >= 0.95, dict(zip(res.problem.names, pct.round(3), strict=True))
+    assert res.determination.shape == res.after.q.shape[:2]
+    # the arms of the btk walk have no wands: determined through the Plug-in Gait rules
+    s = res.problem.names.index("upperarm_l")
+    assert res.determination[:, s].min() > 1e-4
+
+
+@pytest.mark.parametrize("name", list(WALKS))
+def test_walk_has_no_flight_and_a_plate_reference(walks, name):
+    res = walks[name]
+    assert not [p for p in res.phases if p.kind == "flight"]
+    assert res.reference_intervals and all(k == "plates" for _, _, k in res.reference_intervals)
+    p_after = res.residuals(res.after)["P"]
+    for a, b, _ in res.reference_intervals:
+        assert np.nanmax(p_after[a:b]) <= 1e-9
+    assert all(p.stop - p.start >= 3 for p in res.phases)
+
+
+def test_btk_arms_posture_independent_lengths(walks):
+    """The Plug-in Gait elbow (off the arm's plane) gives the same arm lengths from the static
+    and from the walk (the old offset rule gave 0.255 / 0.326 m against 0.29 / 0.29 m)."""
+    from mocap_fit.model import calibrate
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        dyn = calibrate(load_trial(C3D_DIR / WALKS["btk"][0]), None, sex="male")
+    st = walks["btk"].model
+    for seg in ("upperarm_l", "forearm_l", "upperarm_r", "forearm_r"):
+        a, b = st.segment(seg).length, dyn.segment(seg).length
+        assert abs(a - b) < 0.01, (seg, a, b)
+
+
+def test_tennis_serve_flight_found_from_markers():
+    require_shared()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(C3D_DIR / "kineticstoolkit/kinematics_tennis_serve.c3d", mass=75.0,
+                        height=1.8, sex="male", subject=TENNIS_SUBJECT)
+    t = res.time
+    fl = [(t[p.start], t[p.stop - 1]) for p in res.phases if p.kind == "flight"]
+    assert len(fl) == 5  # five serves
+    assert all(0.08 <= b - a <= 0.3 for a, b in fl), fl
+    assert [k for _, _, k in res.reference_intervals] == ["flight"] * 5
+    assert res.determined().mean(axis=0).min() >= 0.95
+    # 50 Hz, not the 100-120 Hz of the walks: the serving arm turns by up to 70° between frames
+    # (the hand moves at up to 12 m/s there, 24 cm per frame, and the independent fit shows the
+    # same steps), the right foot by 20.1° once at a landing and the tossing hand by 25.5°;
+    # every other segment stays under 20°
+    steps = np.degrees(step_angles(res.after.q))
+    names = res.problem.names
+    others = [s for s, n in enumerate(names)
+              if n not in ("upperarm_r", "forearm_r", "hand_r", "foot_r", "hand_l")]
+    assert steps[:, others].max() < 20.0
+
+
+def test_sample_jump2_phases_match_its_plates():
+    require_shared()
+    tr = load_trial(C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d")
+    feet = [np.stack([tr.marker(n) for n in (f"{s}HEE", f"{s}ANK")], axis=1) for s in "LR"]
+    phases, kind, measured = make_phases(tr, None, "auto", feet)
+    unloaded = plate_totals(tr)[0][:, 2] < 50.0
+    assert [p.kind for p in phases] == ["contact", "flight", "contact"]
+    assert np.array_equal(kind == "flight", unloaded)
+    assert measured.all()
+
+
+def test_gravity_option_fits_a_981_flight_exactly(tmp_path):
+    """A flight simulated with g = 9.81, stored in C3D (float32), fitted with --gravity 9.81."""
+    from mocap_fit.fit.quaternion import quat_to_matrix
+    from mocap_fit.io.c3d_writer import write_c3d
+    from mocap_fit.simulate import body14, physics
+    from mocap_fit.trial import Trial
+
+    body = body14.make_body(medial=True)
+    truth = physics.flight(body, duration=0.4, seed=1, gravity=9.81)
+    labels, x = body14.markers_from_poses(body.model, quat_to_matrix(truth.q), truth.r)
+    rate = 1.0 / (truth.time[1] - truth.time[0])
+    write_c3d(tmp_path / "f.c3d", Trial(labels=labels, rate=rate, markers=x))
+    errs = {}
+    for g in (9.81, None):
+        res = fit_trial(tmp_path / "f.c3d", model=body.model, flight=[(0.0, 0.4)], gravity=g)
+        c = np.einsum("n,tna->ta", res.problem.masses, res.after.r) / res.problem.total_mass
+        errs[g] = float(np.abs(c - truth.com).max())
+        if g is not None:
+            assert res.gravity == 9.81 and res.summary()["gravity_m_s2"] == 9.81
+    assert errs[9.81] < 2e-6  # float32 of positions in mm near 1-2 m: ~1e-7 m steps
+    assert errs[None] > 10 * errs[9.81]
