@@ -46,6 +46,27 @@ def _shade_weak(ax, res, k: int) -> None:
                    lw=0, zorder=0)
 
 
+def _segment_grid(n: int, **kw):
+    """A grid of n per-segment axes: (fig, axes, cols)."""
+    cols = 4 if n > 6 else n
+    rows = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.2 * rows + 0.8), sharex=True,
+                             squeeze=False, constrained_layout=True, **kw)
+    return fig, axes, cols
+
+
+def _finish_grid(fig, axes, n: int, cols: int, path: Path, title: str, size: int) -> None:
+    """Blank the unused axes, label the bottom row, title and save."""
+    rows = len(axes)
+    for k in range(n, rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    fig.suptitle(title, fontsize=size)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def plot_determination(res, path: Path) -> None:
     """λ_min per segment (log scale), the weak threshold, weak stretches shaded."""
     from mocap_fit.fit.determination import WEAK_M2
@@ -53,10 +74,7 @@ def plot_determination(res, path: Path) -> None:
     t = res.time
     names = res.problem.names
     n = len(names)
-    cols = 4 if n > 6 else n
-    rows = int(np.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.2 * rows + 0.8), sharex=True,
-                             sharey=True, squeeze=False, constrained_layout=True)
+    fig, axes, cols = _segment_grid(n, sharey=True)
     for k, name in enumerate(names):
         ax = axes[k // cols][k % cols]
         _shade_phases(ax, res)
@@ -70,14 +88,9 @@ def plot_determination(res, path: Path) -> None:
         ax.grid(True, alpha=0.3)
         if k % cols == 0:
             ax.set_ylabel("λ_min (m²)")
-    for k in range(n, rows * cols):
-        axes[k // cols][k % cols].axis("off")
-    for ax in axes[-1]:
-        ax.set_xlabel("time (s)")
-    fig.suptitle(_title(res, "how well each orientation is determined (dashed: weak below; "
-                             "grey: weak stretches)"), fontsize=11)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _finish_grid(fig, axes, n, cols, path, _title(
+        res, "how well each orientation is determined (dashed: weak below; grey: weak "
+             "stretches)"), 11)
 
 
 def _title(res, what: str) -> str:
@@ -154,10 +167,7 @@ def plot_marker_residuals(res, path: Path, before=None, after=None) -> None:
     t = res.time
     names = res.problem.names
     n = len(names)
-    cols = 4 if n > 6 else n
-    rows = int(np.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.2 * rows + 0.8), sharex=True,
-                             squeeze=False, constrained_layout=True)
+    fig, axes, cols = _segment_grid(n)
     for k, name in enumerate(names):
         ax = axes[k // cols][k % cols]
         with np.errstate(all="ignore"):
@@ -174,15 +184,9 @@ def plot_marker_residuals(res, path: Path, before=None, after=None) -> None:
         ax.grid(True, alpha=0.3)
         if k % cols == 0:
             ax.set_ylabel("marker residual (mm)")
-    for k in range(n, rows * cols):
-        axes[k // cols][k % cols].axis("off")
-    for ax in axes[-1]:
-        ax.set_xlabel("time (s)")
     axes[0][0].legend(fontsize=8)
-    fig.suptitle(_title(res, "marker residuals per segment (RMS over the segment's markers)"),
-                 fontsize=12)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _finish_grid(fig, axes, n, cols, path, _title(
+        res, "marker residuals per segment (RMS over the segment's markers)"), 12)
 
 
 def write_plots(res, folder: Path) -> None:
