@@ -11,6 +11,15 @@ batched over frames: the normal equations are assembled from per-segment sums (n
 Jacobian is stored) and solved for all frames at once. A frame leaves the iteration when its
 largest step is below ``tol`` rad.
 
+Joint-centre observations. Where the problem carries the configuration's rule-based joint centres
+(``Problem.joint_meas``), each is one more observation, with a marker's weight, on the joint's
+parent segment: Plug-in Gait's hinge information (the elbow centre off the arm's plane) then
+fixes an upper arm with one marker, whose roll the chain alone leaves to the forearm's length.
+
+Continuity. After the batched solve, :func:`follow_motion` solves every frame on either side of a
+step over ``STEP_RAD`` again from each neighbour's solution and keeps a continuous candidate that
+costs no more, so that a frame that fell into another minimum follows the motion.
+
 Roll prior. A segment whose markers lie on one line (a Plug-in Gait foot: HEE and TOE; a hand: FIN
 and the wrist) has its roll about that line fixed by nothing, or only by a joint centre a short
 lever away from the line (the foot's ankle centre, 1-3 cm off the heel-toe line): a few
