@@ -75,3 +75,12 @@ def test_debug_shows_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "mocap_fit.cli", "--debug", "inspect",
                            str(target)], capture_output=True, text=True)
     assert proc.returncode == 2 and "Traceback" in proc.stderr
+
+
+def test_python_dash_m_runs_the_cli():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "mocap_fit", "--help"], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0 and "inspect" in out.stdout
