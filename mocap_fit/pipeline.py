@@ -245,17 +245,24 @@ def blended_cm_target(ref_com: np.ndarray, valid: np.ndarray, free_com: np.ndarr
     return target, on | valid
 
 
-def _gravity(gravity, config, model: BodyModel) -> float:
+def model_config(config, model: BodyModel, warns: list[str]):
+    """The configuration of the fit (``config``, else the one the model was calibrated with),
+    loaded once, or None when neither is known or it cannot be read (with a warning)."""
+    from mocap_fit.model.config import Config, load_config
+
+    source = config if config is not None else model.config
+    if source is None or isinstance(source, Config):
+        return source
+    try:
+        return load_config(source)
+    except InputError as exc:
+        warns.append(f"configuration not used for joint-centre rules or g ({exc})")
+        return None
+
+
+def _gravity(gravity, cfg) -> float:
     """--gravity, else the configuration's ``gravity``, else 9.80665 m/s²."""
     if gravity is None:
-        from mocap_fit.model.config import Config, load_config
-
-        source = config if config is not None else model.config
-        try:
-            cfg = (source if isinstance(source, Config) else load_config(source)
-                   ) if source is not None else None
-        except InputError:
-            cfg = None
         gravity = cfg.gravity if cfg is not None and cfg.gravity is not None else G0
     g = float(gravity)
     if not (np.isfinite(g) and 9.7 <= g <= 9.9):
@@ -263,19 +270,13 @@ def _gravity(gravity, config, model: BodyModel) -> float:
     return g
 
 
-def rule_joint_centres(trial: Trial, model: BodyModel, config, subject: dict | None,
-                       warns: list[str]) -> np.ndarray | None:
-    """The model's joint centres in every frame by its configuration's rules (``config``, else
-    the one the model was calibrated with), or None when neither is known."""
-    from mocap_fit.model.config import Config, joint_centres, load_config
+def rule_joint_centres(trial: Trial, model: BodyModel, cfg, subject: dict | None
+                       ) -> np.ndarray | None:
+    """The model's joint centres in every frame by the configuration's rules, or None without a
+    configuration."""
+    from mocap_fit.model.config import joint_centres
 
-    source = config if config is not None else model.config
-    if source is None:
-        return None
-    try:
-        cfg = source if isinstance(source, Config) else load_config(source)
-    except InputError as exc:
-        warns.append(f"joint-centre rules not used ({exc})")
+    if cfg is None:
         return None
     sub = {**cfg.defaults, **trial.subject, **model.measurements}
     sub.update({k: float(v) for k, v in (subject or {}).items() if v is not None})
@@ -327,9 +328,15 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                 raise InputError("--flight", f"{a}:{b} is not an interval within the trial "
                                              f"(0 to {tr.duration:.3f} s)")
     say("model", "calibrating" if model is None else "reading the model")
+    if model is None:
+        from mocap_fit.model.config import Config, load_config
+
+        if not isinstance(config, Config):  # loaded once, for calibration and the fit
+            config = load_config(config)
     mdl = _resolve_model(tr, model, static, config, mass, height, sex, subject)
     warns = list(tr.warnings)
-    jmeas = rule_joint_centres(tr, mdl, config, subject, warns)
+    cfg = model_config(config, mdl, warns)
+    jmeas = rule_joint_centres(tr, mdl, cfg, subject)
     prob = build_problem(mdl, tr, joint_meas=jmeas)
     warns += [n for n in mdl.notes if n.startswith(("sex not given", "height not given"))]
     if prob.unused_markers:
@@ -339,7 +346,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     if prob.missing_markers:
         warns.append("model markers missing from the trial: " + ", ".join(prob.missing_markers))
     say("independent fit", f"{tr.n_frames} frames")
-    g = _gravity(gravity, config, mdl)
+    g = _gravity(gravity, cfg)
     feet = [prob.meas[:, s] for s, name in enumerate(prob.names) if name.startswith("foot")]
     ind = independent_fit(prob)
     with _warnings.catch_warnings():

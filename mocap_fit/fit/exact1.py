@@ -45,7 +45,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from mocap_fit.fit.independent import IndependentFit, independent_fit, segment_points
-from mocap_fit.fit.problem import Problem, incidence
+from mocap_fit.fit.problem import (
+    Problem,
+    incidence,
+    marker_patterns,
+    pattern_mask,
+    segment_joint_points,
+)
 from mocap_fit.fit.quaternion import canonical_sign, quat_mul, quat_normalize, quat_to_matrix, skew
 from mocap_fit.fit.stage1 import coupled_degenerate
 
@@ -60,18 +66,15 @@ def roll_axes(prob: Problem) -> tuple[np.ndarray, np.ndarray]:
 
     Computed once per segment and pattern of valid markers (see the module docstring)."""
     n_f, n_s, k = prob.weight.shape
-    ip, ic = incidence(prob)
     use = np.zeros((n_f, n_s), dtype=bool)
     wvec = np.zeros((n_f, n_s, 3))
-    bits = (prob.weight > 0).astype(np.int64) @ (1 << np.arange(k, dtype=np.int64))
+    bits = marker_patterns(prob)
     for s in range(n_s):
         if prob.roll_ref[s] < 0:
             continue
-        joints = np.array([prob.l_parent[j] for j in np.flatnonzero(ip[:, s])]
-                          + [prob.l_child[j] for j in np.flatnonzero(ic[:, s])]).reshape(-1, 3)
+        joints = segment_joint_points(prob, s)
         for pat in np.unique(bits[:, s]):
-            mask = ((int(pat) >> np.arange(k)) & 1).astype(bool)
-            pts = prob.body[s][mask]
+            pts = prob.body[s][pattern_mask(pat, k)]
             if len(pts) >= 2:
                 u, spread = _line(pts)
                 if spread:
@@ -247,10 +250,15 @@ COST_SLACK = 0.0  # a continuous candidate must cost no more than the frame's ow
 MAX_PASSES = 25
 
 
+def rotation_between(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Angle of the rotation between unit quaternions qa and qb (..., 4), rad (either sign)."""
+    d = np.abs(np.einsum("...a,...a->...", qa, qb))
+    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+
+
 def step_angles(q: np.ndarray) -> np.ndarray:
     """(F-1, S) rotation angle between consecutive frames, rad."""
-    d = np.abs(np.einsum("fsa,fsa->fs", q[1:], q[:-1]))
-    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+    return rotation_between(q[1:], q[:-1])
 
 
 def follow_motion(q: np.ndarray, cost: np.ndarray, solve) -> tuple[np.ndarray, int]:
@@ -282,8 +290,7 @@ def follow_motion(q: np.ndarray, cost: np.ndarray, solve) -> tuple[np.ndarray, i
         side = np.concatenate(sides)
         qc, cc = solve(rows, np.concatenate(seeds))
         nb = np.where(side == 0, rows - 1, rows + 1)
-        d = np.abs(np.einsum("fsa,fsa->fs", qc, q[nb]))
-        smooth = (2.0 * np.arccos(np.clip(d, 0.0, 1.0))).max(axis=1) <= STEP_RAD
+        smooth = rotation_between(qc, q[nb]).max(axis=1) <= STEP_RAD
         ok = smooth & (cc <= cost[rows] * (1.0 + COST_SLACK) + 1e-12)
         refused[rows[~ok], side[~ok]] = True
         # one candidate per frame: the cheaper where both sides offer one

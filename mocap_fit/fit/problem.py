@@ -66,6 +66,25 @@ def incidence(prob: Problem, n_cols: int | None = None) -> tuple[np.ndarray, np.
     return ip, ic
 
 
+def segment_joint_points(prob: Problem, s: int) -> np.ndarray:
+    """(n, 3) body coordinates of segment s's joint centres (as parent, then as child)."""
+    ip, ic = incidence(prob)
+    return np.array([prob.l_parent[j] for j in np.flatnonzero(ip[:, s])]
+                    + [prob.l_child[j] for j in np.flatnonzero(ic[:, s])]).reshape(-1, 3)
+
+
+def marker_patterns(prob: Problem) -> np.ndarray:
+    """(F, S) int: each frame's pattern of valid markers per segment, as a bit mask (bit m set
+    where marker m is valid), so that per-pattern work is done once, not per frame."""
+    k = prob.weight.shape[-1]
+    return (prob.weight > 0).astype(np.int64) @ (1 << np.arange(k, dtype=np.int64))
+
+
+def pattern_mask(pat: int, k: int) -> np.ndarray:
+    """(k,) bool: the valid markers of a pattern from :func:`marker_patterns`."""
+    return ((int(pat) >> np.arange(k)) & 1).astype(bool)
+
+
 def build_problem(model: BodyModel, trial: Trial, joint_meas: np.ndarray | None = None
                   ) -> Problem:
     """Match a model's markers to a trial (by label, or bare name of ``Subject:Marker``).

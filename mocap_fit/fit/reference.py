@@ -154,7 +154,7 @@ def _min_duration(kind: np.ndarray, min_len: int) -> np.ndarray:
     first), so that no phase is shorter."""
     kind = kind.copy()
     while True:
-        runs = [(a, b) for a, b in _runs(kind)]
+        runs = _runs(kind)
         short = [(b - a, a, b) for a, b in runs if b - a < min_len]
         if not short or len(runs) == 1:
             return kind

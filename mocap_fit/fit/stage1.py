@@ -33,7 +33,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocap_fit.fit.independent import IndependentFit, independent_fit, reference_prior
-from mocap_fit.fit.problem import Problem, incidence
+from mocap_fit.fit.problem import (
+    Problem,
+    incidence,
+    marker_patterns,
+    pattern_mask,
+    segment_joint_points,
+)
 from mocap_fit.fit.quaternion import degenerate, q_method, quat_to_matrix, quest_step
 
 
@@ -73,17 +79,15 @@ def coupled_degenerate(prob: Problem) -> np.ndarray:
 
     Computed once per distinct pattern of valid markers (not per frame)."""
     n_frames, n_s, k = prob.weight.shape
-    ip, ic = incidence(prob)
     out = np.zeros((n_frames, n_s), dtype=bool)
-    bits = (prob.weight > 0).astype(np.int64) @ (1 << np.arange(k, dtype=np.int64))
+    bits = marker_patterns(prob)
     for s in range(n_s):
-        joints = [prob.l_parent[j] for j in np.flatnonzero(ip[:, s])] + \
-                 [prob.l_child[j] for j in np.flatnonzero(ic[:, s])]
+        joints = segment_joint_points(prob, s)
         pats, inv = np.unique(bits[:, s], return_inverse=True)
         vecs, ws = [], []
         for pat in pats:
-            mask = ((int(pat) >> np.arange(k)) & 1).astype(float)
-            vecs.append(np.concatenate([prob.body[s], np.array(joints).reshape(-1, 3)]))
+            mask = pattern_mask(pat, k).astype(float)
+            vecs.append(np.concatenate([prob.body[s], joints]))
             ws.append(np.concatenate([mask, np.ones(len(joints))]))
         deg = degenerate(np.array(vecs), np.array(ws))
         out[:, s] = deg[inv]
