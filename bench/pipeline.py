@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 from mocap_fit.fit.exact1 import exact_stage1  # noqa: E402
 from mocap_fit.fit.kinematics import com  # noqa: E402
 from mocap_fit.fit.problem import build_problem  # noqa: E402
-from mocap_fit.fit.quaternion import quat_to_matrix  # noqa: E402
+from mocap_fit.geometry.quaternion import quat_to_matrix  # noqa: E402
 from mocap_fit.fit.reference import Reference  # noqa: E402
 from mocap_fit.fit.stage2 import (algo_v, differentiate, exact_stage2,  # noqa: E402
                                   momentum_reference)

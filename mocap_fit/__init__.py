@@ -2,13 +2,21 @@
 
 The pipeline: :mod:`mocap_fit.io` (trials) -> :mod:`mocap_fit.model` (de Leva body model,
 calibration) -> :mod:`mocap_fit.fit` (independent fit, stage 1, stage 2) ->
-:mod:`mocap_fit.report` (tables, plots, Rerun). :func:`fit_trial` runs it on one trial.
+:mod:`mocap_fit.report` (tables, plots, Rerun). :func:`fit_trial` runs it on one trial;
+:func:`load_result` reads a finished fit back.
 """
+
+import logging as _logging
 
 from mocap_fit.errors import InputError, MocapFitError
 
+# Warnings about a trial or a fit (also kept in FitResult.warnings) go to the "mocap_fit" logger;
+# a library stays silent unless its user configures logging. The CLI prints them on stderr.
+_logging.getLogger("mocap_fit").addHandler(_logging.NullHandler())
+
 __version__ = "0.1.0"
-__all__ = ["fit_trial", "FitResult", "InputError", "MocapFitError", "__version__"]
+__all__ = ["fit_trial", "FitResult", "load_result", "LoadedResult", "InputError",
+           "MocapFitError", "__version__"]
 
 
 def __getattr__(name):
@@ -16,4 +24,8 @@ def __getattr__(name):
         from mocap_fit import pipeline
 
         return getattr(pipeline, name)
+    if name in ("load_result", "LoadedResult"):
+        from mocap_fit.report import load
+
+        return getattr(load, name)
     raise AttributeError(name)

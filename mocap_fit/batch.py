@@ -87,8 +87,9 @@ def run_job(job: Job) -> dict:
         opts = dict(job.options)
         rrd = opts.pop("rrd", True)
         plots = opts.pop("plots", True)
+        fmt = opts.pop("fmt", "csv")
         res = fit_trial(job.trial, **opts)
-        res.save(job.out, rrd=rrd, plots=plots, force=True)
+        res.save(job.out, rrd=rrd, plots=plots, force=True, fmt=fmt)
         s = res.summary()
         row["frames"] = s["frames"]
         row["warnings"] = len(s["warnings"])
@@ -159,10 +160,14 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
 
 
 def _bar(total: int, enabled: bool):
+    """The batch's progress bar on stderr, only when stderr is a terminal (a redirected log gets
+    no carriage-return frames)."""
+    import sys
+
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="trial", disable=not enabled, desc="mocap-fit batch",
-                leave=False)
+    return tqdm(total=total, unit="trial", disable=not (enabled and sys.stderr.isatty()),
+                desc="mocap-fit batch", leave=False, file=sys.stderr)
 
 
 def _run_local(todo: list[Job], n_jobs: int, progress: bool) -> list[dict]:

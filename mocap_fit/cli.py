@@ -7,9 +7,11 @@ Bad input prints one line on stderr (file and problem) and no traceback unless `
 from __future__ import annotations
 
 import json
+import logging
 import sys
 import traceback
 from collections.abc import Callable
+from contextlib import contextmanager
 from functools import wraps
 
 import click
@@ -38,12 +40,49 @@ def _guard(func: Callable) -> Callable:
     return wrapper
 
 
+class _WarningLines(logging.StreamHandler):
+    """Log records as lines on stderr, clearing the progress line first."""
+
+    def __init__(self, progress=None):
+        super().__init__(sys.stderr)
+        self.progress = progress
+
+    def emit(self, record):
+        bar = getattr(self.progress, "bar", None)
+        if bar is not None:
+            bar.clear()
+        super().emit(record)
+        if bar is not None:
+            bar.refresh()
+
+
+@contextmanager
+def warnings_on_stderr(enabled: bool = True, progress=None):
+    """Print the library's logged warnings (logger "mocap_fit") as "warning: ..." lines on
+    stderr for the duration of a command."""
+    if not enabled:
+        yield
+        return
+    handler = _WarningLines(progress)
+    handler.setFormatter(logging.Formatter("warning: %(message)s"))
+    handler.setLevel(logging.WARNING)
+    logger = logging.getLogger("mocap_fit")
+    logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+
+
 class DefaultToFit(click.Group):
     """``mocap-fit TRIAL ...`` means ``mocap-fit fit TRIAL ...``."""
 
     def parse_args(self, ctx, args):
-        if args and args[0] not in self.commands and not args[0].startswith("-"):
-            args = ["fit", *args]
+        k = 0
+        while k < len(args) and args[k] == "--debug":  # the group's own flag, before a command
+            k += 1
+        if k < len(args) and args[k] not in self.commands and not args[k].startswith("-"):
+            args = [*args[:k], "fit", *args[k:]]
         return super().parse_args(ctx, args)
 
 
@@ -122,6 +161,9 @@ mass_option = click.option("--mass", type=float, help="Body mass, kg (default: f
 height_option = click.option("--height", type=float, help="Height, m (default: from the file).")
 sex_option = click.option("--sex", type=click.Choice(["male", "female"]),
                           help="De Leva parameters (default: male, with a warning).")
+format_option = click.option(
+    "--format", "table_format", type=click.Choice(["csv", "parquet"]), default="csv",
+    show_default=True, help="Format of the tables (the same columns and values in both).")
 config_option = click.option("--config", "config", default=None,
                              help="Marker-set configuration: a name in configs/ or a TOML path "
                                   "(default: pig_fullbody).")
@@ -146,13 +188,11 @@ def calibrate(static, config, mass, height, sex, subject, output, force, quiet, 
     from mocap_fit.model import calibrate as run_calibration
 
     check_output(output, force, [static])
-    trial = load_trial(static)
-    model = run_calibration(trial, config, mass=mass, height=height, sex=sex,
-                            subject=parse_subject(subject))
+    with warnings_on_stderr(not quiet):
+        trial = load_trial(static)
+        model = run_calibration(trial, config, mass=mass, height=height, sex=sex,
+                                subject=parse_subject(subject))
     model.to_json(output)
-    for note in trial.warnings + model.notes:
-        if not quiet and note.startswith(("sex not given", "height not given")):
-            click.echo(f"warning: {note}", err=True)
     if not quiet:
         click.echo(f"{output}: {len(model.segments)} segments, {len(model.joints)} joints, "
                    f"{len(model.marker_labels())} markers; {model.mass:g} kg, "
@@ -255,13 +295,15 @@ def format_summary(s: dict, out) -> str:
 @click.option("--force", is_flag=True, help="Replace an existing output folder.")
 @click.option("--no-rrd", is_flag=True, help="Do not write the Rerun recording.")
 @click.option("--no-plots", is_flag=True, help="Do not write the plots.")
+@format_option
 @click.option("--view", is_flag=True, help="Open the Rerun viewer on the recording.")
 @click.option("--strict", is_flag=True, help="Exit with code 1 when there were warnings.")
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def fit(trial, config, model_path, static, mass, height, sex, subject, method, flight, phases,
-        gravity, metric, out_dir, force, no_rrd, no_plots, view, strict, quiet, debug):
+        gravity, metric, out_dir, force, no_rrd, no_plots, table_format, view, strict, quiet,
+        debug):
     """Fit TRIAL (C3D, CSV or TRC) and write tables, plots and a Rerun recording."""
     from pathlib import Path
 
@@ -278,18 +320,17 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, method, f
         raise InputError(out, "already exists (use --force to replace it)")
     progress = Progress(not quiet)
     try:
-        res = fit_trial(trial, model=model_path, static=static, config=config, mass=mass,
-                        height=height, sex=sex, subject=parse_subject(subject), method=method,
-                        flight=parse_flight(flight), phases=phases, metric=metric,
-                        gravity=gravity, progress=progress)
+        with warnings_on_stderr(not quiet, progress):
+            res = fit_trial(trial, model=model_path, static=static, config=config, mass=mass,
+                            height=height, sex=sex, subject=parse_subject(subject),
+                            method=method, flight=parse_flight(flight), phases=phases,
+                            metric=metric, gravity=gravity, progress=progress)
         progress("writing", str(out))
-        res.save(out, rrd=not no_rrd, plots=not no_plots, force=force)
+        res.save(out, rrd=not no_rrd, plots=not no_plots, force=force, fmt=table_format)
     finally:
         progress.done()
     summary = res.summary()
     if not quiet:
-        for w in summary["warnings"]:
-            click.echo(f"warning: {w}", err=True)
         click.echo(format_summary(summary, out))
         if not no_rrd:
             click.echo(f"  recording: {out / (Path(trial).stem + '.rrd')} "
@@ -323,11 +364,12 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, method, f
               help="Run on a Dask cluster: tcp://HOST:PORT, or 'dask' for a local one.")
 @click.option("--no-rrd", is_flag=True, help="Do not write Rerun recordings.")
 @click.option("--no-plots", is_flag=True, help="Do not write plots.")
+@format_option
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, method, phases,
-          out_dir, force, scheduler, no_rrd, no_plots, quiet, debug):
+          out_dir, force, scheduler, no_rrd, no_plots, table_format, quiet, debug):
     """Fit every trial in INPUTS (files, folders or globs); one bad trial never stops the rest.
 
     Exit code 1 when any trial failed."""
@@ -337,7 +379,7 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
         raise InputError("--model", "give --model or --static, not both")
     options = {"config": config, "mass": mass, "height": height, "sex": sex,
                "subject": parse_subject(subject), "method": method, "phases": phases,
-               "rrd": not no_rrd, "plots": not no_plots}
+               "rrd": not no_rrd, "plots": not no_plots, "fmt": table_format}
     rows = run_batch(list(inputs), out=out_dir, jobs=jobs, static=static, model=model_path,
                      force=force, scheduler=scheduler, options=options, progress=not quiet)
     if not quiet:

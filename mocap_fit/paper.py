@@ -17,8 +17,8 @@ import numpy as np
 
 from mocap_fit.fit.kinematics import joint_gaps
 from mocap_fit.fit.problem import build_problem
-from mocap_fit.fit.quaternion import matrix_to_quat, quat_to_matrix
 from mocap_fit.fit.stage1 import Schedule, algo_p
+from mocap_fit.geometry.quaternion import matrix_to_quat, quat_to_matrix
 from mocap_fit.simulate import planar3
 from mocap_fit.trial import Trial
 

@@ -18,6 +18,7 @@ segment is undetermined.
 
 from __future__ import annotations
 
+import logging
 import time as _time
 import warnings as _warnings
 from dataclasses import dataclass, field
@@ -30,6 +31,7 @@ from mocap_fit.fit.determination import WEAK_M2, determination
 from mocap_fit.fit.exact1 import exact_stage1
 from mocap_fit.fit.independent import independent_fit
 from mocap_fit.fit.kinematics import (
+    State,
     angular_momentum,
     com,
     gap_velocities,
@@ -40,7 +42,6 @@ from mocap_fit.fit.kinematics import (
     predicted_markers,
 )
 from mocap_fit.fit.problem import Problem, build_problem
-from mocap_fit.fit.quaternion import quat_to_matrix
 from mocap_fit.fit.reference import G0, Phase, com_reference
 from mocap_fit.fit.stage1 import Schedule, algo_p
 from mocap_fit.fit.stage2 import (
@@ -50,25 +51,13 @@ from mocap_fit.fit.stage2 import (
     exact_stage2,
     momentum_reference,
 )
+from mocap_fit.geometry.quaternion import quat_to_matrix
 from mocap_fit.model.body import BodyModel
-from mocap_fit.model.calibrate import calibrate
+from mocap_fit.model.calibrate import WARNING_NOTES, calibrate
 from mocap_fit.trial import Trial
 
 METHODS = ("exact", "paper")
-
-
-@dataclass
-class State:
-    """A multibody state over the trial: q (F, S, 4), r, w, v (F, S, 3)."""
-
-    q: np.ndarray
-    r: np.ndarray
-    w: np.ndarray
-    v: np.ndarray
-
-    @property
-    def R(self) -> np.ndarray:
-        return quat_to_matrix(self.q)  # NaN where undetermined
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -97,6 +86,7 @@ class FitResult:
     roll_prior: np.ndarray | None = None  # (F, S) roll taken from the roll reference
     gravity: float = G0
     reference_intervals: list = field(default_factory=list)  # [(start, stop, kind)]
+    _residuals: dict = field(default_factory=dict, repr=False, compare=False)
 
     def determined(self) -> np.ndarray:
         """(F, S) orientation determined by the data (λ_min ≥ WEAK_M2) or by the roll rule."""
@@ -113,7 +103,11 @@ class FitResult:
         return self.trial.first_frame + np.arange(self.trial.n_frames)
 
     def residuals(self, state: State) -> dict[str, np.ndarray]:
-        """Per-frame residual norms of a state (see the module docstring)."""
+        """Per-frame residual norms of a state (see the module docstring); computed once per
+        state (the states of a result are not modified after the fit)."""
+        key = id(state)
+        if key in self._residuals and self._residuals[key][0] is state:
+            return self._residuals[key][1]
         prob = self.problem
         R = state.R
         gaps = np.linalg.norm(joint_gaps(prob, R, state.r), axis=-1)
@@ -126,8 +120,9 @@ class FitResult:
         lres[~self.ref_valid] = np.nan
         hres[~self.mom_valid] = np.nan
         mres = marker_residuals(prob, R, state.r)
-        return {"gap": gaps, "gap_velocity": gapv, "P": p, "L": lres, "H": hres,
-                "marker": mres}
+        out = {"gap": gaps, "gap_velocity": gapv, "P": p, "L": lres, "H": hres, "marker": mres}
+        self._residuals[key] = (state, out)
+        return out
 
     def joint_centres(self, state: State) -> np.ndarray:
         """(F, J, 3) joint centres: the mean of the parent's and the child's estimate."""
@@ -200,11 +195,12 @@ class FitResult:
         return out
 
     def save(self, out_dir: str | Path, rrd: bool = True, plots: bool = True,
-             force: bool = False) -> Path:
-        """Write every output file into ``out_dir`` atomically (see the README)."""
+             force: bool = False, fmt: str = "csv") -> Path:
+        """Write every output file into ``out_dir`` atomically (see the README); tables as
+        ``fmt`` "csv" or "parquet"."""
         from mocap_fit.report.save import save_result
 
-        return save_result(self, Path(out_dir), rrd=rrd, plots=plots, force=force)
+        return save_result(self, Path(out_dir), rrd=rrd, plots=plots, force=force, fmt=fmt)
 
 
 def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subject) -> BodyModel:
@@ -338,7 +334,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     cfg = model_config(config, mdl, warns)
     jmeas = rule_joint_centres(tr, mdl, cfg, subject)
     prob = build_problem(mdl, tr, joint_meas=jmeas)
-    warns += [n for n in mdl.notes if n.startswith(("sex not given", "height not given"))]
+    calibration_warns = [n for n in mdl.notes if n.startswith(WARNING_NOTES)]
+    warns += calibration_warns
     if prob.unused_markers:
         warns.append(f"{len(prob.unused_markers)} trial markers are not in the model and were "
                      f"ignored: {', '.join(prob.unused_markers[:12])}"
@@ -419,6 +416,10 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     rb = np.where(has_marker, ind.r_init, np.nan)
     wb, vb = differentiate(qb, rb, tr.rate)
     runtime = _time.perf_counter() - t0
+    logged = set(calibration_warns) if model is None else set()  # calibrate logged its own
+    for w in warns:
+        if w not in logged:
+            log.warning("%s", w, extra={"trial": str(tr.source) if tr.source else None})
     return FitResult(trial=tr, model=mdl, problem=prob, method=method,
                      before=State(qb, rb, wb, vb), after=State(q1, r1, w2, v2),
                      ref_com=ref_com, ref_vel=np.where(ref.valid[:, None], ref.vel, np.nan),

@@ -128,12 +128,43 @@ def test_rrd_has_the_entities(fitted):
     _, out = fitted
     n = json.loads((out / "summary.json").read_text())["frames"]
     rows: dict[str, int] = {}
+    static: set[str] = set()
     for chunk in rc.RrdReader(out / "flight.rrd").stream():
+        if chunk.is_static:
+            static.add(chunk.entity_path)
+            continue
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     for entity in ("/world/markers/raw", "/world/markers/fitted", "/world/segments",
                    "/world/segments/axes", "/world/skeleton", "/world/joints", "/world/com",
-                   "/world/com_ref", "/plots/momentum/H/after", "/plots/gaps/after/knee_l"):
+                   "/world/com_ref", "/plots/momentum/H/after", "/plots/gaps/after/knee_l",
+                   "/plots/cm/z/fit", "/plots/cm/z/reference"):
         assert rows.get(entity) == n, (entity, rows.get(entity))
+    # the floor is drawn; every series is named (a static SeriesLines on its entity)
+    assert "/world/floor" in static
+    assert {"/plots/gaps/after/knee_l", "/plots/cm/z/reference"} <= static
+
+
+def test_rrd_recording_ids_are_unique(tmp_path):
+    """Two fits of trials with the same name are two recordings, named after the trial."""
+    import rerun.chunk as rc
+
+    from mocap_fit.pipeline import fit_trial
+    from mocap_fit.simulate import simulate
+
+    simulate("planar3", tmp_path / "a" / "t.c3d", seed=1)
+    simulate("planar3", tmp_path / "b" / "t.c3d", seed=2)
+    ids, names = [], []
+    for d in ("a", "b"):
+        res = fit_trial(tmp_path / d / "t.c3d", model=tmp_path / d / "t_model.json",
+                        flight=[(0.0, 1.0)])
+        res.save(tmp_path / d / "out", plots=False)
+        reader = rc.RrdReader(tmp_path / d / "out" / "t.rrd")
+        ids += [r.recording_id for r in reader.recordings()]
+        for c in reader.stream():
+            if c.entity_path == "/__properties":
+                names += c.to_record_batch().to_pydict().get("RecordingInfo:name", [])
+    assert len(ids) == 2 and ids[0] != ids[1] and all(i.startswith("t-") for i in ids)
+    assert names == [["t"], ["t"]]
 
 
 def _run(args, cwd):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mocap_fit.fit.quaternion import (
+from mocap_fit.geometry.quaternion import (
     attitude_profile,
     canonical_sign,
     degenerate,

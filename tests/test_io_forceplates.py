@@ -75,3 +75,29 @@ def test_type4_calibration_matrix_matches_type2_recording():
         assert a.type == 2 and b.type == 4
         peak = np.abs(a.force).max()
         assert np.abs(a.force - b.force).max() < 0.01 * peak
+
+
+def test_simulated_plates_agree_with_ezc3d(tmp_path):
+    """Our simulator writes moments in N·mm as Vicon does, so ezc3d reads the COPs we read."""
+    ezc3d = pytest.importorskip("ezc3d")
+    from mocap_fit.simulate import simulate
+
+    simulate("jump", tmp_path / "jump.c3d", seed=3)
+    trial = load_trial(tmp_path / "jump.c3d")
+    assert set(trial.analog_units[3:6]) == {"Nmm"}
+    c = ezc3d.c3d(str(tmp_path / "jump.c3d"), extract_forceplat_data=True)
+    truth = np.load(tmp_path / "jump_truth.npz")
+    assert len(trial.force_plates) == 2
+    for k, (p, ref) in enumerate(zip(trial.force_plates, c["data"]["platform"], strict=True)):
+        loaded = p.force[:, 2] > 50.0
+        assert loaded.sum() > 1000
+        cop = ref["center_of_pressure"].T * 1e-3
+        assert np.allclose(p.force, ref["force"].T, atol=1e-3)
+        assert np.abs(p.cop[loaded] - cop[loaded]).max() < 1e-6
+        # and both are the simulator's true COP (float32 storage: well under 0.1 mm)
+        ratio = round(p.analog_rate / trial.rate)
+        at_frames, true_cop = p.cop[::ratio], truth["cop"][:, k]
+        n = min(len(at_frames), len(true_cop))
+        ok = loaded[::ratio][:n] & np.isfinite(true_cop[:n]).all(axis=1)
+        assert ok.sum() > 300
+        assert np.abs(at_frames[:n][ok, :2] - true_cop[:n][ok, :2]).max() < 1e-4

@@ -115,7 +115,7 @@ def test_sample_jump2_phases_match_its_plates():
 
 def test_gravity_option_fits_a_981_flight_exactly(tmp_path):
     """A flight simulated with g = 9.81, stored in C3D (float32), fitted with --gravity 9.81."""
-    from mocap_fit.fit.quaternion import quat_to_matrix
+    from mocap_fit.geometry.quaternion import quat_to_matrix
     from mocap_fit.io.c3d_writer import write_c3d
     from mocap_fit.simulate import body14, physics
     from mocap_fit.trial import Trial

@@ -9,9 +9,9 @@ from mocap_fit.fit.exact1 import exact_stage1
 from mocap_fit.fit.independent import independent_fit
 from mocap_fit.fit.kinematics import com, joint_gaps
 from mocap_fit.fit.problem import build_problem
-from mocap_fit.fit.quaternion import matrix_to_quat, quat_to_matrix
 from mocap_fit.fit.reference import com_reference
 from mocap_fit.fit.stage1 import algo_p
+from mocap_fit.geometry.quaternion import matrix_to_quat, quat_to_matrix
 from mocap_fit.simulate import planar3
 from mocap_fit.simulate.body14 import (
     make_body,
@@ -24,7 +24,7 @@ from mocap_fit.trial import Trial
 
 def _angle(q1, q2):
     """Rotation angle between orientations, precise near zero."""
-    from mocap_fit.fit.quaternion import quat_conj, quat_mul
+    from mocap_fit.geometry.quaternion import quat_conj, quat_mul
 
     d = quat_mul(quat_conj(q1), q2)
     return 2 * np.arctan2(np.linalg.norm(d[..., :3], axis=-1), np.abs(d[..., 3]))

@@ -34,7 +34,7 @@ def three_link():
 def flight14():
     body = body14.make_body()
     truth = physics.flight(body, duration=0.6, rate=200.0, seed=3)
-    from mocap_fit.fit.quaternion import quat_to_matrix
+    from mocap_fit.geometry.quaternion import quat_to_matrix
     from mocap_fit.simulate import _measure
 
     labels, x = body14.markers_from_poses(body.model, quat_to_matrix(truth.q), truth.r)
@@ -128,7 +128,7 @@ def test_jump_fit_follows_the_impulse(tmp_path, jump):
     from mocap_fit.simulate import _measure, _plates_to_analog
 
     body, truth, plates = jump
-    from mocap_fit.fit.quaternion import quat_to_matrix
+    from mocap_fit.geometry.quaternion import quat_to_matrix
     from mocap_fit.io import load_trial
     from mocap_fit.io.c3d_writer import write_c3d
 

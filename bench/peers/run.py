@@ -40,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 
 from mocap_fit.fit.kinematics import angular_momentum  # noqa: E402
 from mocap_fit.fit.problem import build_problem  # noqa: E402
-from mocap_fit.fit.quaternion import matrix_to_quat, quat_to_matrix  # noqa: E402
+from mocap_fit.geometry.quaternion import matrix_to_quat, quat_to_matrix  # noqa: E402
 from mocap_fit.io.tables import write_trc  # noqa: E402
 from mocap_fit.model.body import BodyModel  # noqa: E402
 from mocap_fit.pipeline import fit_trial  # noqa: E402

@@ -52,8 +52,14 @@ from mocap_fit.fit.problem import (
     pattern_mask,
     segment_joint_points,
 )
-from mocap_fit.fit.quaternion import canonical_sign, quat_mul, quat_normalize, quat_to_matrix, skew
 from mocap_fit.fit.stage1 import coupled_degenerate
+from mocap_fit.geometry.quaternion import (
+    canonical_sign,
+    quat_mul,
+    quat_normalize,
+    quat_to_matrix,
+    skew,
+)
 
 DAMPING = 1e-9
 CHUNK = 512  # frames per batch: small enough to stay in cache (measured fastest)

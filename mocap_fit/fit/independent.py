@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocap_fit.fit.problem import Problem
-from mocap_fit.fit.quaternion import (
+from mocap_fit.geometry.quaternion import (
     attitude_profile,
     degenerate,
     q_method,

@@ -6,9 +6,28 @@ angular velocities in the lab frame. Joint quantities are (F, J, 3).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from mocap_fit.fit.problem import Problem
+from mocap_fit.geometry.quaternion import quat_to_matrix
+
+
+@dataclass
+class State:
+    """A multibody state over the trial: q (F, S, 4) scalar-last body->lab, r, w, v (F, S, 3)
+    CM positions (m), angular velocities (rad/s, lab frame), CM velocities (m/s); NaN where
+    undetermined."""
+
+    q: np.ndarray
+    r: np.ndarray
+    w: np.ndarray
+    v: np.ndarray
+
+    @property
+    def R(self) -> np.ndarray:
+        return quat_to_matrix(self.q)  # NaN where undetermined
 
 
 def joint_positions(prob: Problem, R: np.ndarray, r: np.ndarray):

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mocap_fit.inspect import intervals
+from mocap_fit.runs import intervals
 from mocap_fit.trial import Trial
 
 G0 = 9.80665

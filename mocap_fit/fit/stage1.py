@@ -7,7 +7,8 @@ One self iteration is an orientation sweep (3a) followed by the CM-position solv
   solved by the q-method. The tree is two-coloured by depth parity, so all segments of one colour
   are solved at once (their neighbours all have the other colour): a Gauss-Seidel sweep in two
   batched half-sweeps. The solver is QUEST's iteration warm-started from the previous sweep
-  (:func:`mocap_fit.fit.quaternion.quest_step`), whose fixed point is the exact q-method solution.
+  (:func:`mocap_fit.geometry.quaternion.quest_step`), whose fixed point is the exact q-method
+  solution.
 - 3b. min Σ u_i |r_ci − r̃_ci|² + W2 |P|² + W3 Σ |Δr_ij|², linear least squares; per coordinate
   its augmented (KKT-like) system [[diag(u), Cᵀ], [C, −diag(1/W)]] [x; λ] = [u r̃; d] is the same
   for all frames with the same pattern of data, so it is factorised once per pattern. For W → ∞
@@ -40,7 +41,7 @@ from mocap_fit.fit.problem import (
     pattern_mask,
     segment_joint_points,
 )
-from mocap_fit.fit.quaternion import degenerate, q_method, quat_to_matrix, quest_step
+from mocap_fit.geometry.quaternion import degenerate, q_method, quat_to_matrix, quest_step
 
 
 @dataclass

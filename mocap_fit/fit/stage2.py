@@ -36,9 +36,9 @@ from scipy.signal import savgol_filter
 
 from mocap_fit.fit.kinematics import angular_momentum, com, world_inertia
 from mocap_fit.fit.problem import Problem
-from mocap_fit.fit.quaternion import quat_conj, quat_mul, skew
 from mocap_fit.fit.reference import Reference, cumtrapz
-from mocap_fit.inspect import intervals
+from mocap_fit.geometry.quaternion import quat_conj, quat_mul, skew
+from mocap_fit.runs import intervals
 
 
 def sg_window(rate: float, seconds: float = 0.1) -> int:

@@ -15,7 +15,6 @@ written Z-up unless ``up="y"`` is asked for (OpenSim's own models are Y-up).
 from __future__ import annotations
 
 import io
-import math
 import os
 import tempfile
 from pathlib import Path
@@ -204,25 +203,52 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def _fmt(v: float) -> str:
-    return "" if not math.isfinite(v) else repr(float(v))
+def delimited_text(columns: dict[str, np.ndarray], delimiter: str = ",",
+                   header: bool = True) -> str:
+    """Columns as delimited text, floats in their shortest exact (round-trip) form and NaN as an
+    empty field, written by pyarrow's CSV writer (far faster than formatting in Python)."""
+    import pyarrow as pa
+
+    arrays = [pa.array(np.asarray(v), from_pandas=True) for v in columns.values()]
+    table = pa.Table.from_arrays(arrays, names=list(columns))
+    return table_text(table, delimiter, header)
+
+
+def table_text(table, delimiter: str = ",", header: bool = True) -> str:
+    """A pyarrow table as delimited text: a plain header row, values unquoted unless a value
+    needs quotes, null as an empty field."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    buf = io.BytesIO()
+    try:
+        pacsv.write_csv(table, buf, write_options=pacsv.WriteOptions(
+            include_header=False, delimiter=delimiter, quoting_style="none"))
+    except pa.ArrowInvalid:  # a text value holding the delimiter, a quote or a line end
+        buf = io.BytesIO()
+        pacsv.write_csv(table, buf, write_options=pacsv.WriteOptions(
+            include_header=False, delimiter=delimiter, quoting_style="needed"))
+    head = delimiter.join(table.column_names) + "\n" if header else ""
+    return head + buf.getvalue().decode("utf-8")
+
+
+def _frame_columns(markers: np.ndarray, rate: float, first_frame: int, scale: float,
+                   names: list[str]) -> dict[str, np.ndarray]:
+    n = markers.shape[0]
+    cols = {"frame": first_frame + np.arange(n, dtype=np.int64),
+            "time": np.arange(n) / rate}
+    flat = markers.reshape(n, -1) * scale
+    cols.update({name: flat[:, k] for k, name in enumerate(names)})
+    return cols
 
 
 def wide_csv_text(labels: list[str], markers: np.ndarray, rate: float, first_frame: int = 1,
                   units: str = "m", header_comments: bool = False) -> str:
     """Wide CSV text for (frames, markers, 3) positions in metres."""
     scale = 1.0 / LENGTH_UNITS[units]
-    buf = io.StringIO()
-    if header_comments or units != "m":
-        buf.write(f"# units: {units}\n# rate_hz: {rate!r}\n")
-    buf.write(",".join(["frame", "time"] + [f"{lab}_{a}" for lab in labels for a in "xyz"]))
-    buf.write("\n")
-    flat = markers.reshape(markers.shape[0], -1) * scale
-    for i in range(markers.shape[0]):
-        buf.write(f"{first_frame + i},{i / rate!r},")
-        buf.write(",".join(_fmt(v) for v in flat[i]))
-        buf.write("\n")
-    return buf.getvalue()
+    head = f"# units: {units}\n# rate_hz: {rate!r}\n" if header_comments or units != "m" else ""
+    names = [f"{lab}_{a}" for lab in labels for a in "xyz"]
+    return head + delimited_text(_frame_columns(markers, rate, first_frame, scale, names))
 
 
 def write_wide_csv(path, labels, markers, rate, first_frame=1, units="m") -> None:
@@ -246,10 +272,9 @@ def trc_text(labels: list[str], markers: np.ndarray, rate: float, first_frame: i
     buf.write("Frame#\tTime\t" + "\t".join(f"{lab}\t\t" for lab in labels) + "\n")
     buf.write("\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(m)) + "\n")
     buf.write("\n")
-    flat = pos.reshape(n, -1) * scale
-    for i in range(n):
-        buf.write(f"{first_frame + i}\t{i / rate!r}\t" + "\t".join(_fmt(v) for v in flat[i]))
-        buf.write("\n")
+    names = [f"{c}{k}" for k in range(m) for c in "XYZ"]
+    buf.write(delimited_text(_frame_columns(pos, rate, first_frame, scale, names),
+                             delimiter="\t", header=False))
     return buf.getvalue()
 
 

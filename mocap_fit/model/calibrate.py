@@ -21,17 +21,22 @@ inputs are present.
 
 from __future__ import annotations
 
+import logging
 import warnings as _warnings
 
 import numpy as np
 
 from mocap_fit.errors import InputError
-from mocap_fit.fit.quaternion import quat_to_matrix
-from mocap_fit.fit.rigid import register
+from mocap_fit.geometry.quaternion import quat_to_matrix
+from mocap_fit.geometry.rigid import register
 from mocap_fit.model import deleva
 from mocap_fit.model.body import BodyModel, Joint, Segment
 from mocap_fit.model.config import Config, Landmarks, _Missing, load_config, segment_axes
 from mocap_fit.trial import Trial
+
+log = logging.getLogger(__name__)
+#: Calibration notes that are warnings (logged, and repeated in a fit's warnings).
+WARNING_NOTES = ("sex not given", "height not given")
 
 
 def _nanmedian(x: np.ndarray, axis=0) -> np.ndarray:
@@ -228,6 +233,9 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     notes.append("joint-centre rules used: " + "; ".join(rules))
     measurements = {k: float(v) for k, v in sub.items()
                     if isinstance(v, int | float) and np.isfinite(v)}
+    for n in notes:
+        if n.startswith(WARNING_NOTES):
+            log.warning("%s", n)
     model = BodyModel(sex=sex, mass=mass, height=height, segments=segments, joints=joints,
                       notes=notes, config=cfg.ident, measurements=measurements)
     model.validate(src)

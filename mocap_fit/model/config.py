@@ -44,8 +44,20 @@ from mocap_fit.errors import InputError
 from mocap_fit.model import deleva
 from mocap_fit.trial import Trial
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 DEFAULT_CONFIG = "pig_fullbody"
+
+
+def shipped_configs() -> dict[str, str]:
+    """The shipped configurations, name -> TOML text, read as package data
+    (``mocap_fit.configs``: the checkout's ``configs/``, installed with the wheel)."""
+    from importlib.resources import files
+
+    try:
+        root = files("mocap_fit.configs")
+    except ModuleNotFoundError:  # run from a source tree that was never installed
+        root = Path(__file__).resolve().parents[2] / "configs"
+    return {e.name[:-5]: e.read_text(encoding="utf-8") for e in sorted(
+        root.iterdir(), key=lambda e: e.name) if e.name.endswith(".toml")}
 
 
 @dataclass
@@ -90,20 +102,32 @@ def _rules(value, where, path) -> list[dict]:
 
 
 def load_config(name_or_path: str | Path | None = None) -> Config:
-    """Read a configuration by name (``configs/NAME.toml``) or path."""
+    """Read a configuration by a shipped name (``configs/NAME.toml``, see
+    :func:`shipped_configs`) or by the path of a TOML file."""
     if name_or_path is None:
         name_or_path = DEFAULT_CONFIG
     path = Path(name_or_path)
     ident = str(path.resolve())
     if not path.suffix and not path.exists():
+        shipped = shipped_configs()
+        if str(name_or_path) not in shipped:
+            raise InputError(f"--config {name_or_path}", "no such configuration (neither a "
+                             f"shipped one: {', '.join(shipped)}; nor a file)")
         ident = str(name_or_path)
-        path = CONFIG_DIR / f"{name_or_path}.toml"
-    if not path.is_file():
-        raise InputError(path, "no such configuration file")
+        path = Path(f"{name_or_path}.toml")
+        text = shipped[ident]
+    else:
+        if not path.is_file():
+            raise InputError(path, "no such configuration file")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise InputError(path, f"not a valid TOML configuration ({exc})") from None
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"not a valid TOML configuration ({exc})") from None
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(path, "not a valid TOML configuration ("
+                         + " ".join(str(exc).split()) + ")") from None
     segs = {}
     for sname, s in data.get("segments", {}).items():
         if "deleva" in s and s["deleva"] not in deleva.DELEVA["male"]:

@@ -1,7 +1,19 @@
-"""Report plots (matplotlib, Agg): joint gaps, momentum errors, marker residuals.
+"""Report plots (matplotlib, Agg), in ``plots/``:
 
-Residuals are drawn on log scales with a floor at 1e-16 (rounding level), so that the "after"
-curves of the exact method, at rounding error, stay visible below the "before" ones.
+- ``joint_gaps.png``: joint gaps and gap velocities before and after, one row per limb (the joints
+  of each subtree leaving the root segment);
+- ``momentum_errors.png``: |P|, |ΔL|, |ΔH| before and after;
+- ``cm_reference.png``: the CM's components against the force-implied reference, and |P|;
+- ``momentum_components.png``: the components of L and H against their references;
+- ``grf.png``: ground reaction force and centre of pressure per plate (only with plates);
+- ``marker_residuals.png``: marker residuals per segment, log scale, blank where the segment's
+  orientation is not determined (before: by the independent fit; after: see
+  ``determination.png``);
+- ``determination.png``: how well each orientation is determined.
+
+Every time plot shades the phases (flight blue, contact orange). Residuals are drawn on log scales
+with a floor at 1e-16 (rounding level), so that the "after" curves of the exact method, at rounding
+error, stay visible below the "before" ones.
 """
 
 from __future__ import annotations
@@ -38,7 +50,7 @@ def _shade_weak(ax, res, k: int) -> None:
     """Grey bands where segment k's orientation is weakly determined."""
     if res.determination is None:
         return
-    from mocap_fit.inspect import intervals
+    from mocap_fit.runs import intervals
 
     t = res.time
     for a, b in intervals(~res.determined()[:, k]):
@@ -98,33 +110,75 @@ def _title(res, what: str) -> str:
     return f"{name}: {what} ({res.method} method)"
 
 
+def limb_groups(prob) -> list[list[int]]:
+    """Joint indices grouped by limb: each joint of the root segment starts a group, which holds
+    every joint of the subtree beyond it (PiG: neck, each arm, each leg)."""
+    parent, child = np.asarray(prob.parent), np.asarray(prob.child)
+    children = set(child.tolist())
+    roots = [s for s in range(prob.n_segments) if s not in children]
+    groups: list[list[int]] = []
+    for j0 in np.flatnonzero(np.isin(parent, roots)):
+        group, todo = [], [int(j0)]
+        while todo:
+            j = todo.pop(0)
+            group.append(j)
+            todo += np.flatnonzero(parent == child[j]).tolist()
+        groups.append(group)
+    return groups
+
+
 def plot_joint_gaps(res, path: Path, before=None, after=None) -> None:
     before = before or res.residuals(res.before)
     after = after or res.residuals(res.after)
     t = res.time
     names = res.problem.joint_names
-    colours = plt.get_cmap("tab20")(np.linspace(0, 1, max(len(names), 2)))
-    fig, axes = plt.subplots(2, 1, figsize=(11, 7.5), sharex=True, constrained_layout=True)
-    for ax, key, unit, label in ((axes[0], "gap", "m", "joint gap |Δr|"),
-                                 (axes[1], "gap_velocity", "m/s", "gap velocity |Δv|")):
-        for j in range(len(names)):
-            ax.plot(t, _floor(before[key][:, j]), color=colours[j], lw=1.0, alpha=0.55)
-            ax.plot(t, _floor(after[key][:, j]), color=colours[j], lw=1.6, ls="--")
-        ax.set_yscale("log")
-        ax.set_ylabel(f"{label} ({unit})")
-        ax.grid(True, which="major", alpha=0.3)
-        bmax, amax = _nanmax(before[key]), _nanmax(after[key])
-        ax.set_title(f"{label}: max before {bmax:.3g} {unit}, after {amax:.3g} {unit}",
-                     fontsize=10)
-    axes[1].set_xlabel("time (s)")
-    handles = [plt.Line2D([], [], color=colours[j], lw=2) for j in range(len(names))]
-    handles += [plt.Line2D([], [], color="k", lw=1, alpha=0.55),
-                plt.Line2D([], [], color="k", lw=1.6, ls="--")]
-    fig.legend(handles, list(names) + ["before (independent fit)", "after"], loc="outside right",
-               fontsize=8, frameon=False)
-    fig.suptitle(_title(res, "joint gaps before and after"), fontsize=12)
-    fig.savefig(path, dpi=110)
+    groups = limb_groups(res.problem)
+    fig, axes = plt.subplots(len(groups), 2, figsize=(12, 1.9 * len(groups) + 1.2), sharex=True,
+                             squeeze=False, constrained_layout=True)
+    colours = plt.get_cmap("tab10")(np.arange(10))
+    for row, group in enumerate(groups):
+        for col, (key, unit, label) in enumerate((("gap", "m", "joint gap |Δr|"),
+                                                  ("gap_velocity", "m/s", "gap velocity |Δv|"))):
+            ax = axes[row][col]
+            _shade_phases(ax, res)
+            for n, j in enumerate(group):
+                c = colours[n % 10]
+                ax.plot(t, _floor(before[key][:, j]), color=c, lw=1.0, alpha=0.55)
+                ax.plot(t, _floor(after[key][:, j]), color=c, lw=1.6, ls="--",
+                        label=names[j])
+            ax.set_yscale("log")
+            ax.grid(True, which="major", alpha=0.3)
+            bmax = _nanmax(before[key][:, group])
+            amax = _nanmax(after[key][:, group])
+            ax.set_title(f"{label}: max before {bmax:.3g}, after {amax:.3g} {unit}", fontsize=9)
+            ax.set_ylabel(unit)
+            if col == 1:
+                ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5),
+                          frameon=False)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    fig.suptitle(_title(res, "joint gaps before (solid, faint) and after (dashed), by limb"),
+                 fontsize=12)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def _error_panel(ax, res, t, b, a, label: str, unit: str) -> None:
+    """A residual norm before and after on a log axis, phases shaded; a note where it does not
+    exist (no reference)."""
+    _shade_phases(ax, res)
+    if np.isfinite(b).any() or np.isfinite(a).any():
+        ax.plot(t, _floor(b), color="#d62728", lw=1.2, label="before (independent fit)")
+        ax.plot(t, _floor(a), color="#1f77b4", lw=1.6, label="after")
+        ax.set_yscale("log")
+        ax.set_title(f"{label}: max before {_nanmax(b):.3g}, after {_nanmax(a):.3g} {unit}",
+                     fontsize=10)
+    else:
+        ax.text(0.5, 0.5, "no CM or momentum reference (no flight phase, no force plates)",
+                transform=ax.transAxes, ha="center", va="center", color="0.4")
+        ax.set_title(label, fontsize=10)
+    ax.set_ylabel(unit)
+    ax.grid(True, alpha=0.3)
 
 
 def plot_momentum_errors(res, path: Path, before=None, after=None) -> None:
@@ -135,20 +189,7 @@ def plot_momentum_errors(res, path: Path, before=None, after=None) -> None:
     rows = (("P", "CM position error |P|", "m"), ("L", "linear momentum error |ΔL|", "kg m/s"),
             ("H", "angular momentum error |ΔH|", "kg m²/s"))
     for ax, (key, label, unit) in zip(axes, rows, strict=True):
-        _shade_phases(ax, res)
-        b, a = before[key], after[key]
-        if np.isfinite(b).any() or np.isfinite(a).any():
-            ax.plot(t, _floor(b), color="#d62728", lw=1.2, label="before (independent fit)")
-            ax.plot(t, _floor(a), color="#1f77b4", lw=1.6, label="after")
-            ax.set_yscale("log")
-            ax.set_title(f"{label}: max before {_nanmax(b):.3g}, after {_nanmax(a):.3g} "
-                         f"{unit}", fontsize=10)
-        else:
-            ax.text(0.5, 0.5, "no CM or momentum reference (no flight phase, no force plates)",
-                    transform=ax.transAxes, ha="center", va="center", color="0.4")
-            ax.set_title(label, fontsize=10)
-        ax.set_ylabel(unit)
-        ax.grid(True, alpha=0.3)
+        _error_panel(ax, res, t, before[key], after[key], label, unit)
     axes[-1].set_xlabel("time (s)")
     handles = [plt.Line2D([], [], color="#d62728", lw=1.2),
                plt.Line2D([], [], color="#1f77b4", lw=1.6),
@@ -162,31 +203,140 @@ def plot_momentum_errors(res, path: Path, before=None, after=None) -> None:
 
 
 def plot_marker_residuals(res, path: Path, before=None, after=None) -> None:
+    """Per segment, the RMS over its markers of |predicted − measured| (mm, log scale), blank
+    where the segment's orientation is undetermined (not drawn as zero)."""
+    import warnings
+
     before = before or res.residuals(res.before)
     after = after or res.residuals(res.after)
     t = res.time
     names = res.problem.names
     n = len(names)
-    fig, axes, cols = _segment_grid(n)
+    fig, axes, cols = _segment_grid(n, sharey=True)
+    det_b = res.before_valid if res.before_valid is not None else np.ones(
+        before["marker"].shape[:2], bool)
+    det_a = res.determined() if res.determination is not None else np.ones_like(det_b)
     for k, name in enumerate(names):
         ax = axes[k // cols][k % cols]
-        with np.errstate(all="ignore"):
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                b = np.sqrt(np.nanmean(before["marker"][:, k] ** 2, axis=-1)) * 1000
-                a = np.sqrt(np.nanmean(after["marker"][:, k] ** 2, axis=-1)) * 1000
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            b = np.sqrt(np.nanmean(before["marker"][:, k] ** 2, axis=-1)) * 1000
+            a = np.sqrt(np.nanmean(after["marker"][:, k] ** 2, axis=-1)) * 1000
+        b = np.where(det_b[:, k], b, np.nan)
+        a = np.where(det_a[:, k], a, np.nan)
+        _shade_phases(ax, res)
         _shade_weak(ax, res, k)
-        ax.plot(t, b, color="#d62728", lw=1.0, label="before")
-        ax.plot(t, a, color="#1f77b4", lw=1.3, label="after")
-        ax.set_title(f"{name}: RMS {np.nanmean(a):.1f} mm", fontsize=9)
-        ax.grid(True, alpha=0.3)
+        ax.plot(t, np.maximum(b, 1e-6), color="#d62728", lw=1.0, label="before")
+        ax.plot(t, np.maximum(a, 1e-6), color="#1f77b4", lw=1.3, label="after")
+        if np.isfinite(a).any() or np.isfinite(b).any():
+            ax.set_yscale("log")
+        rms = np.sqrt(np.nanmean(a ** 2)) if np.isfinite(a).any() else np.nan
+        ax.set_title(f"{name}: RMS {rms:.1f} mm", fontsize=9)
+        ax.grid(True, which="both", alpha=0.3)
         if k % cols == 0:
             ax.set_ylabel("marker residual (mm)")
     axes[0][0].legend(fontsize=8)
     _finish_grid(fig, axes, n, cols, path, _title(
-        res, "marker residuals per segment (RMS over the segment's markers)"), 12)
+        res, "marker residuals per segment (RMS over its markers; blank: orientation not "
+             "determined; grey: weak)"), 12)
+
+
+def _components(ax, t, ref, fitted, before, unit, title):
+    """One component against its reference (the fit solid, the independent fit faint)."""
+    if before is not None:
+        ax.plot(t, before, color="#d62728", lw=0.9, alpha=0.6, label="before (independent fit)")
+    ax.plot(t, fitted, color="#1f77b4", lw=1.4, label="after")
+    if ref is not None and np.isfinite(ref).any():
+        ax.plot(t, ref, color="k", lw=1.0, ls="--", label="reference")
+    ax.set_title(title, fontsize=9)
+    ax.set_ylabel(unit)
+    ax.grid(True, alpha=0.3)
+
+
+def plot_cm_reference(res, path: Path, before=None, after=None) -> None:
+    """The whole-body CM's x, y, z against the force-implied reference, and |P| (log)."""
+    from mocap_fit.fit.kinematics import com
+
+    before = before or res.residuals(res.before)
+    after = after or res.residuals(res.after)
+    t = res.time
+    prob = res.problem
+    with np.errstate(all="ignore"):
+        ca, cb = com(prob, res.after.r), com(prob, res.before.r)
+    fig, axes = plt.subplots(4, 1, figsize=(11, 9), sharex=True, constrained_layout=True)
+    for i, ax_name in enumerate("xyz"):
+        ax = axes[i]
+        _shade_phases(ax, res)
+        _components(ax, t, res.ref_com[:, i], ca[:, i], cb[:, i], "m", f"CM {ax_name}")
+    axes[0].legend(fontsize=8, loc="best")
+    _error_panel(axes[3], res, t, before["P"], after["P"], "|P| = |CM − reference|", "m")
+    axes[3].set_xlabel("time (s)")
+    fig.suptitle(_title(res, "whole-body CM against its reference"), fontsize=12)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_momentum_components(res, path: Path) -> None:
+    """L (kg m/s) and H about the CM (kg m²/s), x, y, z, against their references."""
+    from mocap_fit.fit.kinematics import angular_momentum, linear_momentum
+
+    prob = res.problem
+    t = res.time
+    vals = {}
+    with np.errstate(all="ignore"):
+        for name, st in (("after", res.after), ("before", res.before)):
+            R = st.R
+            vals[name] = (linear_momentum(prob, st.v),
+                          angular_momentum(prob, R, st.r, st.w, st.v))
+    refs = (np.where(res.ref_valid[:, None], res.ref_L, np.nan),
+            np.where(res.mom_valid[:, None], res.ref_H, np.nan))
+    fig, axes = plt.subplots(3, 2, figsize=(13, 8), sharex=True, constrained_layout=True)
+    for col, (q, unit) in enumerate((("L", "kg m/s"), ("H", "kg m²/s"))):
+        for i, ax_name in enumerate("xyz"):
+            ax = axes[i][col]
+            _shade_phases(ax, res)
+            _components(ax, t, refs[col][:, i], vals["after"][col][:, i],
+                        vals["before"][col][:, i], unit, f"{q}{ax_name}")
+        axes[-1][col].set_xlabel("time (s)")
+    axes[0][0].legend(fontsize=8, loc="best")
+    fig.suptitle(_title(res, "linear momentum L and angular momentum H about the CM against "
+                             "their references"), fontsize=12)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_grf(res, path: Path) -> bool:
+    """Per plate: the ground reaction force (N) and its centre of pressure (m) while loaded.
+    Returns False (no file) without plates."""
+    plates = res.trial.force_plates
+    if not plates:
+        return False
+    t = res.time
+    n_f = len(t)
+    fig, axes = plt.subplots(len(plates), 2, figsize=(13, 2.6 * len(plates) + 1.0), sharex=True,
+                             squeeze=False, constrained_layout=True)
+    colours = ("#d62728", "#2ca02c", "#1f77b4")
+    for row, p in enumerate(plates):
+        f, cop = p.force_pt[:n_f], p.cop_pt[:n_f]
+        on = p.loaded()[:n_f]
+        for col, (data, unit, what) in enumerate(((f, "N", "GRF"), (cop, "m", "COP"))):
+            ax = axes[row][col]
+            _shade_phases(ax, res)
+            for i, ax_name in enumerate("xyz"):
+                if what == "COP" and i == 2:
+                    continue
+                ax.plot(t, np.where(on, data[:, i], np.nan), color=colours[i], lw=1.2,
+                        label=f"{what} {ax_name}")
+            ax.set_title(f"plate {p.index}: {what} (lab frame)", fontsize=9)
+            ax.set_ylabel(unit)
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=7, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    fig.suptitle(_title(res, "ground reaction forces and centres of pressure"), fontsize=12)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
 
 
 def write_plots(res, folder: Path) -> None:
@@ -194,6 +344,9 @@ def write_plots(res, folder: Path) -> None:
     before, after = res.residuals(res.before), res.residuals(res.after)
     plot_joint_gaps(res, folder / "joint_gaps.png", before, after)
     plot_momentum_errors(res, folder / "momentum_errors.png", before, after)
+    plot_cm_reference(res, folder / "cm_reference.png", before, after)
+    plot_momentum_components(res, folder / "momentum_components.png")
+    plot_grf(res, folder / "grf.png")
     plot_marker_residuals(res, folder / "marker_residuals.png", before, after)
     if res.determination is not None:
         plot_determination(res, folder / "determination.png")

@@ -9,14 +9,20 @@ Timelines ``time`` (s) and ``frame`` (the file's frame numbers). Entities (lab f
 - ``world/skeleton`` lines parent CM → joint centre → child CM, ``world/joints`` joint centres;
 - ``world/com`` fitted whole-body CM, ``world/com_ref`` its force-implied reference;
 - ``world/grf`` ground reaction forces at the centres of pressure (1 m per kN) while loaded;
+- ``world/floor`` a 0.5 m grid on z = 0 under the trial, ``world/plates/plate<k>`` each plate's
+  outline (static);
 - ``plots/gaps/{before,after}/<joint>`` log10 joint gap (m), ``plots/momentum/{P,L,H}/...``
-  log10 residual norms.
+  log10 residual norms, ``plots/cm/{x,y,z}/{fit,reference}`` the CM's components (m), each
+  series named.
 
-A blueprint shows the 3-D view beside the time series.
+Each recording has an id of its own (the trial's stem and a random UUID), so that two trials of
+the same name, or two fits of one trial, open as separate recordings in one viewer; the recording
+is named after the trial. A blueprint opens on the 3-D view beside the residual plots.
 """
 
 from __future__ import annotations
 
+import uuid
 from pathlib import Path
 
 import matplotlib
@@ -55,14 +61,40 @@ def ellipsoid_half_sizes(inertia: np.ndarray, mass: np.ndarray) -> np.ndarray:
     return np.sqrt(np.clip(a2, 1e-6, None))
 
 
-def write_rrd(res, path: Path) -> None:
+def _floor_and_plates(rec, tr) -> None:
+    """A 0.5 m grid on the floor under the trial's markers and the plates, and each plate's
+    outline (static)."""
+    pts = tr.markers[np.isfinite(tr.markers).all(axis=-1)]
+    corners = [p.corners for p in tr.force_plates]
+    xy = np.concatenate([pts[:, :2]] + [c[:, :2] for c in corners]) if len(pts) or corners \
+        else np.zeros((1, 2))
+    lo = np.floor(xy.min(axis=0) / 0.5) * 0.5 - 0.5
+    hi = np.ceil(xy.max(axis=0) / 0.5) * 0.5 + 0.5
+    xs, ys = np.arange(lo[0], hi[0] + 1e-9, 0.5), np.arange(lo[1], hi[1] + 1e-9, 0.5)
+    lines = [[[x, lo[1], 0.0], [x, hi[1], 0.0]] for x in xs]
+    lines += [[[lo[0], y, 0.0], [hi[0], y, 0.0]] for y in ys]
+    rec.log("world/floor", rr.LineStrips3D(lines, colors=[150, 150, 150], radii=0.002),
+            static=True)
+    for p in tr.force_plates:
+        loop = np.vstack([p.corners, p.corners[:1]])
+        rec.log(f"world/plates/plate{p.index}", rr.LineStrips3D(
+            [loop], colors=[0, 140, 0], radii=0.004, labels=[f"plate {p.index}"]), static=True)
+
+
+def write_rrd(res, path: Path, extra_series: dict | None = None,
+              extra_views: dict | None = None) -> None:
+    """Write the recording. ``extra_series``: more named time series, {"group/name": (F,)}
+    under ``plots/``; ``extra_views``: {"group": "title"}, a time-series view for each."""
     prob = res.problem
     after = res.after
     n_f, n_s = after.r.shape[:2]
-    rec = rr.RecordingStream("mocap-fit", recording_id=f"mocap-fit-{Path(path).stem}")
+    stem = Path(path).stem
+    rec = rr.RecordingStream("mocap-fit", recording_id=f"{stem}-{uuid.uuid4()}")
     rec.save(str(path))
+    rec.send_recording_name(stem)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     tr = res.trial
+    _floor_and_plates(rec, tr)
     # raw markers (all the trial's markers), fitted markers
     _points(rec, "world/markers/raw", res, tr.markers, tr.labels, 0.008, [200, 200, 200])
     labels, fitted = res.fitted_markers()
@@ -108,22 +140,35 @@ def write_rrd(res, path: Path) -> None:
     before_res, after_res = res.residuals(res.before), res.residuals(after)
     for state, rs in (("before", before_res), ("after", after_res)):
         for j, name in enumerate(prob.joint_names):
-            _scalars(rec, f"plots/gaps/{state}/{name}", res, rs["gap"][:, j])
+            _scalars(rec, f"plots/gaps/{state}/{name}", res, rs["gap"][:, j],
+                     f"{name} {state}")
         for key in ("P", "L", "H"):
-            _scalars(rec, f"plots/momentum/{key}/{state}", res, rs[key])
+            _scalars(rec, f"plots/momentum/{key}/{state}", res, rs[key], f"{key} {state}")
+    for i, ax in enumerate("xyz"):
+        _scalars(rec, f"plots/cm/{ax}/fit", res, c[:, i], f"CM {ax}", log=False)
+        _scalars(rec, f"plots/cm/{ax}/reference", res, res.ref_com[:, i],
+                 f"CM {ax} reference", log=False)
+    for name, series in (extra_series or {}).items():
+        _scalars(rec, f"plots/{name}", res, series, name.rsplit("/", 1)[-1], log=False)
+    plots = [rrb.TimeSeriesView(name="log10 joint gap (m)", origin="plots/gaps"),
+             rrb.TimeSeriesView(name="log10 P (m), L (kg m/s), H (kg m²/s) errors",
+                                origin="plots/momentum"),
+             rrb.TimeSeriesView(name="CM and its reference (m)", origin="plots/cm")]
+    plots += [rrb.TimeSeriesView(name=title, origin=f"plots/{origin}")
+              for origin, title in (extra_views or {}).items()]
     blueprint = rrb.Blueprint(rrb.Horizontal(
         rrb.Spatial3DView(name="fitted skeleton", origin="world"),
-        rrb.Vertical(rrb.TimeSeriesView(name="log10 joint gap (m)", origin="plots/gaps"),
-                     rrb.TimeSeriesView(name="log10 P (m), L (kg m/s), H (kg m²/s) errors",
-                                        origin="plots/momentum")),
-        column_shares=[3, 2]), collapse_panels=True)
+        rrb.Vertical(*plots), column_shares=[3, 2]), collapse_panels=True)
     rec.send_blueprint(blueprint)
     rec.flush()
 
 
-def _scalars(rec, path, res, values: np.ndarray) -> None:
+def _scalars(rec, path, res, values: np.ndarray, name: str, log: bool = True) -> None:
+    """A named series (log10 of the values floored at rounding level, unless ``log=False``);
+    frames where the value is NaN are left out."""
     ok = np.isfinite(values)
     if not ok.any():
         return
-    rec.send_columns(path, indexes=_times(res, ok),
-                     columns=rr.Scalars.columns(scalars=np.log10(np.maximum(values[ok], FLOOR))))
+    rec.log(path, rr.SeriesLines(names=[name]), static=True)
+    vals = np.log10(np.maximum(values[ok], FLOOR)) if log else values[ok]
+    rec.send_columns(path, indexes=_times(res, ok), columns=rr.Scalars.columns(scalars=vals))

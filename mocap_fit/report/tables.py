@@ -1,11 +1,16 @@
 """The result tables (a contract for lab scripts; SI units, lab frame, one header row).
 
+Each table is written as CSV (the default; floats in their shortest exact form, so a value read
+back is bitwise the one computed) or as Parquet (``fmt="parquet"``: ``kinematics.parquet`` and so
+on, the same columns and values), both through pyarrow. :func:`mocap_fit.load_result` reads either.
+
 - ``kinematics.csv``: frame,time,segment,qx,qy,qz,qw,x,y,z,wx,wy,wz,vx,vy,vz
 - ``joints.csv``: frame,time,joint,x,y,z,gap_before_m,gap_after_m,gap_velocity_before_m_s,
   gap_velocity_after_m_s
 - ``momentum.csv``: frame,time,com_x,com_y,com_z,com_ref_x,com_ref_y,com_ref_z,Lx,Ly,Lz,Lref_x,
   Lref_y,Lref_z,Hx,Hy,Hz,Href_x,Href_y,Href_z,P_before,P_after,L_before,L_after,H_before,H_after
-- ``markers_fit.csv``: the readers' wide CSV of the fitted marker positions (m)
+- ``markers_fit.csv``: the readers' wide CSV of the fitted marker positions (m):
+  frame,time,<label>_x,<label>_y,<label>_z,...
 - ``<stem>_fit.trc``: fitted markers plus joint centres, mm, for OpenSim
 - ``determination.csv``: frame,time,segment,determination_m2,roll_from_reference,determined
   (λ_min of the segment's block of the stage-1 normal equations, m²; see
@@ -22,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from mocap_fit.fit.kinematics import angular_momentum, com, linear_momentum
-from mocap_fit.io.tables import trc_text, wide_csv_text
+from mocap_fit.io.tables import trc_text
 
 KINEMATICS_COLUMNS = ["frame", "time", "segment", "qx", "qy", "qz", "qw", "x", "y", "z", "wx",
                       "wy", "wz", "vx", "vy", "vz"]
@@ -106,18 +111,51 @@ def determination_frame(res) -> pd.DataFrame:
                  cols)[DETERMINATION_COLUMNS]
 
 
-def write_tables(res, out: Path, stem: str) -> None:
-    """Write the CSV and TRC files into ``out`` (a fresh temporary folder)."""
-    rb, ra = res.residuals(res.before), res.residuals(res.after)
-    kinematics_frame(res).to_csv(out / "kinematics.csv", index=False, float_format="%.17g")
-    joints_frame(res, rb, ra).to_csv(out / "joints.csv", index=False, float_format="%.17g")
-    momentum_frame(res, rb, ra).to_csv(out / "momentum.csv", index=False, float_format="%.17g")
+FORMATS = ("csv", "parquet")
+
+
+def write_table(frame: pd.DataFrame, out: Path, name: str, fmt: str = "csv") -> Path:
+    """Write one table as ``out/name.csv`` or ``out/name.parquet``; returns the path."""
+    import pyarrow as pa
+
+    if fmt not in FORMATS:
+        raise ValueError(f"format must be one of {FORMATS}, not {fmt!r}")
+    table = pa.Table.from_pandas(frame, preserve_index=False)
+    path = Path(out) / f"{name}.{fmt}"
+    if fmt == "csv":
+        from mocap_fit.io.tables import table_text
+
+        path.write_text(table_text(table), encoding="utf-8")
+    else:
+        import pyarrow.parquet as pq
+
+        pq.write_table(table.replace_schema_metadata(None), path)
+    return path
+
+
+def markers_frame(res) -> pd.DataFrame:
+    """The fitted markers as the wide table of ``markers_fit``."""
+    labels, pos = res.fitted_markers()
+    n = pos.shape[0]
+    data = {"frame": res.frames, "time": np.arange(n) / res.trial.rate}
+    flat = pos.reshape(n, -1)
+    names = [f"{lab}_{a}" for lab in labels for a in "xyz"]
+    data.update({c: flat[:, k] for k, c in enumerate(names)})
+    return pd.DataFrame(data)
+
+
+def write_tables(res, out: Path, stem: str, fmt: str = "csv", residuals=None) -> None:
+    """Write the tables (CSV or Parquet) and the TRC into ``out`` (a fresh temporary folder).
+    ``residuals``: the (before, after) residual dicts when the caller has them already."""
+    rb, ra = residuals or (res.residuals(res.before), res.residuals(res.after))
+    write_table(kinematics_frame(res), out, "kinematics", fmt)
+    write_table(joints_frame(res, rb, ra), out, "joints", fmt)
+    write_table(momentum_frame(res, rb, ra), out, "momentum", fmt)
     if res.determination is not None:
-        determination_frame(res).to_csv(out / "determination.csv", index=False,
-                                        float_format="%.17g")
+        write_table(determination_frame(res), out, "determination", fmt)
+    write_table(markers_frame(res), out, "markers_fit", fmt)
     labels, pos = res.fitted_markers()
     tr = res.trial
-    (out / "markers_fit.csv").write_text(wide_csv_text(labels, pos, tr.rate, tr.first_frame))
     jc = res.joint_centres(res.after)
     trc_labels = labels + [f"{j}_centre" for j in res.problem.joint_names]
     trc_pos = np.concatenate([pos, jc], axis=1)

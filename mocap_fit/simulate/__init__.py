@@ -56,7 +56,8 @@ def _measure(labels, x, rng, noise=0.0015, drift=0.003, gaps=True):
 
 
 def _plates_to_analog(plates, n_frames: int, ratio: int):
-    """Type-2 channels (Fx, Fy, Fz, Mx, My, Mz about the surface centre, plate axes = lab)."""
+    """Type-2 channels (Fx, Fy, Fz in N; Mx, My, Mz about the surface centre in N·mm, as Vicon
+    writes them and as ezc3d assumes; plate axes = lab)."""
     cols, labels, units, specs = [], [], [], []
     for k, p in enumerate(plates):
         f = p["force"][: n_frames * ratio]
@@ -66,10 +67,10 @@ def _plates_to_analog(plates, n_frames: int, ratio: int):
         tz = p["free"][: n_frames * ratio]
         mx, my = cy * f[:, 2], -cx * f[:, 2]
         mz = tz + cx * f[:, 1] - cy * f[:, 0]
-        cols += [f[:, 0], f[:, 1], f[:, 2], mx, my, mz]
+        cols += [f[:, 0], f[:, 1], f[:, 2], 1e3 * mx, 1e3 * my, 1e3 * mz]
         labels += [f"Fx{k + 1}", f"Fy{k + 1}", f"Fz{k + 1}", f"Mx{k + 1}", f"My{k + 1}",
                    f"Mz{k + 1}"]
-        units += ["N", "N", "N", "Nm", "Nm", "Nm"]
+        units += ["N", "N", "N", "Nmm", "Nmm", "Nmm"]
         specs.append({"corners": p["corners"], "origin": p["origin"],
                       "channels": list(range(6 * k + 1, 6 * k + 7))})
     return np.column_stack(cols), labels, units, specs
@@ -113,7 +114,7 @@ def simulate(kind: str, out: str | Path, seed: int = 0, force: bool = False) -> 
                 truth = physics.flight(body, seed=seed)
             else:
                 truth, plates = physics.jump(body, seed=seed)
-            from mocap_fit.fit.quaternion import quat_to_matrix
+            from mocap_fit.geometry.quaternion import quat_to_matrix
 
             labels, x = body14.markers_from_poses(model, quat_to_matrix(truth.q), truth.r)
             rate = 1.0 / (truth.time[1] - truth.time[0])

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mocap_fit.fit.quaternion import skew
+from mocap_fit.geometry.quaternion import skew
 from mocap_fit.model.body import BodyModel
 from mocap_fit.model.calibrate import calibrate
 from mocap_fit.model.config import Landmarks, load_config

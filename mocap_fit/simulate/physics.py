@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from mocap_fit.fit.quaternion import matrix_to_quat, quat_mul, quat_to_matrix, skew
+from mocap_fit.geometry.quaternion import matrix_to_quat, quat_mul, quat_to_matrix, skew
 from mocap_fit.simulate.body14 import Body, joint_order, rotvec_to_matrix
 from mocap_fit.simulate.record import NpzRecord
 

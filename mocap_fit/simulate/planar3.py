@@ -131,7 +131,7 @@ def simulate(p: Planar3Params | None = None) -> Truth:
     R = np.zeros(th.shape + (3, 3))
     R[..., 0, 0], R[..., 0, 2], R[..., 1, 1], R[..., 2, 0], R[..., 2, 2] = c, s, 1.0, -s, c
     w = np.stack([np.zeros_like(om), -om, np.zeros_like(om)], axis=-1)
-    from mocap_fit.fit.quaternion import matrix_to_quat
+    from mocap_fit.geometry.quaternion import matrix_to_quat
 
     q = matrix_to_quat(R)
     mdl = model(p)

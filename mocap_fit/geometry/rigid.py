@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mocap_fit.fit.quaternion import attitude_profile, degenerate, q_method, quat_rotate
+from mocap_fit.geometry.quaternion import attitude_profile, degenerate, q_method, quat_rotate
 
 
 def register(a: np.ndarray, b: np.ndarray, w: np.ndarray | None = None,

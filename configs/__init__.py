@@ -1,0 +1,1 @@
+"""The shipped marker-set configurations (TOML), installed as ``mocap_fit.configs``."""

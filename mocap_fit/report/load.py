@@ -1,0 +1,122 @@
+"""Reading a finished fit back: :func:`load_result` (the inverse of :meth:`FitResult.save`).
+
+It reads the output folder as written, in either table format (CSV or Parquet, see
+:mod:`mocap_fit.report.tables`), and returns the fitted state as arrays shaped as in the fit
+((frames, segments, ...), SI units, lab frame, quaternions scalar-last), the residual norms before
+and after, the body model and the summary. Values are bitwise those the fit computed.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from mocap_fit.errors import InputError
+from mocap_fit.fit.kinematics import State
+from mocap_fit.model.body import BodyModel
+
+TABLES = ("kinematics", "joints", "momentum", "determination", "markers_fit")
+
+
+@dataclass
+class LoadedResult:
+    """A finished fit read from its folder (see :func:`load_result`)."""
+
+    out_dir: Path
+    format: str  # "csv" or "parquet"
+    summary: dict
+    model: BodyModel
+    segments: list[str]
+    joints: list[str]
+    frames: np.ndarray  # (F,) the file's frame numbers
+    time: np.ndarray  # (F,) s
+    after: State  # the fitted state
+    joint_centres: np.ndarray  # (F, J, 3) m
+    tables: dict[str, pd.DataFrame] = field(default_factory=dict)
+
+    def residuals(self, which: str = "after") -> dict[str, np.ndarray]:
+        """Residual norms as the fit reported them: gap (F, J) m, gap_velocity (F, J) m/s, P (F,)
+        m, L (F,) kg m/s, H (F,) kg m²/s; ``which`` is "before" or "after"."""
+        if which not in ("before", "after"):
+            raise ValueError("which must be 'before' or 'after'")
+        j = self.tables["joints"]
+        n_f, n_j = len(self.frames), len(self.joints)
+        m = self.tables["momentum"]
+        return {"gap": j[f"gap_{which}_m"].to_numpy(float).reshape(n_f, n_j),
+                "gap_velocity": j[f"gap_velocity_{which}_m_s"].to_numpy(float).reshape(n_f, n_j),
+                **{k: m[f"{k}_{which}"].to_numpy(float) for k in ("P", "L", "H")}}
+
+
+def _read(path: Path, fmt: str) -> pd.DataFrame:
+    try:
+        if fmt == "parquet":
+            import pyarrow.parquet as pq
+
+            return pq.read_table(path).to_pandas()
+        import pyarrow.csv as pacsv
+
+        return pacsv.read_csv(path).to_pandas()
+    except Exception as exc:  # pyarrow's errors are of many kinds; all mean a bad table
+        raise InputError(path, f"not a readable mocap-fit table ({' '.join(str(exc).split())})"
+                         ) from None
+
+
+def _long_to_array(frame: pd.DataFrame, name_col: str, cols: list[str], path: Path
+                   ) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    names = list(dict.fromkeys(frame[name_col].astype(str)))
+    n_s = len(names)
+    if n_s == 0 or len(frame) % n_s:
+        raise InputError(path, f"rows are not whole frames of {n_s} {name_col}s")
+    n_f = len(frame) // n_s
+    if list(frame[name_col].astype(str).iloc[:n_s]) != names or not (
+            frame[name_col].astype(str).to_numpy().reshape(n_f, n_s) == np.array(names)).all():
+        raise InputError(path, f"rows are not ordered by frame, then {name_col}")
+    missing = [c for c in cols if c not in frame.columns]
+    if missing:
+        raise InputError(path, f"missing columns: {', '.join(missing)}")
+    vals = frame[cols].to_numpy(dtype=float).reshape(n_f, n_s, len(cols))
+    frames = frame["frame"].to_numpy().reshape(n_f, n_s)[:, 0].astype(np.int64)
+    time = frame["time"].to_numpy(dtype=float).reshape(n_f, n_s)[:, 0]
+    return names, vals, frames, time
+
+
+def load_result(out_dir: str | Path) -> LoadedResult:
+    """Read a fit's output folder (CSV or Parquet tables, model.json, summary.json).
+
+    Examples
+    --------
+    >>> from mocap_fit import load_result
+    >>> r = load_result("jump.mocapfit")  # doctest: +SKIP
+    >>> r.after.q.shape, r.residuals("after")["gap"].max()  # doctest: +SKIP
+    """
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise InputError(out, "no such output folder")
+    fmt = next((f for f in ("csv", "parquet") if (out / f"kinematics.{f}").is_file()), None)
+    if fmt is None:
+        raise InputError(out, "no kinematics.csv or kinematics.parquet: not a mocap-fit output")
+    try:
+        summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(out / "summary.json", f"cannot be read ({exc})") from None
+    model = BodyModel.from_json(out / "model.json")
+    tables = {name: _read(out / f"{name}.{fmt}", fmt) for name in TABLES
+              if (out / f"{name}.{fmt}").is_file()}
+    for need in ("kinematics", "joints", "momentum"):
+        if need not in tables:
+            raise InputError(out / f"{need}.{fmt}", "missing")
+    kin_path = out / f"kinematics.{fmt}"
+    cols = ["qx", "qy", "qz", "qw", "x", "y", "z", "wx", "wy", "wz", "vx", "vy", "vz"]
+    segs, k, frames, time = _long_to_array(tables["kinematics"], "segment", cols, kin_path)
+    joints, jv, _, _ = _long_to_array(tables["joints"], "joint", ["x", "y", "z"],
+                                      out / f"joints.{fmt}")
+    if jv.shape[0] != len(frames) or len(tables["momentum"]) != len(frames):
+        raise InputError(out, "the tables do not have the same frames")
+    state = State(q=k[..., 0:4], r=k[..., 4:7], w=k[..., 7:10], v=k[..., 10:13])
+    return LoadedResult(out_dir=out, format=fmt, summary=summary, model=model, segments=segs,
+                        joints=joints, frames=frames, time=time, after=state,
+                        joint_centres=jv, tables=tables)
