@@ -88,8 +88,9 @@ def run_job(job: Job) -> dict:
         rrd = opts.pop("rrd", True)
         plots = opts.pop("plots", True)
         fmt = opts.pop("fmt", "csv")
+        trc_up = opts.pop("trc_up", "z")
         res = fit_trial(job.trial, **opts)
-        res.save(job.out, rrd=rrd, plots=plots, force=True, fmt=fmt)
+        res.save(job.out, rrd=rrd, plots=plots, force=True, fmt=fmt, trc_up=trc_up)
         s = res.summary()
         row["frames"] = s["frames"]
         row["warnings"] = len(s["warnings"])

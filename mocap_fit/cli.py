@@ -161,6 +161,9 @@ mass_option = click.option("--mass", type=float, help="Body mass, kg (default: f
 height_option = click.option("--height", type=float, help="Height, m (default: from the file).")
 sex_option = click.option("--sex", type=click.Choice(["male", "female"]),
                           help="De Leva parameters (default: male, with a warning).")
+trc_up_option = click.option(
+    "--trc-up", type=click.Choice(["z", "y"]), default="z", show_default=True,
+    help="Vertical axis of the TRC and the OpenSim model: z (the lab's) or y (OpenSim's).")
 format_option = click.option(
     "--format", "table_format", type=click.Choice(["csv", "parquet"]), default="csv",
     show_default=True, help="Format of the tables (the same columns and values in both).")
@@ -296,14 +299,15 @@ def format_summary(s: dict, out) -> str:
 @click.option("--no-rrd", is_flag=True, help="Do not write the Rerun recording.")
 @click.option("--no-plots", is_flag=True, help="Do not write the plots.")
 @format_option
+@trc_up_option
 @click.option("--view", is_flag=True, help="Open the Rerun viewer on the recording.")
 @click.option("--strict", is_flag=True, help="Exit with code 1 when there were warnings.")
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def fit(trial, config, model_path, static, mass, height, sex, subject, method, flight, phases,
-        gravity, metric, out_dir, force, no_rrd, no_plots, table_format, view, strict, quiet,
-        debug):
+        gravity, metric, out_dir, force, no_rrd, no_plots, table_format, trc_up, view, strict,
+        quiet, debug):
     """Fit TRIAL (C3D, CSV or TRC) and write tables, plots and a Rerun recording."""
     from pathlib import Path
 
@@ -326,7 +330,8 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, method, f
                             method=method, flight=parse_flight(flight), phases=phases,
                             metric=metric, gravity=gravity, progress=progress)
         progress("writing", str(out))
-        res.save(out, rrd=not no_rrd, plots=not no_plots, force=force, fmt=table_format)
+        res.save(out, rrd=not no_rrd, plots=not no_plots, force=force, fmt=table_format,
+                 trc_up=trc_up)
     finally:
         progress.done()
     summary = res.summary()
@@ -365,11 +370,12 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, method, f
 @click.option("--no-rrd", is_flag=True, help="Do not write Rerun recordings.")
 @click.option("--no-plots", is_flag=True, help="Do not write plots.")
 @format_option
+@trc_up_option
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, method, phases,
-          out_dir, force, scheduler, no_rrd, no_plots, table_format, quiet, debug):
+          out_dir, force, scheduler, no_rrd, no_plots, table_format, trc_up, quiet, debug):
     """Fit every trial in INPUTS (files, folders or globs); one bad trial never stops the rest.
 
     Exit code 1 when any trial failed."""
@@ -379,7 +385,8 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
         raise InputError("--model", "give --model or --static, not both")
     options = {"config": config, "mass": mass, "height": height, "sex": sex,
                "subject": parse_subject(subject), "method": method, "phases": phases,
-               "rrd": not no_rrd, "plots": not no_plots, "fmt": table_format}
+               "rrd": not no_rrd, "plots": not no_plots, "fmt": table_format,
+               "trc_up": trc_up}
     rows = run_batch(list(inputs), out=out_dir, jobs=jobs, static=static, model=model_path,
                      force=force, scheduler=scheduler, options=options, progress=not quiet)
     if not quiet:
@@ -389,6 +396,19 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
             click.echo(f"mocap-fit: {r['error']}", err=True)
     if any(r["status"] == "error" for r in rows):
         sys.exit(1)
+
+
+@main.command()
+@click.argument("out_dir", type=click.Path())
+@click.option("--force", is_flag=True, help="Replace the angle files the fit wrote.")
+@click.option("--debug", is_flag=True, help="Show tracebacks.")
+@_guard
+def angles(out_dir, force, debug):
+    """Recompute the joint and segment angles of a finished fit in OUT_DIR (no refit)."""
+    from mocap_fit.report.load import recompute_angles
+
+    for p in recompute_angles(out_dir, force=force):
+        click.echo(f"written: {p}")
 
 
 @main.command()

@@ -86,7 +86,7 @@ class FitResult:
     roll_prior: np.ndarray | None = None  # (F, S) roll taken from the roll reference
     gravity: float = G0
     reference_intervals: list = field(default_factory=list)  # [(start, stop, kind)]
-    _residuals: dict = field(default_factory=dict, repr=False, compare=False)
+    _residuals: dict = field(default_factory=dict, repr=False, compare=False)  # derived, cached
 
     def determined(self) -> np.ndarray:
         """(F, S) orientation determined by the data (λ_min ≥ WEAK_M2) or by the roll rule."""
@@ -123,6 +123,25 @@ class FitResult:
         out = {"gap": gaps, "gap_velocity": gapv, "P": p, "L": lres, "H": hres, "marker": mres}
         self._residuals[key] = (state, out)
         return out
+
+    def joint_angles(self) -> tuple[list[str], np.ndarray]:
+        """Joint names and ISB joint angles (F, J, 3) of the fitted state, degrees (flexion,
+        adduction, internal rotation: see :mod:`mocap_fit.fit.angles`)."""
+        if "joint_angles" not in self._residuals:
+            from mocap_fit.fit.angles import joint_angles
+
+            self._residuals["joint_angles"] = joint_angles(self.model, self.after.R)
+        return self._residuals["joint_angles"]
+
+    def segment_angles(self) -> tuple[list[str], np.ndarray]:
+        """Segment names and lab angles (F, S, 3) of the fitted state, degrees (tilt,
+        obliquity, rotation relative to the progression frame)."""
+        if "segment_angles" not in self._residuals:
+            from mocap_fit.fit.angles import segment_angles
+
+            self._residuals["segment_angles"] = segment_angles(self.model, self.after.R,
+                                                               self.after.r)
+        return self._residuals["segment_angles"]
 
     def joint_centres(self, state: State) -> np.ndarray:
         """(F, J, 3) joint centres: the mean of the parent's and the child's estimate."""
@@ -195,12 +214,14 @@ class FitResult:
         return out
 
     def save(self, out_dir: str | Path, rrd: bool = True, plots: bool = True,
-             force: bool = False, fmt: str = "csv") -> Path:
+             force: bool = False, fmt: str = "csv", trc_up: str = "z") -> Path:
         """Write every output file into ``out_dir`` atomically (see the README); tables as
-        ``fmt`` "csv" or "parquet"."""
+        ``fmt`` "csv" or "parquet"; the TRC and the OpenSim model with ``trc_up`` ("z", the
+        lab's, or "y", OpenSim's) as their vertical axis."""
         from mocap_fit.report.save import save_result
 
-        return save_result(self, Path(out_dir), rrd=rrd, plots=plots, force=force, fmt=fmt)
+        return save_result(self, Path(out_dir), rrd=rrd, plots=plots, force=force, fmt=fmt,
+                           trc_up=trc_up)
 
 
 def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subject) -> BodyModel:

@@ -50,7 +50,7 @@ def test_both_formats_load_back_bitwise(jump):
         assert [s.name for s in r.model.segments] == res.problem.names
     a, b = loaded["csv"].tables, loaded["parquet"].tables
     assert set(a) == set(b) == {"kinematics", "joints", "momentum", "determination",
-                                "markers_fit"}
+                                "markers_fit", "angles", "segment_angles"}
     for name in a:
         assert list(a[name].columns) == list(b[name].columns), name
         for col in a[name].columns:

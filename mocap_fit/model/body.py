@@ -14,8 +14,11 @@ inertia tensor is about the segment CM, in the segment frame (kg m²).
      "joints": [{"name": "hip_l", "parent": "trunk", "child": "thigh_l",
                  "in_parent": [x, y, z], "in_child": [x, y, z]}, ...]}
 
-Optional per-segment key: ``"roll_reference"`` (a segment whose orientation fixes this segment's
-roll about its long axis when its markers cannot, e.g. a hand with one marker). Optional top-level
+Optional per-segment keys: ``"roll_reference"`` (a segment whose orientation fixes this segment's
+roll about its long axis when its markers cannot, e.g. a hand with one marker) and
+``"isb_axes"`` (the signed body axes that are the ISB anterior, superior and right axes, e.g.
+``["-z", "x", "-y"]`` for the Plug-in Gait foot; default ``["x", "z", "-y"]``: see
+:mod:`mocap_fit.fit.angles`). Optional top-level
 keys: ``"config"`` (the marker-set configuration the model was calibrated with, a shipped name or a
 path) and ``"measurements"`` (the subject measurements used, SI units): with them the fit can place
 the configuration's joint centres in every frame of a trial, as Plug-in Gait does.
@@ -44,6 +47,7 @@ class Segment:
     length: float
     markers: dict[str, np.ndarray]  # label -> (3,) body coordinates, m, relative to the CM
     roll_reference: str | None = None
+    isb_axes: tuple[str, str, str] | None = None  # body axes that are ISB X, Y, Z; None: default
 
 
 @dataclass
@@ -110,6 +114,7 @@ class BodyModel:
                 "inertia_kg_m2": np.asarray(s.inertia).tolist(), "length_m": s.length,
                 "markers": {k: np.asarray(v).tolist() for k, v in s.markers.items()},
                 **({"roll_reference": s.roll_reference} if s.roll_reference else {}),
+                **({"isb_axes": list(s.isb_axes)} if s.isb_axes else {}),
             } for s in self.segments],
             "joints": [{"name": j.name, "parent": j.parent, "child": j.child,
                         "in_parent": np.asarray(j.in_parent).tolist(),
@@ -190,9 +195,18 @@ class BodyModel:
                 raise InputError(label, f"segment {name}: inertia_kg_m2 is not positive definite")
             markers = {str(k): vec(v, f"segment {name} marker {k}")
                        for k, v in dict(need(s, "markers", f"segment {name}")).items()}
+            isb = s.get("isb_axes")
+            if isb is not None:
+                from mocap_fit.geometry.axes import axes_matrix
+
+                try:
+                    axes_matrix(isb)
+                except (ValueError, TypeError) as exc:
+                    raise InputError(label, f"segment {name}: isb_axes: {exc}") from None
+                isb = tuple(isb)
             segments.append(Segment(name=name, parent=s.get("parent"), mass=m, inertia=inertia,
                                     length=float(s.get("length_m", 0.0)), markers=markers,
-                                    roll_reference=s.get("roll_reference")))
+                                    roll_reference=s.get("roll_reference"), isb_axes=isb))
         joints = [Joint(name=need(j, "name", "a joint"), parent=need(j, "parent", "a joint"),
                         child=need(j, "child", "a joint"),
                         in_parent=vec(need(j, "in_parent", "a joint"), f"joint {j.get('name')}"),

@@ -217,7 +217,7 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         inertia = _inertia(spec, sex, m, lengths[name])
         segments.append(Segment(name=name, parent=parent_of.get(name), mass=m, inertia=inertia,
                                 length=lengths[name], markers=markers,
-                                roll_reference=spec.roll_reference))
+                                roll_reference=spec.roll_reference, isb_axes=spec.isb_axes))
     joints = []
     for jname, (p, c) in cfg.topology.items():
         vals = []

@@ -68,12 +68,13 @@ class SegmentSpec:
     origin: str | None
     end: str | None
     axes: dict
-    deleva: str | None = None
+    deleva: str | tuple[str, ...] | None = None  # a row, or consecutive rows combined
     mass_kg: float | None = None
     mass_fraction: float | None = None
     cm: float | None = None  # fraction of the length from origin
     radii: tuple[float, float, float] | None = None  # r_sag, r_trans, r_long (fractions)
     roll_reference: str | None = None
+    isb_axes: tuple[str, str, str] | None = None  # body axes that are ISB X, Y, Z (see angles)
 
 
 @dataclass
@@ -130,8 +131,16 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
                          + " ".join(str(exc).split()) + ")") from None
     segs = {}
     for sname, s in data.get("segments", {}).items():
-        if "deleva" in s and s["deleva"] not in deleva.DELEVA["male"]:
-            raise InputError(path, f"segment {sname}: unknown de Leva row {s['deleva']!r}")
+        if "deleva" in s:
+            rows = s["deleva"] if isinstance(s["deleva"], list) else [s["deleva"]]
+            bad = [r for r in rows if not isinstance(r, str) or r not in deleva.DELEVA["male"]]
+            if bad or not rows:
+                raise InputError(path, f"segment {sname}: unknown de Leva row {bad or rows!r}")
+            if len(rows) > 1:
+                try:
+                    deleva.combined(rows, "male")
+                except ValueError as exc:
+                    raise InputError(path, f"segment {sname}: deleva: {exc}") from None
         if "deleva" not in s and "mass_kg" not in s and "mass_fraction" not in s:
             raise InputError(path, f"segment {sname}: needs 'deleva', 'mass_kg' or "
                                    "'mass_fraction'")
@@ -140,10 +149,12 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
             raise InputError(path, f"segment {sname}: axes need z = [from, to] and y = [from, to]")
         segs[sname] = SegmentSpec(
             name=sname, markers=list(s.get("markers", [])), optional=list(s.get("optional", [])),
-            origin=s.get("origin"), end=s.get("end"), axes=axes, deleva=s.get("deleva"),
+            origin=s.get("origin"), end=s.get("end"), axes=axes,
+            deleva=tuple(s["deleva"]) if isinstance(s.get("deleva"), list) else s.get("deleva"),
             mass_kg=s.get("mass_kg"), mass_fraction=s.get("mass_fraction"), cm=s.get("cm"),
             radii=tuple(s["radii"]) if "radii" in s else None,
-            roll_reference=s.get("roll_reference"))
+            roll_reference=s.get("roll_reference"),
+            isb_axes=_isb_axes(s.get("isb_axes"), f"segment {sname}: isb_axes", path))
     topo_raw = data.get("topology", {})
     topology = ({k: tuple(v) for k, v in topo_raw.items()} if topo_raw
                 else {k: v for k, v in deleva.JOINTS.items()})
@@ -164,6 +175,20 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
                   joints=joints, segments=segs, topology=topology,
                   defaults={k: float(v) for k, v in data.get("defaults", {}).items()},
                   root=roots[0], ident=ident, gravity=_gravity_value(data, path))
+
+
+def _isb_axes(value, where, path) -> tuple[str, str, str] | None:
+    """``isb_axes = ["x", "z", "-y"]``: the segment's body axes (signed) that are the ISB X
+    (anterior), Y (superior) and Z (right) axes; None for the default."""
+    if value is None:
+        return None
+    from mocap_fit.geometry.axes import axes_matrix
+
+    try:
+        axes_matrix(value)
+    except ValueError as exc:
+        raise InputError(path, f"{where}: {exc}") from None
+    return tuple(value)
 
 
 def _gravity_value(data: dict, path) -> float | None:

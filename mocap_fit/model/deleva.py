@@ -78,9 +78,41 @@ for _name, (_ends, _f, _m) in _TABLE.items():
         DELEVA[_sex][_name] = DeLevaRow(_name, _ends, *_vals)
 
 
-def row(name: str, sex: str) -> DeLevaRow:
-    """The de Leva row ``name`` (e.g. "thigh", "shank_ajc") for "male" or "female"."""
+def row(name: str | list[str] | tuple[str, ...], sex: str) -> DeLevaRow:
+    """The de Leva row ``name`` (e.g. "thigh", "shank_ajc") for "male" or "female"; a list of
+    consecutive rows (e.g. ["upper_trunk", "mid_trunk"]) gives their :func:`combined` row."""
+    if isinstance(name, list | tuple):
+        return combined(list(name), sex)
     return DELEVA[sex][name]
+
+
+def combined(names: list[str], sex: str) -> DeLevaRow:
+    """One row for consecutive de Leva segments laid end to end along one axis (each row's end
+    landmark the next one's origin, e.g. SUPR-XYPH and XYPH-OMPH): length and mass add up; the CM
+    is the mass-weighted mean of the parts' CMs; the radii of gyration about the CM combine the
+    parts' own inertias with the parallel-axis terms m d² (transverse axes only, the parts' CMs
+    lying on the long axis)."""
+    rows = [DELEVA[sex][n] for n in names]
+    for a, b in zip(rows, rows[1:], strict=False):
+        if a.endpoints[1] != b.endpoints[0]:
+            raise ValueError(f"de Leva rows {a.segment} and {b.segment} are not consecutive")
+    start, mass, cms = 0.0, [], []
+    for r in rows:
+        cms.append(start + r.cm / 100.0 * r.length_mm)
+        mass.append(r.mass)
+        start += r.length_mm
+    length, m = start, sum(mass)
+    cm = sum(mi * c for mi, c in zip(mass, cms, strict=True)) / m
+
+    def radius(attr: str, parallel: bool) -> float:
+        inertia = sum(mi * ((getattr(r, attr) / 100.0 * r.length_mm) ** 2
+                            + ((c - cm) ** 2 if parallel else 0.0))
+                      for mi, r, c in zip(mass, rows, cms, strict=True))
+        return 100.0 * (inertia / m) ** 0.5 / length
+
+    return DeLevaRow("+".join(names), (rows[0].endpoints[0], rows[-1].endpoints[1]), length, m,
+                     100.0 * cm / length, radius("r_sag", True), radius("r_trans", True),
+                     radius("r_long", False))
 
 
 # ---------------------------------------------------------------------------------------------

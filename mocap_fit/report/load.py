@@ -19,7 +19,8 @@ from mocap_fit.errors import InputError
 from mocap_fit.fit.kinematics import State
 from mocap_fit.model.body import BodyModel
 
-TABLES = ("kinematics", "joints", "momentum", "determination", "markers_fit")
+TABLES = ("kinematics", "joints", "momentum", "determination", "markers_fit", "angles",
+          "segment_angles")
 
 
 @dataclass
@@ -120,3 +121,48 @@ def load_result(out_dir: str | Path) -> LoadedResult:
     return LoadedResult(out_dir=out, format=fmt, summary=summary, model=model, segments=segs,
                         joints=joints, frames=frames, time=time, after=state,
                         joint_centres=jv, tables=tables)
+
+
+def recompute_angles(out_dir: str | Path, force: bool = False) -> list[Path]:
+    """Recompute ``angles`` and ``segment_angles`` (and ``plots/joint_angles.png`` where the
+    folder has plots) from a finished fit's kinematics and model, without refitting. Existing
+    angle files are replaced only with ``force``; each file is written atomically. Returns the
+    paths written."""
+    import shutil
+    import tempfile
+
+    from mocap_fit.fit.angles import joint_angles, segment_angles
+    from mocap_fit.report.tables import angles_frame, segment_angles_frame, write_table
+
+    res = load_result(out_dir)
+    out = res.out_dir
+    targets = [out / f"angles.{res.format}", out / f"segment_angles.{res.format}"]
+    has_plots = (out / "plots").is_dir()
+    if has_plots:
+        targets.append(out / "plots" / "joint_angles.png")
+    existing = [p for p in targets if p.exists()]
+    if existing and not force:
+        raise InputError(existing[0], "already exists (use --force to replace it)")
+    R = res.after.R
+    jn, ja = joint_angles(res.model, R)
+    sn, sa = segment_angles(res.model, R, res.after.r)
+    tmp = Path(tempfile.mkdtemp(prefix=".angles.", suffix=".tmp", dir=out))
+    try:
+        written = [write_table(angles_frame(res.frames, res.time, jn, ja), tmp, "angles",
+                               res.format),
+                   write_table(segment_angles_frame(res.frames, res.time, sn, sa), tmp,
+                               "segment_angles", res.format)]
+        if has_plots:
+            from mocap_fit.report.plots import plot_joint_angles
+
+            phases = [(p["kind"], p["start_s"], p["end_s"])
+                      for p in res.summary.get("phases", [])]
+            name = Path(str(res.summary.get("trial") or "trial")).name
+            plot_joint_angles(res.time, jn, ja, phases, tmp / "joint_angles.png",
+                              f"{name}: joint angles (ISB, degrees), recomputed")
+            written.append(tmp / "joint_angles.png")
+        for src, dst in zip(written, targets, strict=True):
+            src.replace(dst)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return targets

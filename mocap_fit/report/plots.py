@@ -9,7 +9,9 @@
 - ``marker_residuals.png``: marker residuals per segment, log scale, blank where the segment's
   orientation is not determined (before: by the independent fit; after: see
   ``determination.png``);
-- ``determination.png``: how well each orientation is determined.
+- ``determination.png``: how well each orientation is determined;
+- ``joint_angles.png``: the joint angles (degrees), one row per joint kind, left and right
+  overlaid.
 
 Every time plot shades the phases (flight blue, contact orange). Residuals are drawn on log scales
 with a floor at 1e-16 (rounding level), so that the "after" curves of the exact method, at rounding
@@ -339,6 +341,53 @@ def plot_grf(res, path: Path) -> bool:
     return True
 
 
+def plot_joint_angles(time: np.ndarray, names: list[str], angles: np.ndarray, phases,
+                      path: Path, title: str) -> None:
+    """Joint angles (F, J, 3) in degrees: one row per joint kind (hip, knee, ...), its three
+    columns as in ``angles.csv``; left red, right blue (midline joints black). ``phases``: a
+    list of (kind, t0, t1) to shade."""
+    from mocap_fit.fit.angles import KINDS, side_of
+
+    kinds: dict[str, list[int]] = {}
+    for j, n in enumerate(names):
+        kinds.setdefault(n.rsplit("_", 1)[0] if side_of(n) else n, []).append(j)
+    order = sorted(kinds, key=lambda k: list(KINDS).index(k) if k in KINDS else len(KINDS))
+    fig, axes = plt.subplots(len(order), 3, figsize=(13, 2.0 * len(order) + 1.0), sharex=True,
+                             squeeze=False, constrained_layout=True)
+    heads = ("flexion (+) / extension", "adduction (+) / abduction", "internal (+) / external")
+    colours = {-1: "#d62728", 1: "#1f77b4", 0: "k"}
+    for row, kind in enumerate(order):
+        for col in range(3):
+            ax = axes[row][col]
+            for kind_p, t0, t1 in phases:
+                if kind_p in PHASE_COLOURS:
+                    ax.axvspan(t0, t1, color=PHASE_COLOURS[kind_p], lw=0, zorder=0)
+            for j in kinds[kind]:
+                side = side_of(names[j])
+                ax.plot(time, angles[:, j, col], color=colours[side], lw=1.2,
+                        label={-1: "left", 1: "right", 0: names[j]}[side])
+            head = heads[col]
+            if kind == "shoulder":
+                head = ("plane of elevation", "elevation (ISB, − raised)",
+                        "axial rotation, internal +")[col]
+            ax.set_title(f"{kind}: {head}", fontsize=9)
+            ax.grid(True, alpha=0.3)
+            if col == 0:
+                ax.set_ylabel("deg")
+        axes[row][2].legend(fontsize=7, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    fig.suptitle(title, fontsize=12)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def result_phases(res) -> list[tuple[str, float, float]]:
+    """The phases of a fit as (kind, t0, t1) in seconds."""
+    t = res.time
+    return [(p.kind, float(t[p.start]), float(t[p.stop - 1])) for p in res.phases]
+
+
 def write_plots(res, folder: Path) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     before, after = res.residuals(res.before), res.residuals(res.after)
@@ -350,3 +399,5 @@ def write_plots(res, folder: Path) -> None:
     plot_marker_residuals(res, folder / "marker_residuals.png", before, after)
     if res.determination is not None:
         plot_determination(res, folder / "determination.png")
+    plot_joint_angles(res.time, *res.joint_angles(), result_phases(res),
+                      folder / "joint_angles.png", _title(res, "joint angles (ISB, degrees)"))

@@ -12,8 +12,9 @@ Timelines ``time`` (s) and ``frame`` (the file's frame numbers). Entities (lab f
 - ``world/floor`` a 0.5 m grid on z = 0 under the trial, ``world/plates/plate<k>`` each plate's
   outline (static);
 - ``plots/gaps/{before,after}/<joint>`` log10 joint gap (m), ``plots/momentum/{P,L,H}/...``
-  log10 residual norms, ``plots/cm/{x,y,z}/{fit,reference}`` the CM's components (m), each
-  series named.
+  log10 residual norms, ``plots/cm/{x,y,z}/{fit,reference}`` the CM's components (m),
+  ``plots/angles/<joint>/{flexion,adduction,internal_rotation}`` the joint angles (degrees; see
+  :mod:`mocap_fit.fit.angles`), each series named.
 
 Each recording has an id of its own (the trial's stem and a random UUID), so that two trials of
 the same name, or two fits of one trial, open as separate recordings in one viewer; the recording
@@ -31,6 +32,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from mocap_fit.fit.kinematics import com
+from mocap_fit.geometry.inertia import ellipsoid_half_sizes
 
 FLOOR = 1e-16
 
@@ -54,13 +56,6 @@ def _points(rec, path, res, pos: np.ndarray, labels: list[str], radius: float, c
                                                  ).partition(lengths))
 
 
-def ellipsoid_half_sizes(inertia: np.ndarray, mass: np.ndarray) -> np.ndarray:
-    """Semi-axes (S, 3) of the uniform ellipsoid with the given principal inertia and mass."""
-    d = np.einsum("sii->si", inertia)
-    a2 = 2.5 / mass[:, None] * (d.sum(axis=1, keepdims=True) - 2 * d)
-    return np.sqrt(np.clip(a2, 1e-6, None))
-
-
 def _floor_and_plates(rec, tr) -> None:
     """A 0.5 m grid on the floor under the trial's markers and the plates, and each plate's
     outline (static)."""
@@ -81,10 +76,8 @@ def _floor_and_plates(rec, tr) -> None:
             [loop], colors=[0, 140, 0], radii=0.004, labels=[f"plate {p.index}"]), static=True)
 
 
-def write_rrd(res, path: Path, extra_series: dict | None = None,
-              extra_views: dict | None = None) -> None:
-    """Write the recording. ``extra_series``: more named time series, {"group/name": (F,)}
-    under ``plots/``; ``extra_views``: {"group": "title"}, a time-series view for each."""
+def write_rrd(res, path: Path) -> None:
+    """Write the recording of a fit (entities in the module docstring)."""
     prob = res.problem
     after = res.after
     n_f, n_s = after.r.shape[:2]
@@ -148,14 +141,16 @@ def write_rrd(res, path: Path, extra_series: dict | None = None,
         _scalars(rec, f"plots/cm/{ax}/fit", res, c[:, i], f"CM {ax}", log=False)
         _scalars(rec, f"plots/cm/{ax}/reference", res, res.ref_com[:, i],
                  f"CM {ax} reference", log=False)
-    for name, series in (extra_series or {}).items():
-        _scalars(rec, f"plots/{name}", res, series, name.rsplit("/", 1)[-1], log=False)
+    jnames, angles = res.joint_angles()
+    for j, name in enumerate(jnames):
+        for c, comp in enumerate(("flexion", "adduction", "internal_rotation")):
+            _scalars(rec, f"plots/angles/{name}/{comp}", res, angles[:, j, c],
+                     f"{name} {comp} (deg)", log=False)
     plots = [rrb.TimeSeriesView(name="log10 joint gap (m)", origin="plots/gaps"),
              rrb.TimeSeriesView(name="log10 P (m), L (kg m/s), H (kg m²/s) errors",
                                 origin="plots/momentum"),
-             rrb.TimeSeriesView(name="CM and its reference (m)", origin="plots/cm")]
-    plots += [rrb.TimeSeriesView(name=title, origin=f"plots/{origin}")
-              for origin, title in (extra_views or {}).items()]
+             rrb.TimeSeriesView(name="CM and its reference (m)", origin="plots/cm"),
+             rrb.TimeSeriesView(name="joint angles (deg)", origin="plots/angles")]
     blueprint = rrb.Blueprint(rrb.Horizontal(
         rrb.Spatial3DView(name="fitted skeleton", origin="world"),
         rrb.Vertical(*plots), column_shares=[3, 2]), collapse_panels=True)

@@ -50,11 +50,13 @@ def output_stem(res) -> str:
 
 
 def save_result(res, out_dir: Path, rrd: bool = True, plots: bool = True,
-                force: bool = False, fmt: str = "csv") -> Path:
+                force: bool = False, fmt: str = "csv", trc_up: str = "z") -> Path:
     from mocap_fit.report.tables import FORMATS
 
     if fmt not in FORMATS:
         raise InputError("--format", f"must be one of {', '.join(FORMATS)}, not {fmt!r}")
+    if trc_up not in ("y", "z"):
+        raise InputError("--trc-up", f"must be y or z, not {trc_up!r}")
     out_dir = Path(out_dir)
     inputs = [Path(str(res.trial.source)).resolve()] if res.trial.source else []
     target = out_dir.resolve()
@@ -70,7 +72,7 @@ def save_result(res, out_dir: Path, rrd: bool = True, plots: bool = True,
         from mocap_fit.report.tables import write_tables
 
         stem = output_stem(res)
-        write_tables(res, tmp, stem, fmt)
+        write_tables(res, tmp, stem, fmt, up=trc_up)
         res.model.to_json(tmp / "model.json")
         if plots:
             from mocap_fit.report.plots import write_plots

@@ -11,10 +11,18 @@ on, the same columns and values), both through pyarrow. :func:`mocap_fit.load_re
   Lref_y,Lref_z,Hx,Hy,Hz,Href_x,Href_y,Href_z,P_before,P_after,L_before,L_after,H_before,H_after
 - ``markers_fit.csv``: the readers' wide CSV of the fitted marker positions (m):
   frame,time,<label>_x,<label>_y,<label>_z,...
-- ``<stem>_fit.trc``: fitted markers plus joint centres, mm, for OpenSim
+- ``<stem>_fit.trc``: fitted markers plus joint centres, mm, for OpenSim (Z-up, or Y-up)
+- ``<stem>.osim`` and ``<stem>.mot``: the fitted body as an OpenSim 4 model and its coordinates
+  over time (:mod:`mocap_fit.report.opensim`)
 - ``determination.csv``: frame,time,segment,determination_m2,roll_from_reference,determined
   (λ_min of the segment's block of the stage-1 normal equations, m²; see
   :mod:`mocap_fit.fit.determination`)
+
+- ``angles.csv``: frame,time,joint,flexion_deg,adduction_deg,internal_rotation_deg (ISB joint
+  coordinate systems, Plug-in Gait signs; the shoulder's columns hold ISB's Y-X-Y angles: see
+  :mod:`mocap_fit.fit.angles`)
+- ``segment_angles.csv``: frame,time,segment,tilt_deg,obliquity_deg,rotation_deg (each segment
+  relative to the direction of progression)
 
 Empty cells are NaN (a quantity that does not exist in that frame).
 """
@@ -114,6 +122,23 @@ def determination_frame(res) -> pd.DataFrame:
 FORMATS = ("csv", "parquet")
 
 
+ANGLE_COLUMNS = ["frame", "time", "joint", "flexion_deg", "adduction_deg",
+                 "internal_rotation_deg"]
+SEGMENT_ANGLE_COLUMNS = ["frame", "time", "segment", "tilt_deg", "obliquity_deg", "rotation_deg"]
+
+
+def angles_frame(frames, time, names, angles) -> pd.DataFrame:
+    """The long table of ``angles``: (F, J, 3) degrees."""
+    cols = {c: angles[..., i] for i, c in enumerate(ANGLE_COLUMNS[3:])}
+    return _long(frames, time, names, "joint", cols)[ANGLE_COLUMNS]
+
+
+def segment_angles_frame(frames, time, names, angles) -> pd.DataFrame:
+    """The long table of ``segment_angles``: (F, S, 3) degrees."""
+    cols = {c: angles[..., i] for i, c in enumerate(SEGMENT_ANGLE_COLUMNS[3:])}
+    return _long(frames, time, names, "segment", cols)[SEGMENT_ANGLE_COLUMNS]
+
+
 def write_table(frame: pd.DataFrame, out: Path, name: str, fmt: str = "csv") -> Path:
     """Write one table as ``out/name.csv`` or ``out/name.parquet``; returns the path."""
     import pyarrow as pa
@@ -144,9 +169,13 @@ def markers_frame(res) -> pd.DataFrame:
     return pd.DataFrame(data)
 
 
-def write_tables(res, out: Path, stem: str, fmt: str = "csv", residuals=None) -> None:
-    """Write the tables (CSV or Parquet) and the TRC into ``out`` (a fresh temporary folder).
-    ``residuals``: the (before, after) residual dicts when the caller has them already."""
+def write_tables(res, out: Path, stem: str, fmt: str = "csv", residuals=None,
+                 up: str = "z") -> None:
+    """Write the tables (CSV or Parquet), the TRC (``up``: its vertical axis, "z" as the lab or
+    "y" as OpenSim's models) and the OpenSim model and motion into ``out`` (a fresh temporary
+    folder). ``residuals``: the (before, after) residual dicts when the caller has them."""
+    from mocap_fit.report.opensim import mot_text, osim_text
+
     rb, ra = residuals or (res.residuals(res.before), res.residuals(res.after))
     write_table(kinematics_frame(res), out, "kinematics", fmt)
     write_table(joints_frame(res, rb, ra), out, "joints", fmt)
@@ -154,10 +183,17 @@ def write_tables(res, out: Path, stem: str, fmt: str = "csv", residuals=None) ->
     if res.determination is not None:
         write_table(determination_frame(res), out, "determination", fmt)
     write_table(markers_frame(res), out, "markers_fit", fmt)
+    write_table(angles_frame(res.frames, res.time, *res.joint_angles()), out, "angles", fmt)
+    write_table(segment_angles_frame(res.frames, res.time, *res.segment_angles()), out,
+                "segment_angles", fmt)
     labels, pos = res.fitted_markers()
     tr = res.trial
     jc = res.joint_centres(res.after)
     trc_labels = labels + [f"{j}_centre" for j in res.problem.joint_names]
     trc_pos = np.concatenate([pos, jc], axis=1)
     (out / f"{stem}_fit.trc").write_text(trc_text(trc_labels, trc_pos, tr.rate, tr.first_frame,
-                                                  units="mm", name=f"{stem}_fit.trc"))
+                                                  units="mm", up=up, name=f"{stem}_fit.trc"))
+    (out / f"{stem}.osim").write_text(osim_text(res.model, name=stem, up=up,
+                                                gravity=res.gravity))
+    (out / f"{stem}.mot").write_text(mot_text(res.model, res.time, res.after.R, res.after.r,
+                                              name=stem))
