@@ -58,6 +58,7 @@ from mocap_fit.geometry.quaternion import (
     quat_mul,
     quat_normalize,
     quat_to_matrix,
+    rotation_between,
     skew,
 )
 
@@ -254,12 +255,6 @@ def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
 STEP_RAD = np.radians(20.0)  # a larger rotation between frames is a jump to another minimum
 COST_SLACK = 0.0  # a continuous candidate must cost no more than the frame's own solution
 MAX_PASSES = 25
-
-
-def rotation_between(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
-    """Angle of the rotation between unit quaternions qa and qb (..., 4), rad (either sign)."""
-    d = np.abs(np.einsum("...a,...a->...", qa, qb))
-    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
 
 
 def step_angles(q: np.ndarray) -> np.ndarray:

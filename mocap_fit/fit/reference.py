@@ -41,10 +41,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mocap_fit.io.forceplates import G0  # standard gravity, m/s²
 from mocap_fit.runs import intervals
 from mocap_fit.trial import Trial
 
-G0 = 9.80665
 G = np.array([0.0, 0.0, -G0])
 CONTACT_THRESHOLD_N = 50.0
 MAX_RMS_M = 0.03
@@ -223,7 +223,7 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
     totals = plate_totals(trial)
     source = "none"
     ref_intervals: list[tuple[int, int, str]] = []
-    wrench = _analog_wrench(trial, kind) if totals is not None else None
+    wrench = _analog_wrench(trial, kind, notes) if totals is not None else None
     if phases != "none":
         if totals is not None:
             v_part, p_part = _plate_integrals(trial, mass, kind, g, wrench)
@@ -268,9 +268,18 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
     return ref
 
 
-def _analog_wrench(trial: Trial, kind: np.ndarray):
+#: a plate offset (unzeroed plates) is removed when the plates read under this in flight (N)
+MAX_FLIGHT_OFFSET_N = 50.0
+MIN_FLIGHT_BASELINE_S = 0.05
+
+
+def _analog_wrench(trial: Trial, kind: np.ndarray, notes: list[str] | None = None):
     """(ratio, ΣF (m, 3), Σ COP × F + free moment (m, 3)) at the analog rate over the trial's
-    frames, zero in flight samples; None where the plates' analog samples do not cover it."""
+    frames, zero in flight samples; None where the plates' analog samples do not cover it.
+
+    Where the subject is in flight for at least ``MIN_FLIGHT_BASELINE_S``, the plates' summed
+    force in flight (which should be zero) is their offset: it is subtracted from the contact
+    samples too (unzeroed plates; Sample_Jump2's read 25 N), with a note."""
     n = trial.n_frames
     plates = trial.force_plates
     ratio = int(round(plates[0].analog_rate / trial.rate)) if plates else 0
@@ -287,6 +296,13 @@ def _analog_wrench(trial: Trial, kind: np.ndarray):
         f += fp
         mo += np.cross(cop, fl) + p.free_moment[:m]
     flight_a = np.repeat(kind == "flight", ratio)[:m]
+    if flight_a.sum() >= MIN_FLIGHT_BASELINE_S * trial.rate * ratio:
+        offset = f[flight_a].mean(axis=0)
+        if 0.5 < np.linalg.norm(offset) < MAX_FLIGHT_OFFSET_N:
+            f -= offset
+            if notes is not None:
+                notes.append(f"the plates read {np.linalg.norm(offset):.1f} N in flight: that "
+                             "offset is removed from their force in contact")
     f[flight_a] = 0.0
     mo[flight_a] = 0.0
     return ratio, f, mo

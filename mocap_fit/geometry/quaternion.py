@@ -197,3 +197,9 @@ def degenerate(a: np.ndarray, w: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     m = np.einsum("...n,...ni,...nj->...ij", w, a, a)
     s = np.linalg.svd(m, compute_uv=False)
     return ~(s[..., 1] > tol * np.maximum(s[..., 0], 1e-300))
+
+
+def rotation_between(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Angle of the rotation between unit quaternions qa and qb (..., 4), rad (either sign)."""
+    d = np.abs(np.einsum("...a,...a->...", qa, qb))
+    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))

@@ -24,6 +24,8 @@ import numpy as np
 
 from mocap_fit.trial import ForcePlate
 
+#: Standard gravity, m/s² (the default local g).
+G0 = 9.80665
 #: Vertical force (N) below which a plate counts as unloaded.
 THRESHOLD_N = 20.0
 
@@ -125,3 +127,44 @@ def compute_plate(index: int, ptype: int, corners: np.ndarray, origin: np.ndarra
     return ForcePlate(index=index, type=ptype, corners=corners, analog_rate=analog_rate,
                       force=grf, cop=cop, free_moment=free, force_pt=grf_pt, cop_pt=cop_pt,
                       free_moment_pt=free_pt, threshold_n=THRESHOLD_N)
+
+
+#: quiet standing: the total vertical force within this fraction of its median ...
+QUIET_TOLERANCE = 0.02
+#: ... for at least this long (s)
+QUIET_MIN_S = 0.3
+
+
+def quiet_standing_weight(trial) -> tuple[float, float, float] | None:
+    """The subject's weight (N) from the force plates: the mean total vertical force over the
+    longest stretch (at least ``QUIET_MIN_S``) in which it stays within ``QUIET_TOLERANCE`` of
+    that stretch's median and above 200 N (quiet standing with every foot on a plate). Returns
+    (weight, t0, t1), or None without plates or without such a stretch (e.g. a walk, where no
+    moment has the whole weight still on the plates)."""
+    plates = trial.force_plates
+    if not plates:
+        return None
+    n = trial.n_frames
+    fz = np.zeros(n)
+    for p in plates:
+        f = p.force_pt[:n, 2]
+        fz[: len(f)] += np.nan_to_num(f)
+    win = max(2, int(round(QUIET_MIN_S * trial.rate)))
+    best = None
+    k = 0
+    while k + win <= n:
+        seg = fz[k:k + win]
+        med = np.median(seg)
+        if med > 200.0 and np.all(np.abs(seg - med) <= QUIET_TOLERANCE * med):
+            end = k + win
+            while end < n and abs(fz[end] - med) <= QUIET_TOLERANCE * med:
+                end += 1
+            if best is None or end - k > best[1] - best[0]:
+                best = (k, end)
+            k = end
+        else:
+            k += max(1, win // 4)
+    if best is None:
+        return None
+    a, b = best
+    return float(fz[a:b].mean()), float(trial.time[a]), float(trial.time[b - 1])

@@ -36,7 +36,7 @@ from mocap_fit.trial import Trial
 
 log = logging.getLogger(__name__)
 #: Calibration notes that are warnings (logged, and repeated in a fit's warnings).
-WARNING_NOTES = ("sex not given", "height not given")
+WARNING_NOTES = ("sex not given", "height not given", "mass not given")
 
 
 def _nanmedian(x: np.ndarray, axis=0) -> np.ndarray:
@@ -91,7 +91,8 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     ----------
     trial : Trial
     config : Config, name or path (default: Plug-in Gait full body)
-    mass : body mass, kg (else PROCESSING:Bodymass, else an error)
+    mass : body mass, kg (else PROCESSING:Bodymass, else the weight on the force plates in a
+        quiet standing stretch, with a warning, else an error)
     height : m (else PROCESSING:Height, else derived from the calibrated trunk, thigh and shank
         lengths in de Leva's proportions, with a warning in ``model.notes``)
     sex : "male" or "female" (default male, with a warning)
@@ -120,8 +121,21 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     sub = subject_measurements(trial, subject)
     if mass is None:
         mass = sub.get("Bodymass")
-        if mass is None:
-            raise InputError(src, "body mass unknown: give --mass (no PROCESSING:Bodymass)")
+    from_dynamics = False
+    if mass is None:
+        from mocap_fit.io.forceplates import G0, quiet_standing_weight
+
+        quiet = quiet_standing_weight(trial)
+        if quiet is not None:
+            weight, t0, t1 = quiet
+            mass = weight / (cfg.gravity or G0)
+            notes.append(f"mass not given: {mass:.1f} kg from the force plates (quiet standing "
+                         f"{t0:.2f}-{t1:.2f} s; give --mass)")
+        elif trial.force_plates and not any(sp.mass_kg for sp in cfg.segments.values()):
+            mass, from_dynamics = 1.0, True  # provisional: the masses scale with it, below
+        else:
+            raise InputError(src, "body mass unknown: give --mass (no PROCESSING:Bodymass, and "
+                                  "no force plates to weigh the subject)")
     mass = float(mass)
     if not (mass > 0 and np.isfinite(mass)):
         raise InputError("--mass", f"body mass must be positive, not {mass}")
@@ -156,7 +170,7 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     height = float(height)
 
     names = list(cfg.segments)
-    fractions = _mass_fractions(cfg, sex, mass)
+    fractions = _mass_fractions(cfg, sex, mass, notes)
     frames, cms, lengths, pts = {}, {}, {}, {}
     for name in names:
         spec = cfg.segments[name]
@@ -175,6 +189,15 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         joints = [j for j, (p, c) in cfg.topology.items() if name in (p, c)]
         pts[name] = (labels, joints, np.stack([trial.marker(lab) for lab in labels]
                                               + [jc[j] for j in joints], axis=1))
+
+    if from_dynamics:
+        from mocap_fit.io.forceplates import G0
+
+        mass = _mass_from_dynamics(trial, cms, fractions, cfg.gravity or G0)
+        fractions = {n: f * mass for n, f in fractions.items()}
+        sub["Bodymass"] = mass
+        notes.append(f"mass not given: {mass:.1f} kg from the force plates' impulse and the "
+                     "markers' CM trajectory (give --mass)")
 
     body_coords: dict[str, np.ndarray] = {}
     poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -255,18 +278,66 @@ def _cm_fraction(spec, sex: str) -> float:
     return deleva.row(spec.deleva, sex).cm / 100.0
 
 
-def _mass_fractions(cfg: Config, sex: str, mass: float) -> dict[str, float]:
+def _mass_from_dynamics(trial: Trial, cms: dict[str, np.ndarray], fractions: dict[str, float],
+                        g: float) -> float:
+    """Body mass (kg) from the plates and the markers, when neither the command line, the file
+    nor a quiet standing gives it: the whole-body CM of the calibration (which does not depend on
+    the total mass) must follow z(t) = z0 + v0 t − g t²/2 + (1/m) ∬ (F_z − b) dt², linear in z0,
+    v0 and 1/m; b is the plates' offset, their mean reading while unloaded (under 50 N). This
+    holds only where every contact is on a plate (a jump on plates); an error when it does not
+    fit (RMS over 30 mm) or the plates are loaded for less than 0.3 s."""
+    src = trial.source
+    w = np.array([fractions[n] for n in cms])
+    c = np.einsum("s,sfk->fk", w, np.stack(list(cms.values()))) / w.sum()
+    n = trial.n_frames
+    fz = np.zeros(n)
+    for p in trial.force_plates:
+        f = np.nan_to_num(p.force_pt[:n, 2])
+        fz[: len(f)] += f
+    unloaded = fz <= 50.0
+    if (~unloaded).sum() < 0.3 * trial.rate:
+        raise InputError(src, "body mass unknown: give --mass (the plates are loaded for less "
+                              "than 0.3 s)")
+    b = float(fz[unloaded].mean()) if unloaded.sum() >= 0.05 * trial.rate else 0.0
+    load = np.where(unloaded, 0.0, fz - b)
+    dt = 1.0 / trial.rate
+    t = np.arange(n) * dt
+    vel = np.concatenate([[0.0], np.cumsum(0.5 * (load[1:] + load[:-1]) * dt)])
+    pos = np.concatenate([[0.0], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * dt)])
+    ok = np.isfinite(c[:, 2])
+    design = np.stack([np.ones(ok.sum()), t[ok], pos[ok]], axis=1)
+    y = c[ok, 2] + 0.5 * g * t[ok] ** 2
+    coef, *_ = np.linalg.lstsq(design, y, rcond=None)
+    rms = float(np.sqrt(np.mean((design @ coef - y) ** 2)))
+    if not (coef[2] > 0 and rms < 0.03):
+        raise InputError(src, "body mass unknown: give --mass (the markers' CM does not follow "
+                              f"the plates' impulse: {rms * 1000:.0f} mm RMS)")
+    return float(1.0 / coef[2])
+
+
+def _mass_fractions(cfg: Config, sex: str, mass: float, notes: list[str] | None = None
+                    ) -> dict[str, float]:
+    """Segment masses (kg): ``mass_kg`` as given; the others from their percentages
+    (``mass_percent``, ``mass_fraction`` × 100, else the de Leva row's), scaled so that all add up
+    to the body mass. A scaling by more than 1 % is reported in ``notes``."""
     fixed = {n: float(s.mass_kg) for n, s in cfg.segments.items() if s.mass_kg is not None}
-    frac = {}
+    pct = {}
     for n, s in cfg.segments.items():
         if s.mass_kg is not None:
             continue
-        frac[n] = (float(s.mass_fraction) if s.mass_fraction is not None
-                   else deleva.row(s.deleva, sex).mass)
+        pct[n] = (float(s.mass_percent) if s.mass_percent is not None
+                  else deleva.row(s.deleva, sex).mass)
     rest = mass - sum(fixed.values())
-    total = sum(frac.values())
+    if rest <= 0 and pct:
+        raise InputError(cfg.path, f"the segments' mass_kg ({sum(fixed.values()):g} kg) leave "
+                                   f"nothing of the body mass ({mass:g} kg) for the others")
+    total = sum(pct.values())
+    covered = total + 100.0 * sum(fixed.values()) / mass
+    if notes is not None and pct and abs(covered - 100.0) > 1.0:
+        notes.append(f"segment masses: the configuration's percentages cover {covered:.1f} % of "
+                     "the body mass; scaled to 100 %")
     out = dict(fixed)
-    for n, f in frac.items():
+    for n, f in pct.items():
         out[n] = rest * f / total
     return {n: out[n] for n in cfg.segments}
 

@@ -25,11 +25,13 @@ Rules
   midpoint normal to the bar and to the forearm's axis by (wrist width + marker diameter) / 2.
 - ``davis`` (Davis 1991, as in Plug-in Gait) and ``harrington`` (Harrington 2007; the full form
   with leg length, else the pelvis-width-only form of pyCGM2 / Sangeux 2015): hip joint centres
-  from LASI, RASI and MPSI (formulas in deleva.md).
+  from the ASISs ``asis = [left, right]`` and the PSIS midpoint ``psis`` (formulas in
+  deleva.md).
 - ``extend``: from ``from`` through ``toward``, at the de Leva length of row ``deleva`` scaled by
   the subject's height (used for the vertex of the head).
-- ``normal``: ``origin`` + unit((a - origin) x (b - origin)), a point off a plane of three points
-  (used for the foot's lateral axis, from points rigid in the foot).
+- ``normal``: ``origin`` + unit((a - p) x (b - p)) with p = ``plane_origin`` (default
+  ``origin``): a point 1 m off ``origin`` along the normal of the plane (p, a, b) (the foot's
+  lateral axis, from points rigid in the foot; the pelvis's superior axis through the hips).
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ class SegmentSpec:
     axes: dict
     deleva: str | tuple[str, ...] | None = None  # a row, or consecutive rows combined
     mass_kg: float | None = None
-    mass_fraction: float | None = None
+    mass_percent: float | None = None  # % of body mass (mass_percent, or 100 × mass_fraction)
     cm: float | None = None  # fraction of the length from origin
     radii: tuple[float, float, float] | None = None  # r_sag, r_trans, r_long (fractions)
     roll_reference: str | None = None
@@ -91,6 +93,15 @@ class Config:
     gravity: float | None = None  # local g, m/s² (top-level ``gravity``), else the default
 
 
+#: rule -> its required keys (a missing one is an error naming the rule's place and the key)
+RULE_KEYS = {"marker": ("of",), "midpoint": ("of",), "centroid": ("of",),
+             "offset": ("marker", "axis", "distance"),
+             "normal_offset": ("marker", "normal_of", "distance"),
+             "chord": ("marker", "proximal", "width"),
+             "davis": ("side", "asis", "psis"), "harrington": ("side", "asis", "psis"),
+             "extend": ("from", "toward", "deleva"), "normal": ("origin", "a", "b")}
+
+
 def _rules(value, where, path) -> list[dict]:
     rules = value if isinstance(value, list) else [value]
     for r in rules:
@@ -99,6 +110,18 @@ def _rules(value, where, path) -> list[dict]:
         if r["rule"] not in RULES:
             raise InputError(path, f"{where}: unknown rule {r['rule']!r} "
                                    f"(known: {', '.join(sorted(RULES))})")
+        missing = [k for k in RULE_KEYS[r["rule"]] if k not in r]
+        if r["rule"] == "chord" and "plane" not in r and "plane_normal" not in r:
+            missing.append("plane")
+        if missing:
+            raise InputError(path, f"{where}: rule {r['rule']} needs "
+                                   + ", ".join(map(repr, missing)))
+        if r["rule"] in ("davis", "harrington"):
+            if r["side"] not in ("left", "right"):
+                raise InputError(path, f"{where}: side must be 'left' or 'right', "
+                                       f"not {r['side']!r}")
+            if not (isinstance(r["asis"], list) and len(r["asis"]) == 2):
+                raise InputError(path, f"{where}: asis must be [left ASIS, right ASIS]")
     return rules
 
 
@@ -133,7 +156,8 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
     for sname, s in data.get("segments", {}).items():
         if "deleva" in s:
             rows = s["deleva"] if isinstance(s["deleva"], list) else [s["deleva"]]
-            bad = [r for r in rows if not isinstance(r, str) or r not in deleva.DELEVA["male"]]
+            bad = [r for r in rows if not isinstance(r, str)
+                   or (r not in deleva.DELEVA["male"] and r != "hat")]
             if bad or not rows:
                 raise InputError(path, f"segment {sname}: unknown de Leva row {bad or rows!r}")
             if len(rows) > 1:
@@ -141,9 +165,27 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
                     deleva.combined(rows, "male")
                 except ValueError as exc:
                     raise InputError(path, f"segment {sname}: deleva: {exc}") from None
-        if "deleva" not in s and "mass_kg" not in s and "mass_fraction" not in s:
-            raise InputError(path, f"segment {sname}: needs 'deleva', 'mass_kg' or "
-                                   "'mass_fraction'")
+        if "deleva" not in s and not {"mass_kg", "mass_fraction", "mass_percent"} & set(s):
+            raise InputError(path, f"segment {sname}: needs 'deleva', 'mass_kg', "
+                                   "'mass_percent' or 'mass_fraction'")
+        for key in ("mass_kg", "mass_fraction", "mass_percent"):
+            if key in s:
+                v = s[key]
+                if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0:
+                    raise InputError(path, f"segment {sname}: {key} must be a positive number, "
+                                           f"not {v!r}")
+        if "mass_fraction" in s and not s["mass_fraction"] < 1:
+            raise InputError(path, f"segment {sname}: mass_fraction must be below 1 "
+                                   f"(give {s['mass_fraction']} as mass_percent)")
+        given = [k for k in ("mass_fraction", "mass_percent", "mass_kg") if k in s]
+        if len(given) > 1:
+            raise InputError(path, f"segment {sname}: give one of {', '.join(given)}")
+        if "mass_percent" in s:
+            mass_percent = float(s["mass_percent"])
+        elif "mass_fraction" in s:
+            mass_percent = 100.0 * float(s["mass_fraction"])
+        else:
+            mass_percent = None
         axes = s.get("axes", {})
         if not (isinstance(axes.get("z"), list) and isinstance(axes.get("y"), list)):
             raise InputError(path, f"segment {sname}: axes need z = [from, to] and y = [from, to]")
@@ -151,7 +193,7 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
             name=sname, markers=list(s.get("markers", [])), optional=list(s.get("optional", [])),
             origin=s.get("origin"), end=s.get("end"), axes=axes,
             deleva=tuple(s["deleva"]) if isinstance(s.get("deleva"), list) else s.get("deleva"),
-            mass_kg=s.get("mass_kg"), mass_fraction=s.get("mass_fraction"), cm=s.get("cm"),
+            mass_kg=s.get("mass_kg"), mass_percent=mass_percent, cm=s.get("cm"),
             radii=tuple(s["radii"]) if "radii" in s else None,
             roll_reference=s.get("roll_reference"),
             isb_axes=_isb_axes(s.get("isb_axes"), f"segment {sname}: isb_axes", path))
@@ -358,9 +400,11 @@ def _rule_chord(lm: Landmarks, r):
     return chord(i, j, k, 0.5 * (width + lm.measure("MarkerDiameter")))
 
 
-def _pelvis(lm: Landmarks):
-    lasi, rasi = lm.get("LASI"), lm.get("RASI")
-    mpsi = lm.get("MPSI")
+def _pelvis(lm: Landmarks, r):
+    """The rule's left and right ASIS (``asis = [L, R]``), their midpoint and the PSIS midpoint
+    (``psis``), named in the configuration."""
+    lasi, rasi = lm.get(r["asis"][0]), lm.get(r["asis"][1])
+    mpsi = lm.get(r["psis"])
     masi = 0.5 * (lasi + rasi)
     return lasi, rasi, masi, mpsi
 
@@ -369,7 +413,7 @@ def _rule_davis(lm: Landmarks, r):
     side = r["side"]
     pre = "Left" if side == "left" else "Right"
     ll = lm.measure(f"{pre}LegLength") * 1000.0
-    lasi, rasi, masi, mpsi = _pelvis(lm)
+    lasi, rasi, masi, mpsi = _pelvis(lm, r)
     y = _unit(lasi - rasi)
     x = masi - mpsi
     x = _unit(x - np.sum(x * y, axis=-1, keepdims=True) * y)
@@ -390,7 +434,7 @@ def _rule_davis(lm: Landmarks, r):
 
 def _rule_harrington(lm: Landmarks, r):
     side = r["side"]
-    lasi, rasi, masi, mpsi = _pelvis(lm)
+    lasi, rasi, masi, mpsi = _pelvis(lm, r)
     zr = _unit(rasi - lasi)  # lateral, + right
     x = masi - mpsi
     x = _unit(x - np.sum(x * zr, axis=-1, keepdims=True) * zr)
@@ -413,8 +457,9 @@ def _rule_harrington(lm: Landmarks, r):
 
 def _rule_normal(lm: Landmarks, r):
     o = lm.get(r["origin"])
-    a = lm.get(r["a"]) - o
-    b = lm.get(r["b"]) - o
+    p = lm.get(r["plane_origin"]) if "plane_origin" in r else o
+    a = lm.get(r["a"]) - p
+    b = lm.get(r["b"]) - p
     return o + _unit(np.cross(a, b))
 
 

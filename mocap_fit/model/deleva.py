@@ -79,11 +79,47 @@ for _name, (_ends, _f, _m) in _TABLE.items():
 
 
 def row(name: str | list[str] | tuple[str, ...], sex: str) -> DeLevaRow:
-    """The de Leva row ``name`` (e.g. "thigh", "shank_ajc") for "male" or "female"; a list of
-    consecutive rows (e.g. ["upper_trunk", "mid_trunk"]) gives their :func:`combined` row."""
+    """The de Leva row ``name`` (e.g. "thigh", "shank_ajc", or "hat": :func:`hat`) for "male" or
+    "female"; a list of consecutive rows (e.g. ["upper_trunk", "mid_trunk"]) gives their
+    :func:`combined` row."""
     if isinstance(name, list | tuple):
         return combined(list(name), sex)
+    if name == "hat":
+        return hat(sex)
     return DELEVA[sex][name]
+
+
+def hat(sex: str) -> DeLevaRow:
+    """Head, arms and trunk as one segment along the trunk's SUPR–MIDH axis, standing with the
+    arms hanging at the sides: its mass is the sum of the eight rows'; its CM, on that axis, is
+    their mass-weighted mean with the head's CM above CERV (CERV above SUPR by the difference of
+    de Leva's CERV–MIDH and SUPR–MIDH trunk lengths) and the arms' CMs below the shoulder, taken
+    at SUPR's height; its radii of gyration add the parts' own inertias and the parallel-axis
+    terms along the axis. The arms' lateral offset from the axis (about 0.2 m) is left out, so
+    the sagittal and longitudinal radii are lower bounds (the long-axis inertia by about
+    2 m_arm (0.2 m)²)."""
+    d = DELEVA[sex]
+    trunk, head = d["trunk"], d["head_cerv"]
+    cerv_above = d["trunk_cerv"].length_mm - trunk.length_mm
+    # (row, position of its CM below SUPR in mm, count)
+    ua, fa, hd = d["upperarm"], d["forearm"], d["hand"]
+    parts = [(trunk, trunk.cm / 100.0 * trunk.length_mm, 1),
+             (head, -(cerv_above + (1.0 - head.cm / 100.0) * head.length_mm), 1),
+             (ua, ua.cm / 100.0 * ua.length_mm, 2),
+             (fa, ua.length_mm + fa.cm / 100.0 * fa.length_mm, 2),
+             (hd, ua.length_mm + fa.length_mm + hd.cm / 100.0 * hd.length_mm, 2)]
+    m = sum(r.mass * k for r, _, k in parts)
+    cm = sum(r.mass * k * z for r, z, k in parts) / m
+    length = trunk.length_mm
+
+    def radius(attr: str, parallel: bool) -> float:
+        inertia = sum(r.mass * k * ((getattr(r, attr) / 100.0 * r.length_mm) ** 2
+                                    + ((z - cm) ** 2 if parallel else 0.0))
+                      for r, z, k in parts)
+        return 100.0 * (inertia / m) ** 0.5 / length
+
+    return DeLevaRow("hat", ("SUPR", "MIDH"), length, m, 100.0 * cm / length,
+                     radius("r_sag", True), radius("r_trans", True), radius("r_long", False))
 
 
 def combined(names: list[str], sex: str) -> DeLevaRow:
