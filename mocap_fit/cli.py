@@ -167,6 +167,10 @@ trc_up_option = click.option(
 format_option = click.option(
     "--format", "table_format", type=click.Choice(["csv", "parquet"]), default="csv",
     show_default=True, help="Format of the tables (the same columns and values in both).")
+functional_option = click.option(
+    "--functional", metavar="ROM|self", default=None,
+    help="Locate hips and shoulders (SCoRE / sphere fit) and clustered knees (SARA) "
+         "functionally, from a range-of-motion trial or from the trial itself ('self').")
 config_option = click.option("--config", "config", default=None,
                              help="Marker-set configuration: a name in configs/ or a TOML path "
                                   "(default: pig_fullbody).")
@@ -179,13 +183,15 @@ config_option = click.option("--config", "config", default=None,
 @height_option
 @sex_option
 @subject_option
+@functional_option
 @click.option("-o", "--output", default="model.json", show_default=True, type=click.Path(),
               help="Where to write the model.")
 @click.option("--force", is_flag=True, help="Replace an existing output file.")
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
-def calibrate(static, config, mass, height, sex, subject, output, force, quiet, debug):
+def calibrate(static, config, mass, height, sex, subject, functional, output, force, quiet,
+              debug):
     """Calibrate the subject's body model from STATIC (a static trial, or a dynamic one)."""
     from mocap_fit.io import load_trial
     from mocap_fit.model import calibrate as run_calibration
@@ -193,8 +199,10 @@ def calibrate(static, config, mass, height, sex, subject, output, force, quiet, 
     check_output(output, force, [static])
     with warnings_on_stderr(not quiet):
         trial = load_trial(static)
+        rom = None if functional is None else "self" if functional == "self" else \
+            load_trial(functional)
         model = run_calibration(trial, config, mass=mass, height=height, sex=sex,
-                                subject=parse_subject(subject))
+                                subject=parse_subject(subject), functional=rom)
     model.to_json(output)
     if not quiet:
         click.echo(f"{output}: {len(model.segments)} segments, {len(model.joints)} joints, "
@@ -203,6 +211,9 @@ def calibrate(static, config, mass, height, sex, subject, output, force, quiet, 
         for s in model.segments:
             click.echo(f"  {s.name:<11} length {s.length * 1000:6.1f} mm  mass {s.mass:6.2f} kg"
                        f"  markers {', '.join(s.markers)}")
+        for n in model.notes:
+            if n.startswith("functional"):
+                click.echo(f"  {n}")
 
 
 def parse_flight(values: tuple[str, ...]) -> list[tuple[float, float]]:
@@ -281,6 +292,7 @@ def format_summary(s: dict, out) -> str:
 @height_option
 @sex_option
 @subject_option
+@functional_option
 @click.option("--method", type=click.Choice(["exact", "paper"]), default="exact",
               show_default=True, help="exact: constraints met exactly; paper: Lee et al.'s "
                                       "penalty iterations.")
@@ -305,9 +317,9 @@ def format_summary(s: dict, out) -> str:
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
-def fit(trial, config, model_path, static, mass, height, sex, subject, method, flight, phases,
-        gravity, metric, out_dir, force, no_rrd, no_plots, table_format, trc_up, view, strict,
-        quiet, debug):
+def fit(trial, config, model_path, static, mass, height, sex, subject, functional, method,
+        flight, phases, gravity, metric, out_dir, force, no_rrd, no_plots, table_format, trc_up,
+        view, strict, quiet, debug):
     """Fit TRIAL (C3D, CSV or TRC) and write tables, plots and a Rerun recording."""
     from pathlib import Path
 
@@ -328,7 +340,8 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, method, f
             res = fit_trial(trial, model=model_path, static=static, config=config, mass=mass,
                             height=height, sex=sex, subject=parse_subject(subject),
                             method=method, flight=parse_flight(flight), phases=phases,
-                            metric=metric, gravity=gravity, progress=progress)
+                            metric=metric, gravity=gravity, progress=progress,
+                            functional=functional)
         progress("writing", str(out))
         res.save(out, rrd=not no_rrd, plots=not no_plots, force=force, fmt=table_format,
                  trc_up=trc_up)

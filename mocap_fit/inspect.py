@@ -37,8 +37,19 @@ def summarize(trial: Trial) -> dict:
                                                          strict=True)]},
         "force_plates": plates,
         "subject": trial.subject,
+        "configurations": configurations(trial),
         "warnings": trial.warnings,
     }
+
+
+def configurations(trial: Trial) -> list[dict]:
+    """The shipped configurations the trial's markers satisfy (``missing`` empty) and what each
+    of the others lacks, best first."""
+    from mocap_fit.model.config import rank_configs
+
+    present = {lab for lab, i in trial.index().items()  # Subject:Marker also as Marker
+               if np.isfinite(trial.markers[:, i, 0]).any()}
+    return [{"name": n, "missing": miss} for n, miss in rank_configs(present)]
 
 
 def format_text(info: dict) -> str:
@@ -70,6 +81,15 @@ def format_text(info: dict) -> str:
         out.append("  force plates: none")
     if info["subject"]:
         out.append("  subject: " + ", ".join(f"{k}={v:g}" for k, v in info["subject"].items()))
+    cfgs = info.get("configurations", [])
+    ok = [c["name"] for c in cfgs if not c["missing"]]
+    out.append("  configurations satisfied: " + (", ".join(ok) if ok else "none")
+               + ("  (use --config NAME; the first uses most of the markers)" if ok else ""))
+    for c in cfgs:
+        if c["missing"]:
+            miss = c["missing"]
+            out.append(f"    {c['name']} lacks {len(miss)}: " + ", ".join(miss[:8])
+                       + (" ..." if len(miss) > 8 else ""))
     for w in info["warnings"]:
         out.append(f"  warning: {w}")
     return "\n".join(out)

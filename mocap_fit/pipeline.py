@@ -224,17 +224,24 @@ class FitResult:
                            trc_up=trc_up)
 
 
-def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subject) -> BodyModel:
+def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subject,
+                   functional=None) -> BodyModel:
+    from mocap_fit.io import load_trial
+
     if model is not None:
+        if functional is not None:
+            raise InputError("--functional", "give --functional with a calibration, not with "
+                                             "--model")
         if isinstance(model, BodyModel):
             return model
         return BodyModel.from_json(Path(model))
-    if static is not None:
-        from mocap_fit.io import load_trial
-
-        st = static if isinstance(static, Trial) else load_trial(static)
-        return calibrate(st, config, mass=mass, height=height, sex=sex, subject=subject)
-    return calibrate(trial, config, mass=mass, height=height, sex=sex, subject=subject)
+    st = trial if static is None else static if isinstance(static, Trial) else load_trial(static)
+    if isinstance(functional, str | Path) and str(functional) != "self":
+        functional = load_trial(functional)
+    elif functional is not None and str(functional) == "self":
+        functional = trial  # the dynamic trial's own range of motion
+    return calibrate(st, config, mass=mass, height=height, sex=sex, subject=subject,
+                     functional=functional)
 
 
 BLEND_S = 0.25
@@ -291,10 +298,12 @@ def rule_joint_centres(trial: Trial, model: BodyModel, cfg, subject: dict | None
                        ) -> np.ndarray | None:
     """The model's joint centres in every frame by the configuration's rules, or None without a
     configuration."""
-    from mocap_fit.model.config import joint_centres
+    from mocap_fit.model.config import joint_centres, with_joint_rules
 
     if cfg is None:
         return None
+    if model.functional:
+        cfg = with_joint_rules(cfg, model.functional)
     sub = {**cfg.defaults, **trial.subject, **model.measurements}
     sub.update({k: float(v) for k, v in (subject or {}).items() if v is not None})
     with _warnings.catch_warnings():
@@ -308,7 +317,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
               method: str = "exact", flight: list[tuple[float, float]] | None = None,
               phases: str = "auto", metric: str = "identity", gravity: float | None = None,
               schedule: Schedule | None = None, velocity_schedule: VelocitySchedule | None = None,
-              progress=None) -> FitResult:
+              progress=None, functional=None) -> FitResult:
     """Fit a trial: the independent fit, stage 1 and stage 2.
 
     Parameters
@@ -323,6 +332,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     metric : stage-2 metric of the exact method, "identity" or "kinetic"
     gravity : local g, m/s² (default: the configuration's ``gravity``, else 9.80665)
     progress : callable(stage: str, detail: str) or None
+    functional : a range-of-motion trial (path or Trial), or "self" (this trial), for functional
+        hips, shoulders and knees in the calibration (:mod:`mocap_fit.model.functional`)
 
     Examples
     --------
@@ -350,7 +361,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
 
         if not isinstance(config, Config):  # loaded once, for calibration and the fit
             config = load_config(config)
-    mdl = _resolve_model(tr, model, static, config, mass, height, sex, subject)
+    mdl = _resolve_model(tr, model, static, config, mass, height, sex, subject, functional)
     warns = list(tr.warnings)
     cfg = model_config(config, mdl, warns)
     jmeas = rule_joint_centres(tr, mdl, cfg, subject)

@@ -234,3 +234,31 @@ def test_combined_de_leva_rows_reproduce_the_whole_trunk():
     assert hat.mass == pytest.approx(rows["head"].mass + rows["trunk"].mass + 2 * (
         rows["upperarm"].mass + rows["forearm"].mass + rows["hand"].mass))
     assert hat.cm < rows["trunk"].cm  # the head and arms raise the CM towards SUPR
+
+
+def test_inspect_names_the_configurations_a_trial_satisfies():
+    from dataclasses import replace
+
+    from mocap_fit.inspect import configurations, format_text, summarize
+
+    require_shared()
+    tr = load_trial(C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d")
+    cfgs = configurations(tr)
+    assert cfgs[0] == {"name": "helen_hayes", "missing": []}
+    assert all(c["missing"] for c in cfgs[1:])
+    assert "configurations satisfied: helen_hayes" in format_text(summarize(tr))
+    # Vicon's Subject:Marker labels match by their bare names
+    walk = load_trial(C3D_DIR / "btk/PiG_Motion-FlatFoot-Full.c3d")
+    prefixed = replace(walk, labels=[f"Ana:{lab}" for lab in walk.labels])
+    assert {c["name"] for c in configurations(prefixed) if not c["missing"]} == {
+        "pig_fullbody", "pig_fullbody15", "pig_lowerbody"}
+
+
+def test_a_config_that_does_not_match_names_the_closest_one():
+    require_shared()
+    tr = load_trial(C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d")
+    with pytest.raises(InputError) as exc:
+        _fit(tr, mass=60.0)
+    msg = str(exc.value)
+    assert "markers missing for configuration pig_fullbody: C7, T10" in msg
+    assert "closest shipped configuration: helen_hayes (all its markers present)" in msg

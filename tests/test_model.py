@@ -192,7 +192,8 @@ def test_missing_required_marker_is_named(body):
                __import__("mocap_fit.simulate.body14", fromlist=["x"]).standing_markers().items()
                if k != "LTHI"}
     trial = trial_from_markers(markers, 100.0, body.subject)
-    with pytest.raises(InputError, match=r"marker LTHI is missing \(segment thigh_l needs it\)"):
+    with pytest.raises(InputError, match=r"markers missing for configuration pig_fullbody: LTHI "
+                                         r"\(segment thigh_l needs LTHI\)"):
         calibrate(trial, mass=70.0, height=1.78, subject=body.subject)
 
 

@@ -21,7 +21,9 @@ roll about its long axis when its markers cannot, e.g. a hand with one marker) a
 :mod:`mocap_fit.fit.angles`). Optional top-level
 keys: ``"config"`` (the marker-set configuration the model was calibrated with, a shipped name or a
 path) and ``"measurements"`` (the subject measurements used, SI units): with them the fit can place
-the configuration's joint centres in every frame of a trial, as Plug-in Gait does.
+the configuration's joint centres in every frame of a trial, as Plug-in Gait does;
+``"functional_joints"`` (joint -> the ``functional`` rule found from a range of motion, tried
+before the configuration's own).
 """
 
 from __future__ import annotations
@@ -81,6 +83,7 @@ class BodyModel:
     notes: list[str] = field(default_factory=list)
     config: str | None = None  # the marker-set configuration of the calibration
     measurements: dict[str, float] = field(default_factory=dict)  # subject measurements, SI
+    functional: dict[str, dict] = field(default_factory=dict)  # joint -> functional rule
 
     # -- lookups ------------------------------------------------------------------------------
     @property
@@ -122,6 +125,7 @@ class BodyModel:
             **({"config": self.config} if self.config else {}),
             **({"measurements": {k: float(v) for k, v in self.measurements.items()}}
                if self.measurements else {}),
+            **({"functional_joints": self.functional} if self.functional else {}),
         }
 
     def to_json(self, path: str | Path | None = None) -> str:
@@ -223,8 +227,13 @@ class BodyModel:
             if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
                 raise InputError(label, f"measurement {k} must be a finite number, not {v!r}")
             measurements[str(k)] = float(v)
+        functional = d.get("functional_joints", {})
+        if not isinstance(functional, dict) or not all(
+                isinstance(r, dict) and r.get("rule") == "functional"
+                and {"markers", "template", "centre"} <= set(r) for r in functional.values()):
+            raise InputError(label, "functional_joints must map joints to functional rules")
         model = cls(sex=sex, mass=mass, height=height, segments=segments, joints=joints,
-                    config=config, measurements=measurements)
+                    config=config, measurements=measurements, functional=functional)
         model.validate(label)
         return model
 

@@ -31,7 +31,15 @@ from mocap_fit.geometry.quaternion import quat_to_matrix
 from mocap_fit.geometry.rigid import register
 from mocap_fit.model import deleva
 from mocap_fit.model.body import BodyModel, Joint, Segment
-from mocap_fit.model.config import Config, Landmarks, _Missing, load_config, segment_axes
+from mocap_fit.model.config import (
+    Config,
+    Landmarks,
+    _Missing,
+    load_config,
+    missing_markers,
+    rank_configs,
+    segment_axes,
+)
 from mocap_fit.trial import Trial
 
 log = logging.getLogger(__name__)
@@ -52,16 +60,26 @@ def resolve_markers(trial: Trial, config: Config) -> tuple[dict[str, list[str]],
     """
     index = trial.index()
     present = {lab for lab, i in index.items() if np.isfinite(trial.markers[:, i, 0]).any()}
+    missing = missing_markers(config, present)
+    if missing:
+        first = next(n for n, sp in config.segments.items() for m in sp.markers
+                     if "|".join(m if isinstance(m, list) else [m]) == missing[0])
+        msg = (f"markers missing for configuration {config.ident or config.name}: "
+               f"{', '.join(m.replace('|', ' or ') for m in missing[:8])}"
+               + (" ..." if len(missing) > 8 else "") + f" (segment {first} needs {missing[0]})")
+        others = [(n, miss) for n, miss in rank_configs(present) if n != config.ident]
+        if others:
+            n, miss = others[0]
+            msg += (f"; closest shipped configuration: {n} ("
+                    + (f"missing {', '.join(miss[:6])}" if miss else "all its markers present")
+                    + ")")
+        raise InputError(trial.source, msg)
     out: dict[str, list[str]] = {}
     for name, spec in config.segments.items():
         labels = []
         for m in spec.markers:
             alts = m if isinstance(m, list) else [m]
-            found = next((a for a in alts if a in present), None)
-            if found is None:
-                raise InputError(trial.source, f"marker {' or '.join(alts)} is missing "
-                                               f"(segment {name} needs it)")
-            labels.append(found)
+            labels.append(next(a for a in alts if a in present))
         for m in spec.optional:
             alts = m if isinstance(m, list) else [m]
             found = next((a for a in alts if a in present), None)
@@ -84,7 +102,8 @@ def subject_measurements(trial: Trial, overrides: dict | None) -> dict:
 
 def calibrate(trial: Trial, config: Config | str | None = None, mass: float | None = None,
               height: float | None = None, sex: str | None = None,
-              subject: dict | None = None, return_poses: bool = False):
+              subject: dict | None = None, return_poses: bool = False,
+              functional: Trial | str | None = None):
     """Build the subject's body model from a trial (static preferred; a dynamic one works).
 
     Parameters
@@ -98,6 +117,11 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     sex : "male" or "female" (default male, with a warning)
     subject : extra measurements in SI units (``LeftKneeWidth``, ``MarkerDiameter``, ...)
     return_poses : also return the per-frame segment poses used, {name: (R (F, 3, 3), r (F, 3))}
+    functional : a range-of-motion Trial (or "self": this trial) from which the hips and
+        shoulders (SCoRE, or a sphere fit for a child with fewer than three markers) and the
+        knees (SARA, with marker clusters) are located functionally
+        (:mod:`mocap_fit.model.functional`); their rules are tried before the configuration's and
+        are kept in the model (``model.functional``) for the fits that use it
 
     Returns
     -------
@@ -144,6 +168,21 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     if height is not None and not (float(height) > 0):
         raise InputError("--height", f"height must be positive, not {height}")
 
+    functional_rules: dict = {}
+    if functional is not None:
+        from mocap_fit.model.config import joint_centres, with_joint_rules
+        from mocap_fit.model.functional import functional_joints
+
+        rom = trial if isinstance(functional, str) and functional == "self" else functional
+        if not isinstance(rom, Trial):
+            raise InputError("--functional", "give a trial, or 'self' for the trial itself")
+        rom_markers, _ = resolve_markers(rom, cfg)
+        rom_sub = {**cfg.defaults, **subject_measurements(rom, subject)}
+        functional_rules, fnotes = functional_joints(
+            rom, cfg, rom_markers,
+            rule_centre=lambda j: joint_centres(rom, cfg, [j], rom_sub, sex)[:, 0])
+        notes += [f"functional ({rom.source or 'trial'}): {n}" for n in fnotes]
+        cfg = with_joint_rules(cfg, functional_rules)
     seg_markers, unused = resolve_markers(trial, cfg)
     if unused:
         notes.append(f"markers not in the configuration, ignored: {', '.join(unused)}")
@@ -260,7 +299,8 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         if n.startswith(WARNING_NOTES):
             log.warning("%s", n)
     model = BodyModel(sex=sex, mass=mass, height=height, segments=segments, joints=joints,
-                      notes=notes, config=cfg.ident, measurements=measurements)
+                      notes=notes, config=cfg.ident, measurements=measurements,
+                      functional=functional_rules)
     model.validate(src)
     return (model, poses) if return_poses else model
 

@@ -29,6 +29,9 @@ Rules
   deleva.md).
 - ``extend``: from ``from`` through ``toward``, at the de Leva length of row ``deleva`` scaled by
   the subject's height (used for the vertex of the head).
+- ``functional``: a centre found from a range of motion (:mod:`mocap_fit.model.functional`): the
+  rigid fit of ``markers`` to their ``template`` (m, a local frame) carries ``centre`` (m, same
+  frame) into the trial; made by ``mocap-fit calibrate --functional``, not written by hand.
 - ``normal``: ``origin`` + unit((a - p) x (b - p)) with p = ``plane_origin`` (default
   ``origin``): a point 1 m off ``origin`` along the normal of the plane (p, a, b) (the foot's
   lateral axis, from points rigid in the foot; the pelvis's superior axis through the hips).
@@ -99,7 +102,8 @@ RULE_KEYS = {"marker": ("of",), "midpoint": ("of",), "centroid": ("of",),
              "normal_offset": ("marker", "normal_of", "distance"),
              "chord": ("marker", "proximal", "width"),
              "davis": ("side", "asis", "psis"), "harrington": ("side", "asis", "psis"),
-             "extend": ("from", "toward", "deleva"), "normal": ("origin", "a", "b")}
+             "extend": ("from", "toward", "deleva"), "normal": ("origin", "a", "b"),
+             "functional": ("markers", "template", "centre")}
 
 
 def _rules(value, where, path) -> list[dict]:
@@ -217,6 +221,40 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
                   joints=joints, segments=segs, topology=topology,
                   defaults={k: float(v) for k, v in data.get("defaults", {}).items()},
                   root=roots[0], ident=ident, gravity=_gravity_value(data, path))
+
+
+def with_joint_rules(config: Config, rules: dict[str, dict]) -> Config:
+    """A copy of the configuration with ``rules`` (joint -> rule) tried first for their joints."""
+    from dataclasses import replace
+
+    joints = {j: ([rules[j]] + list(rs)) if j in rules else list(rs)
+              for j, rs in config.joints.items()}
+    return replace(config, joints=joints)
+
+
+def missing_markers(config: Config, present: set[str]) -> list[str]:
+    """The configuration's required markers (segments' ``markers``) absent from ``present``
+    (an alias list counts as present when any of its names is), as "A" or "A|B"."""
+    out = []
+    for spec in config.segments.values():
+        for m in spec.markers:
+            alts = m if isinstance(m, list) else [m]
+            if not any(a in present for a in alts):
+                out.append("|".join(alts))
+    return out
+
+
+def rank_configs(present: set[str]) -> list[tuple[str, list[str]]]:
+    """Every shipped configuration with the required markers a trial lacks, best first (fewest
+    missing; among the complete ones, the one using most of the trial's markers)."""
+    rows = []
+    for name in shipped_configs():
+        cfg = load_config(name)
+        used = sum(1 for sp in cfg.segments.values() for m in sp.markers + sp.optional
+                   if any(a in present for a in (m if isinstance(m, list) else [m])))
+        rows.append((len(missing_markers(cfg, present)), -used, name,
+                     missing_markers(cfg, present)))
+    return [(name, miss) for _, _, name, miss in sorted(rows)]
 
 
 def _isb_axes(value, where, path) -> tuple[str, str, str] | None:
@@ -471,10 +509,18 @@ def _rule_extend(lm: Landmarks, r):
     return a + length * _unit(b - a)
 
 
+def _rule_functional(lm: Landmarks, r):
+    from mocap_fit.model.functional import rule_points
+
+    pts = np.stack([lm.get(m) for m in r["markers"]], axis=1)
+    return rule_points(pts, r)
+
+
 RULES = {"marker": _rule_marker, "midpoint": _rule_mean, "centroid": _rule_mean,
          "offset": _rule_offset, "normal_offset": _rule_normal_offset, "chord": _rule_chord,
          "davis": _rule_davis,
-         "harrington": _rule_harrington, "extend": _rule_extend, "normal": _rule_normal}
+         "harrington": _rule_harrington, "extend": _rule_extend, "normal": _rule_normal,
+         "functional": _rule_functional}
 
 
 def joint_centres(trial: Trial, config: Config, joints: list[str], subject: dict,
