@@ -325,10 +325,12 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
 
     from mocap_fit.pipeline import fit_trial
 
-    if mass is not None and not mass > 0:
-        raise InputError("--mass", f"must be positive, not {mass}")
-    if height is not None and not height > 0:
-        raise InputError("--height", f"must be positive, not {height}")
+    from mocap_fit import validate
+
+    if mass is not None:
+        validate.number(mass, "--mass", "body mass", "mass_kg")
+    if height is not None:
+        validate.number(height, "--height", "height", "height_m")
     if model_path and static:
         raise InputError("--model", "give --model or --static, not both")
     out = Path(out_dir) if out_dir else default_out_dir(trial)

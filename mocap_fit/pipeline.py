@@ -350,9 +350,14 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     say = progress or (lambda *_: None)
     t0 = _time.perf_counter()
     tr = trial if isinstance(trial, Trial) else load_trial(trial)
+    if tr.n_frames < 3:
+        raise InputError(tr.source, f"{tr.n_frames} frames: a fit needs at least 3 (velocities "
+                                    "are differentiated over time)")
     if flight:
+        slack = 1.0 / tr.rate
         for a, b in flight:
-            if not (b > a) or a > tr.duration + 1e-9 or b < 0:
+            if not (np.isfinite(a) and np.isfinite(b) and b > a and a >= -slack
+                    and b <= tr.duration + slack):
                 raise InputError("--flight", f"{a}:{b} is not an interval within the trial "
                                              f"(0 to {tr.duration:.3f} s)")
     say("model", "calibrating" if model is None else "reading the model")

@@ -41,7 +41,7 @@ def test_calibrate_options_override_file(tmp_path):
 
 
 @pytest.mark.parametrize("args, problem", [
-    (["--mass", "-3"], "body mass must be positive"),
+    (["--mass", "-3"], "--mass: body mass: -3 is outside the possible range"),
     (["--subject", "oops"], "NAME=VALUE"),
     (["--config", "nonexistent"], "no such configuration"),
 ])

@@ -132,7 +132,7 @@ def test_model_json_round_trip(tmp_path, body):
 
 @pytest.mark.parametrize("edit, problem", [
     (lambda d: d.update(format="other"), "not a mocap-fit model"),
-    (lambda d: d["segments"][0].update(mass_kg=-1), "mass_kg must be positive"),
+    (lambda d: d["segments"][0].update(mass_kg=-1), r"mass_kg: -1 is outside the possible range"),
     (lambda d: d["segments"][0].update(inertia_kg_m2=[[1, 2, 0], [0, 1, 0], [0, 0, 1]]),
      "not symmetric"),
     (lambda d: d["joints"][0].update(child="nowhere"), "unknown segment"),

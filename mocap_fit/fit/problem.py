@@ -112,6 +112,9 @@ def build_problem(model: BodyModel, trial: Trial, joint_meas: np.ndarray | None 
         raise InputError(trial.source, "none of the model's markers is in the trial "
                                        f"(the model names e.g. {missing[0]})")
     weight = np.isfinite(meas).all(axis=-1).astype(float)
+    if not weight.any():
+        raise InputError(trial.source, "every sample of the model's markers is missing: "
+                                       "nothing to fit")
     used = {index[lab] for labs in labels for lab in labs if lab in index}
     unused = [lab for i, lab in enumerate(trial.labels) if i not in used]
     pos = {n: i for i, n in enumerate(names)}

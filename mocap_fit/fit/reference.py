@@ -295,6 +295,9 @@ def _analog_wrench(trial: Trial, kind: np.ndarray, notes: list[str] | None = Non
         fl = np.where(loaded[:, None], fp, 0.0)
         f += fp
         mo += np.cross(cop, fl) + p.free_moment[:m]
+    # samples the file does not give (read as missing) count as zero: the frames they fall in are
+    # not "measured" (plate_totals is NaN there), so no reference interval spans them
+    f, mo = np.nan_to_num(f), np.nan_to_num(mo)
     flight_a = np.repeat(kind == "flight", ratio)[:m]
     if flight_a.sum() >= MIN_FLIGHT_BASELINE_S * trial.rate * ratio:
         offset = f[flight_a].mean(axis=0)
@@ -320,7 +323,7 @@ def _plate_integrals(trial: Trial, mass: float, kind: np.ndarray, g: np.ndarray,
         n = trial.n_frames
         return v[::ratio][:n], pos[::ratio][:n]
     totals = plate_totals(trial)
-    acc = totals[0] / mass + g
+    acc = np.nan_to_num(totals[0]) / mass + g
     acc[kind == "flight"] = g
     dt = 1.0 / trial.rate
     v = cumtrapz(acc, dt)

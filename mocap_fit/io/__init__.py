@@ -64,11 +64,47 @@ def load_trial(path: str | Path, vertical: str = "auto") -> Trial:
     kind = sniff_format(path, head)
     try:
         if kind == "c3d":
-            return load_c3d(path, vertical=vertical)
+            return checked(load_c3d(path, vertical=vertical))
         text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
         raise InputError(path, "not a C3D, CSV or TRC file (binary content)") from None
     except OSError as exc:
         raise InputError(path, f"cannot be read ({exc.strerror or exc})") from None
     reader = {"trc": read_trc, "vicon_csv": read_vicon_csv, "csv": read_wide_csv}[kind]
-    return reader(path, text=text, vertical=vertical)
+    return checked(reader(path, text=text, vertical=vertical))
+
+
+def checked(trial):
+    """The boundary checks every reader's trial passes (:mod:`mocap_fit.validate`): a rate and a
+    first frame that are finite and possible (an error otherwise); marker coordinates that are
+    not finite or beyond 10 km, and analog samples that are not finite, read as missing with a
+    warning; subject measurements within their possible ranges (an error) and plausible ones (a
+    warning)."""
+    import numpy as np
+
+    from mocap_fit import validate
+
+    src = trial.source
+    trial.rate = validate.number(trial.rate, src, "point rate", "rate_hz")
+    trial.first_frame = int(validate.number(trial.first_frame, src, "first frame number",
+                                            "frame", lo_inclusive=True))
+    trial.markers, dropped = validate.coordinates(trial.markers)
+    if dropped:
+        trial.warnings.append(f"{dropped} marker samples beyond {validate.MAX_COORDINATE_M:g} m "
+                              "from the origin read as missing (corrupt values)")
+    if trial.analog is not None and np.size(trial.analog):
+        bad = ~np.isfinite(trial.analog)
+        if bad.any():
+            trial.analog = np.where(bad, np.nan, trial.analog)
+            cols = [trial.analog_labels[i] for i in np.flatnonzero(bad.any(axis=0))]
+            trial.warnings.append(f"{int(bad.sum())} analog samples are not finite (channels "
+                                  f"{', '.join(cols[:6])}): read as missing; no force-plate "
+                                  "reference where they fall")
+        trial.analog_rate = validate.number(trial.analog_rate, src, "analog rate", "rate_hz")
+    for p in trial.force_plates:
+        for name in ("force", "cop", "free_moment", "force_pt", "cop_pt", "free_moment_pt"):
+            a = getattr(p, name)
+            if a is not None and not np.isfinite(a).all():
+                setattr(p, name, np.where(np.isfinite(a), a, np.nan))
+    trial.subject = validate.subject(trial.subject, src, trial.warnings)
+    return trial

@@ -25,6 +25,7 @@ from mocap_fit.errors import InputError
 from mocap_fit.io.c3d_reader import LENGTH_UNITS, length_unit_scale, make_unique, zero_warning
 from mocap_fit.io.vertical import Y_UP_TO_Z_UP, to_z_up
 from mocap_fit.trial import Trial
+from mocap_fit.validate import number
 
 
 def _unit_scale(path, unit: str) -> float:
@@ -51,7 +52,14 @@ def _rate_from_time(path, time: np.ndarray) -> float:
     dt = np.diff(time[np.isfinite(time)])
     if dt.size == 0 or not (np.median(dt) > 0):
         raise InputError(path, "cannot tell the sampling rate (give a '# rate_hz:' line)")
-    return float(1.0 / np.median(dt))
+    return number(float(1.0 / np.median(dt)), path, "rate from the time column", "rate_hz")
+
+
+def _first_frame(path, data: np.ndarray) -> int:
+    """The first frame number (column 0 of the first data line; 1 when empty)."""
+    if not len(data) or np.isnan(data[0, 0]):
+        return 1
+    return int(number(data[0, 0], path, "first frame number", "frame", lo_inclusive=True))
 
 
 def _make_trial(path, labels, xyz_m, rate, first_frame, stored, vertical, warns) -> Trial:
@@ -103,8 +111,9 @@ def read_wide_csv(path: str | Path, text: str | None = None, vertical: str = "au
     scale = _unit_scale(path, unit)
     xyz = data[:, 2:].reshape(len(rows), len(labels), 3) * scale
     xyz[~np.isfinite(xyz).all(axis=-1)] = np.nan
-    rate = float(meta["rate_hz"]) if "rate_hz" in meta else _rate_from_time(path, data[:, 1])
-    first = int(data[0, 0]) if len(rows) and np.isfinite(data[0, 0]) else 1
+    rate = (number(meta["rate_hz"], path, "rate_hz", "rate_hz") if "rate_hz" in meta
+            else _rate_from_time(path, data[:, 1]))
+    first = _first_frame(path, data)
     stored = {1e-3: "mm", 1e-2: "cm", 1.0: "m"}[scale]
     return _make_trial(path, labels, xyz, rate, first, stored, vertical, [])
 
@@ -119,11 +128,12 @@ def read_vicon_csv(path: str | Path, text: str | None = None, vertical: str = "a
     except StopIteration:
         raise InputError(path, "no 'Trajectories' section in this Vicon CSV") from None
     try:
-        rate = float(lines[k + 1].split(",")[0])
+        rate_cell = lines[k + 1].split(",")[0]
         names = lines[k + 2].split(",")
         units = lines[k + 4].split(",")
-    except (IndexError, ValueError):
+    except IndexError:
         raise InputError(path, "the Vicon CSV 'Trajectories' header is incomplete") from None
+    rate = number(rate_cell.strip(), path, "Trajectories rate", "rate_hz")
     labels: list[str] = []
     starts: list[int] = []
     for j, nm in enumerate(names):
@@ -142,7 +152,7 @@ def read_vicon_csv(path: str | Path, text: str | None = None, vertical: str = "a
     xyz = np.stack([data[:, s : s + 3] for s in starts], axis=1) * scale if starts else \
         np.zeros((len(rows), 0, 3))
     xyz[~np.isfinite(xyz).all(axis=-1)] = np.nan
-    first = int(data[0, 0]) if len(rows) else 1
+    first = _first_frame(path, data)
     stored = {1e-3: "mm", 1e-2: "cm", 1.0: "m"}[scale]
     return _make_trial(path, labels, xyz, rate, first, stored, vertical, [])
 
@@ -158,10 +168,13 @@ def read_trc(path: str | Path, text: str | None = None, vertical: str = "auto") 
     vals = lines[2].split("\t")
     meta = {k.strip(): v.strip() for k, v in zip(keys, vals, strict=False)}
     try:
-        rate = float(meta.get("DataRate") or meta.get("CameraRate"))
+        rate_text = meta.get("DataRate") or meta.get("CameraRate")
         n_markers = int(meta["NumMarkers"])
+        if rate_text is None or not 0 <= n_markers <= 100000:
+            raise ValueError
     except (TypeError, ValueError, KeyError):
         raise InputError(path, "the TRC header lacks DataRate or NumMarkers") from None
+    rate = number(rate_text, path, "DataRate", "rate_hz")
     scale = _unit_scale(path, meta.get("Units", "mm"))
     names = [c.strip() for c in lines[3].split("\t")[2:]]
     labels = [n for n in names if n][:n_markers]
@@ -172,7 +185,7 @@ def read_trc(path: str | Path, text: str | None = None, vertical: str = "auto") 
     data = _float_table(path, rows, 2 + 3 * n_markers)
     xyz = data[:, 2:].reshape(len(rows), n_markers, 3) * scale
     xyz[~np.isfinite(xyz).all(axis=-1)] = np.nan
-    first = int(data[0, 0]) if len(rows) and np.isfinite(data[0, 0]) else 1
+    first = _first_frame(path, data)
     stored = {1e-3: "mm", 1e-2: "cm", 1.0: "m"}[scale]
     return _make_trial(path, labels, xyz, rate, first, stored, vertical, [])
 

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mocap_fit import validate
 from mocap_fit.errors import InputError
 
 FORMAT = "mocap-fit-model"
@@ -166,13 +167,25 @@ class BodyModel:
             return obj[key]
 
         def vec(v, where, shape=(3,)):
+            if isinstance(v, str | bytes | dict) or (isinstance(v, list) and any(
+                    isinstance(x, bool | str) for x in np.ravel(np.array(v, dtype=object)))):
+                raise InputError(label, f"{where} is not numeric")
             try:
                 a = np.asarray(v, dtype=float)
             except (TypeError, ValueError):
                 raise InputError(label, f"{where} is not numeric") from None
             if a.shape != shape or not np.isfinite(a).all():
                 raise InputError(label, f"{where} must be a finite array of shape {shape}")
+            if shape == (3,):
+                lo, hi = validate.LIMITS["offset_m"][0]
+                if not ((a >= lo) & (a <= hi)).all():
+                    raise InputError(label, f"{where}: {a.tolist()} is beyond ±{hi:g} m")
             return a
+
+        def name(v, where):
+            if not isinstance(v, str) or not v.strip():
+                raise InputError(label, f"{where} must be a non-empty name, not {v!r}")
+            return v
 
         if not isinstance(d, dict) or d.get("format") != FORMAT:
             raise InputError(label, f"not a mocap-fit model (format must be {FORMAT!r})")
@@ -181,24 +194,26 @@ class BodyModel:
         sex = need(d, "sex", "the model")
         if sex not in ("male", "female"):
             raise InputError(label, f"sex must be 'male' or 'female', not {sex!r}")
-        mass = float(need(d, "mass_kg", "the model"))
-        height = float(need(d, "height_m", "the model"))
-        if not (mass > 0 and height > 0):
-            raise InputError(label, "mass_kg and height_m must be positive")
+        mass = validate.number(need(d, "mass_kg", "the model"), label, "mass_kg", "mass_kg")
+        height = validate.number(need(d, "height_m", "the model"), label, "height_m",
+                                 "height_m")
+        segs_raw = need(d, "segments", "the model")
+        if not isinstance(segs_raw, list) or not segs_raw:
+            raise InputError(label, "segments must be a non-empty list of segments")
         segments = []
-        for s in need(d, "segments", "the model"):
-            name = need(s, "name", "a segment")
-            m = float(need(s, "mass_kg", f"segment {name}"))
-            if not m > 0:
-                raise InputError(label, f"segment {name}: mass_kg must be positive")
-            inertia = vec(need(s, "inertia_kg_m2", f"segment {name}"), f"segment {name} inertia",
-                          (3, 3))
-            if not np.allclose(inertia, inertia.T, atol=1e-12 + 1e-9 * np.abs(inertia).max()):
-                raise InputError(label, f"segment {name}: inertia_kg_m2 is not symmetric")
-            if np.linalg.eigvalsh(inertia).min() <= 0:
-                raise InputError(label, f"segment {name}: inertia_kg_m2 is not positive definite")
-            markers = {str(k): vec(v, f"segment {name} marker {k}")
-                       for k, v in dict(need(s, "markers", f"segment {name}")).items()}
+        for s in segs_raw:
+            sname = name(need(s, "name", "a segment"), "a segment's name")
+            m = validate.number(need(s, "mass_kg", f"segment {sname}"), label,
+                                f"segment {sname} mass_kg", "segment_mass_kg")
+            inertia = validate.inertia(vec(need(s, "inertia_kg_m2", f"segment {sname}"),
+                                           f"segment {sname} inertia", (3, 3)), label,
+                                       f"segment {sname} inertia_kg_m2")
+            markers_raw = need(s, "markers", f"segment {sname}")
+            if not isinstance(markers_raw, dict):
+                raise InputError(label, f"segment {sname}: markers must be an object of "
+                                        "label: [x, y, z]")
+            markers = {name(k, f"segment {sname}: a marker label"):
+                       vec(v, f"segment {sname} marker {k}") for k, v in markers_raw.items()}
             isb = s.get("isb_axes")
             if isb is not None:
                 from mocap_fit.geometry.axes import axes_matrix
@@ -208,14 +223,23 @@ class BodyModel:
                 except (ValueError, TypeError) as exc:
                     raise InputError(label, f"segment {name}: isb_axes: {exc}") from None
                 isb = tuple(isb)
-            segments.append(Segment(name=name, parent=s.get("parent"), mass=m, inertia=inertia,
-                                    length=float(s.get("length_m", 0.0)), markers=markers,
+            length = s.get("length_m", 0.0)
+            length = 0.0 if length == 0 else validate.number(
+                length, label, f"segment {sname} length_m", "length_m")
+            segments.append(Segment(name=sname, parent=s.get("parent"), mass=m, inertia=inertia,
+                                    length=length, markers=markers,
                                     roll_reference=s.get("roll_reference"), isb_axes=isb))
-        joints = [Joint(name=need(j, "name", "a joint"), parent=need(j, "parent", "a joint"),
-                        child=need(j, "child", "a joint"),
+        if not any(sg.markers for sg in segments):
+            raise InputError(label, "the model has no markers: nothing to fit it to")
+        joints_raw = need(d, "joints", "the model")
+        if not isinstance(joints_raw, list):
+            raise InputError(label, "joints must be a list of joints")
+        joints = [Joint(name=name(need(j, "name", "a joint"), "a joint's name"),
+                        parent=name(need(j, "parent", "a joint"), f"joint {j.get('name')} parent"),
+                        child=name(need(j, "child", "a joint"), f"joint {j.get('name')} child"),
                         in_parent=vec(need(j, "in_parent", "a joint"), f"joint {j.get('name')}"),
                         in_child=vec(need(j, "in_child", "a joint"), f"joint {j.get('name')}"))
-                  for j in need(d, "joints", "the model")]
+                  for j in joints_raw]
         config = d.get("config")
         if config is not None and not isinstance(config, str):
             raise InputError(label, "config must be a configuration name or path")

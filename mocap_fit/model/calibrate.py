@@ -44,7 +44,7 @@ from mocap_fit.trial import Trial
 
 log = logging.getLogger(__name__)
 #: Calibration notes that are warnings (logged, and repeated in a fit's warnings).
-WARNING_NOTES = ("sex not given", "height not given", "mass not given")
+WARNING_NOTES = ("sex not given", "height not given", "mass not given", "implausible value")
 
 
 def _nanmedian(x: np.ndarray, axis=0) -> np.ndarray:
@@ -93,10 +93,11 @@ def resolve_markers(trial: Trial, config: Config) -> tuple[dict[str, list[str]],
 
 def subject_measurements(trial: Trial, overrides: dict | None) -> dict:
     """Subject measurements: the command line (``overrides``) over the file's PROCESSING group."""
+    from mocap_fit import validate
+
     sub = dict(trial.subject)
-    for k, v in (overrides or {}).items():
-        if v is not None:
-            sub[k] = float(v)
+    sub.update(validate.subject({k: v for k, v in (overrides or {}).items() if v is not None},
+                                "--subject"))
     return sub
 
 
@@ -160,13 +161,14 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         else:
             raise InputError(src, "body mass unknown: give --mass (no PROCESSING:Bodymass, and "
                                   "no force plates to weigh the subject)")
-    mass = float(mass)
-    if not (mass > 0 and np.isfinite(mass)):
-        raise InputError("--mass", f"body mass must be positive, not {mass}")
+    from mocap_fit import validate
+
+    if not from_dynamics:
+        mass = validate.number(mass, "--mass", "body mass", "mass_kg", notes)
     if height is None:
         height = sub.get("Height")
-    if height is not None and not (float(height) > 0):
-        raise InputError("--height", f"height must be positive, not {height}")
+    if height is not None:
+        height = validate.number(height, "--height", "height", "height_m", notes)
 
     functional_rules: dict = {}
     if functional is not None:
@@ -232,7 +234,8 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     if from_dynamics:
         from mocap_fit.io.forceplates import G0
 
-        mass = _mass_from_dynamics(trial, cms, fractions, cfg.gravity or G0)
+        mass = validate.number(_mass_from_dynamics(trial, cms, fractions, cfg.gravity or G0),
+                               src, "body mass from the plates", "mass_kg", notes)
         fractions = {n: f * mass for n, f in fractions.items()}
         sub["Bodymass"] = mass
         notes.append(f"mass not given: {mass:.1f} kg from the force plates' impulse and the "

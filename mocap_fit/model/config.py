@@ -219,7 +219,7 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
                   points={k: _rules(v, f"point {k}", path)
                           for k, v in data.get("points", {}).items()},
                   joints=joints, segments=segs, topology=topology,
-                  defaults={k: float(v) for k, v in data.get("defaults", {}).items()},
+                  defaults=_defaults(data.get("defaults", {}), path),
                   root=roots[0], ident=ident, gravity=_gravity_value(data, path))
 
 
@@ -257,6 +257,15 @@ def rank_configs(present: set[str]) -> list[tuple[str, list[str]]]:
     return [(name, miss) for _, _, name, miss in sorted(rows)]
 
 
+def _defaults(values, path) -> dict[str, float]:
+    """The ``[defaults]`` subject measurements, checked as the file's would be."""
+    from mocap_fit import validate
+
+    if not isinstance(values, dict):
+        raise InputError(path, "[defaults] must be a table of NAME = value")
+    return validate.subject(values, f"{path} [defaults]")
+
+
 def _isb_axes(value, where, path) -> tuple[str, str, str] | None:
     """``isb_axes = ["x", "z", "-y"]``: the segment's body axes (signed) that are the ISB X
     (anterior), Y (superior) and Z (right) axes; None for the default."""
@@ -275,9 +284,9 @@ def _gravity_value(data: dict, path) -> float | None:
     g = data.get("gravity")
     if g is None:
         return None
-    if isinstance(g, bool) or not isinstance(g, int | float) or not 9.7 <= float(g) <= 9.9:
-        raise InputError(path, f"gravity must be a local g in m/s² between 9.7 and 9.9, not {g!r}")
-    return float(g)
+    from mocap_fit import validate
+
+    return validate.number(g, path, "gravity (a local g, m/s²)", "gravity_m_s2")
 
 
 # ---------------------------------------------------------------------------------------------
