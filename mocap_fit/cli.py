@@ -323,9 +323,8 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
     """Fit TRIAL (C3D, CSV or TRC) and write tables, plots and a Rerun recording."""
     from pathlib import Path
 
-    from mocap_fit.pipeline import fit_trial
-
     from mocap_fit import validate
+    from mocap_fit.pipeline import fit_trial
 
     if mass is not None:
         validate.number(mass, "--mass", "body mass", "mass_kg")
