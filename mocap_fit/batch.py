@@ -78,7 +78,16 @@ def up_to_date(job: Job, deps: list[Path]) -> bool:
 
 
 def run_job(job: Job) -> dict:
-    """Fit one trial and write its outputs; never raises (errors become the row's status)."""
+    """Fit one trial and write its outputs; never raises (errors become the row's status).
+    numpy's RuntimeWarnings are silenced: a batch log gets the rows, not their noise."""
+    import warnings as _warnings
+
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("ignore", RuntimeWarning)
+        return _run_job(job)
+
+
+def _run_job(job: Job) -> dict:
     from mocap_fit.pipeline import fit_trial
 
     t0 = time.perf_counter()
@@ -149,9 +158,9 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
         else:
             rows += _run_local(todo, jobs or os.cpu_count() or 1, progress)
     order = {str(j.trial): k for k, j in enumerate(all_jobs)}
-    rows.sort(key=lambda r: order[r["trial"]])
+    rows.sort(key=lambda r: (r["trial"], order[r["trial"]]))  # sorted by trial, always
     summary_path = (out_path or Path.cwd()) / "batch_summary.csv"
-    cols = ["trial", "status", "error", "frames", "runtime_s", "warnings", "out"] + [
+    cols = ["trial", "status", "error", "frames", "runtime_s", "warnings", "out", "note"] + [
         f"{b}_{k}" for b in ("before", "after") for k in SUMMARY_FIELDS]
     frame = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
     for c in ("frames", "warnings"):
@@ -172,24 +181,62 @@ def _bar(total: int, enabled: bool):
 
 
 def _run_local(todo: list[Job], n_jobs: int, progress: bool) -> list[dict]:
-    rows = []
+    """Run the jobs in ``n_jobs`` processes. A worker that dies (killed, out of memory, a crash
+    in a compiled library) breaks the pool: every trial it left unfinished is then run again,
+    each in a process of its own, and a trial whose own process dies is that trial's failure;
+    the batch goes on and every trial gets its row."""
+    rows: dict[int, dict] = {}
     bar = _bar(len(todo), progress)
     if n_jobs <= 1 or len(todo) == 1:
-        for job in todo:
-            rows.append(run_job(job))
+        for i, job in enumerate(todo):
+            rows[i] = run_job(job)
             bar.update()
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures.process import BrokenProcessPool
 
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(n_jobs, len(todo)), mp_context=ctx) as pool:
-            futures = [pool.submit(run_job, job) for job in todo]
-            for fut in as_completed(futures):
-                rows.append(fut.result())
-                bar.update()
+            futures = {pool.submit(run_job, job): i for i, job in enumerate(todo)}
+            try:
+                for fut in as_completed(futures):
+                    rows[futures[fut]] = fut.result()
+                    bar.update()
+            except BrokenProcessPool:
+                pass  # the unfinished trials are run again below, one process each
+        for i in [i for i in range(len(todo)) if i not in rows]:
+            rows[i] = _run_solo(todo[i], ctx)
+            bar.update()
     bar.close()
-    return rows
+    return [rows[i] for i in range(len(todo))]
+
+
+def _solo_target(job: Job, conn) -> None:
+    conn.send(run_job(job))
+    conn.close()
+
+
+def _run_solo(job: Job, ctx) -> dict:
+    """One job in a process of its own; its death is this trial's failure."""
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_solo_target, args=(job, child), daemon=True)
+    proc.start()
+    child.close()
+    row = None
+    try:
+        row = parent.recv()
+    except EOFError:
+        pass
+    proc.join()
+    if row is not None:
+        row["note"] = "run again after a worker of the pool died"
+        return row
+    code = proc.exitcode
+    how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+    return {"trial": str(job.trial), "out": str(job.out), "status": "error",
+            "error": f"{job.trial}: the worker process died ({how}) while fitting this trial",
+            "runtime_s": None}
 
 
 def _run_dask(todo: list[Job], scheduler: str, progress: bool) -> list[dict]:

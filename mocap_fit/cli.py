@@ -94,6 +94,10 @@ def main(debug: bool) -> None:
 
     `mocap-fit TRIAL` is the same as `mocap-fit fit TRIAL`.
     """
+    import signal
+
+    # SIGTERM unwinds like Ctrl-C, so that a run's temporary output is removed
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
 
 
 @main.command()

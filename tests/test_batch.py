@@ -72,8 +72,9 @@ def test_dask_local_cluster_matches_local_run(study, tmp_path):
                                   dashboard_address=None) as cluster:
         remote = run_batch(files, out=tmp_path / "dask", model=d / "base_model.json",
                            options=opts, scheduler=cluster.scheduler_address, progress=False)
-    assert [r["status"] for r in local] == [r["status"] for r in remote] == ["ok", "ok",
-                                                                             "error"]
+    # rows sorted by trial: bad_text, good0, good1
+    assert [r["status"] for r in local] == [r["status"] for r in remote] == ["error", "ok",
+                                                                             "ok"]
     for a, b in zip(local, remote, strict=True):
         for key, value in a.items():
             if key.startswith(("before_", "after_")) and value is not None:
