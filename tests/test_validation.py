@@ -330,3 +330,44 @@ def test_fuzz_config(tmp_path, key, value, default):
         load_config(p)
     except InputError as exc:
         assert "\n" not in str(exc) and "c.toml" in str(exc)
+
+
+@FUZZ
+@given(rate=CELL, frame=CELL, unit=st.sampled_from(["mm", "m", "cm", "in", ""]),
+       cells=st.lists(CELL, max_size=12))
+def test_fuzz_vicon_csv(tmp_path, rate, frame, unit, cells):
+    from mocap_fit.io import checked, read_vicon_csv
+
+    text = (f"Trajectories\n{rate}\n,,Sub:A,,,Sub:B,,\nFrame,Sub Frame,X,Y,Z,X,Y,Z\n"
+            f",,{unit},{unit},{unit},{unit},{unit},{unit}\n{frame},0," + ",".join(cells) + "\n")
+    try:
+        tr = checked(read_vicon_csv(tmp_path / "v.csv", text=text))
+    except InputError as exc:
+        assert "\n" not in str(exc)
+        return
+    assert np.isfinite(tr.rate) and tr.rate > 0 and abs(tr.first_frame) <= 1e9
+
+
+OPTION = st.one_of(st.text(max_size=12), st.sampled_from(
+    ["LeftKneeWidth=0.1", "LeftKneeWidth=-5", "LeftKneeWidth=nan", "Bodymass=1e300",
+     "Height=inf", "=3", "X=", "0:0.5", "0:inf", "nan:1", "1:0", "-1:0.2", "auto"]))
+
+
+@FUZZ
+@given(values=st.lists(OPTION, max_size=4))
+def test_fuzz_cli_option_values(values):
+    """--subject and --flight values, as the CLI parses and checks them: accepted values are
+    finite and possible, everything else is our one-line error."""
+    from mocap_fit import validate
+    from mocap_fit.cli import parse_flight, parse_subject
+
+    try:
+        sub = validate.subject(parse_subject(tuple(values)), "--subject")
+        assert all(np.isfinite(v) for v in sub.values())
+    except InputError as exc:
+        assert "\n" not in str(exc) and "--subject" in str(exc)
+    try:
+        for a, b in parse_flight(tuple(values)):
+            assert isinstance(a, float) and isinstance(b, float)
+    except InputError as exc:
+        assert "\n" not in str(exc) and "--flight" in str(exc)
