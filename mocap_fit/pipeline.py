@@ -416,7 +416,10 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
             target, on = blended_cm_target(ref.com, ref.valid, com(prob, pre.r), tr.rate)
         else:
             target, on = ref.com, ref.valid
-        s1 = exact_stage1(prob, target, on, init=ind, q0=None if pre is None else pre.q)
+        if pre is not None and not on.any():
+            s1 = pre  # the reference was dropped: the jointed pre-fit is this very solve
+        else:
+            s1 = exact_stage1(prob, target, on, init=ind, q0=None if pre is None else pre.q)
         q1, r1 = s1.q, s1.r
         iterations["stage1_newton"] = s1.iterations
     R1 = quat_to_matrix(q1)

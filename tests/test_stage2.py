@@ -182,3 +182,18 @@ def test_paper_command_table(tmp_path):
     for png in ("single_frame_convergence.png", "single_frame_configuration.png",
                 "trial_joint_gaps_paper.png", "trial_momentum_exact.png"):
         assert (out / "plots" / png).exists()
+
+
+def test_numpy_savitzky_golay_equals_scipy():
+    """The start-up-cheap numpy filter is scipy's savgol_filter (mode "interp")."""
+    from scipy.signal import savgol_filter
+
+    from mocap_fit.fit.savgol import savgol
+
+    rng = np.random.default_rng(0)
+    for n, w, order, deriv in [(5, 5, 3, 1), (12, 7, 2, 0), (40, 11, 3, 2), (301, 21, 3, 1),
+                               (8, 7, 3, 1)]:
+        x = rng.standard_normal((n, 3, 4))
+        ours = savgol(x, w, order, deriv, 0.01)
+        ref = savgol_filter(x, w, order, deriv=deriv, delta=0.01, axis=0, mode="interp")
+        assert np.allclose(ours, ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())

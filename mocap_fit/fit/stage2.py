@@ -32,11 +32,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 from mocap_fit.fit.kinematics import angular_momentum, com, world_inertia
 from mocap_fit.fit.problem import Problem
 from mocap_fit.fit.reference import Reference, cumtrapz
+from mocap_fit.fit.savgol import savgol
 from mocap_fit.geometry.quaternion import quat_conj, quat_mul, skew
 from mocap_fit.runs import intervals
 
@@ -56,7 +56,7 @@ def _savgol_runs(x: np.ndarray, window: int, dt: float, deriv: int) -> np.ndarra
             continue
         w = min(window, n if n % 2 else n - 1)
         order = min(3, w - 1)
-        out[a:b] = savgol_filter(x[a:b], w, order, deriv=deriv, delta=dt, axis=0, mode="interp")
+        out[a:b] = savgol(x[a:b], w, order, deriv=deriv, delta=dt)
     return out
 
 

@@ -1,0 +1,47 @@
+"""Savitzky–Golay smoothing and differentiation along the first axis (time), in numpy.
+
+The same filter as ``scipy.signal.savgol_filter(x, window, order, deriv, delta, axis=0,
+mode="interp")`` (the tests hold the two equal), without importing scipy.signal, which alone
+costs most of a second at start-up: inside, each sample is the derivative at the centre of the
+least-squares polynomial of degree ``order`` through the ``window`` samples around it; in the
+first and last half windows, the derivative of the polynomial through the first (last) window.
+"""
+
+from __future__ import annotations
+
+from math import factorial
+
+import numpy as np
+
+
+def _poly_pinv(window: int, order: int) -> np.ndarray:
+    """(order + 1, window) least-squares polynomial coefficients from samples at 0..window-1."""
+    x = np.arange(window, dtype=float)
+    return np.linalg.pinv(np.vander(x, order + 1, increasing=True))
+
+
+def savgol(x: np.ndarray, window: int, order: int, deriv: int = 0, delta: float = 1.0
+           ) -> np.ndarray:
+    """Savitzky–Golay filter of ``x`` (F, ...) along axis 0; ``window`` odd, ≤ F, > order."""
+    x = np.asarray(x, dtype=float)
+    n = x.shape[0]
+    if window % 2 != 1 or window > n or order >= window:
+        raise ValueError("window must be odd, at most the length, and above the order")
+    half = window // 2
+    pinv = _poly_pinv(window, order)  # coefficients a_p of sum a_p t^p, t = 0..window-1
+    # derivative of order `deriv` at position t: sum_p a_p p!/(p-deriv)! t^(p-deriv)
+    def weights(t: np.ndarray) -> np.ndarray:  # (len(t), window)
+        w = np.zeros((len(t), window))
+        for p in range(deriv, order + 1):
+            w += np.outer(factorial(p) / factorial(p - deriv) * t ** (p - deriv), pinv[p])
+        return w / delta**deriv
+
+    flat = x.reshape(n, -1)
+    out = np.empty_like(flat)
+    centre = weights(np.array([float(half)]))[0]
+    windows = np.lib.stride_tricks.sliding_window_view(flat, window, axis=0)  # (n-w+1, m, w)
+    out[half:n - half] = windows @ centre
+    edge = weights(np.arange(half, dtype=float))  # (half, window)
+    out[:half] = edge @ flat[:window]
+    out[n - half:] = weights(np.arange(window - half, window, dtype=float)) @ flat[n - window:]
+    return out.reshape(x.shape)
