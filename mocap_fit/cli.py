@@ -380,6 +380,8 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
 @click.option("--method", type=click.Choice(["exact", "paper"]), default="exact",
               show_default=True)
 @click.option("--phases", type=click.Choice(["auto", "none"]), default="auto", show_default=True)
+@click.option("--gravity", type=float, default=None, metavar="G",
+              help="Local g, m/s² (default: the configuration's, else 9.80665).")
 @click.option("--out", "out_dir", type=click.Path(), help="Folder for the outputs and "
               "batch_summary.csv (default: each trial's folder; the summary in the current one).")
 @click.option("--force", is_flag=True, help="Refit trials that are up to date.")
@@ -393,7 +395,8 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, method, phases,
-          out_dir, force, scheduler, no_rrd, no_plots, table_format, trc_up, quiet, debug):
+          gravity, out_dir, force, scheduler, no_rrd, no_plots, table_format, trc_up, quiet,
+          debug):
     """Fit every trial in INPUTS (files, folders or globs); one bad trial never stops the rest.
 
     Exit code 1 when any trial failed."""
@@ -403,6 +406,7 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
         raise InputError("--model", "give --model or --static, not both")
     options = {"config": config, "mass": mass, "height": height, "sex": sex,
                "subject": parse_subject(subject), "method": method, "phases": phases,
+               "gravity": gravity,
                "rrd": not no_rrd, "plots": not no_plots, "fmt": table_format,
                "trc_up": trc_up}
     rows = run_batch(list(inputs), out=out_dir, jobs=jobs, static=static, model=model_path,
