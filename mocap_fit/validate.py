@@ -72,11 +72,18 @@ def measurement_quantity(name: str) -> str | None:
     return None
 
 
-def subject(values: dict, where, warnings: list[str] | None = None) -> dict[str, float]:
+def subject(values: dict, where, warnings: list[str] | None = None,
+            drop_unset: bool = False) -> dict[str, float]:
     """Subject measurements checked by their names' quantities (unknown names pass as finite
-    numbers)."""
+    numbers). With ``drop_unset`` (a file's PROCESSING group, where 0 means "not entered"), a
+    measurement of exactly 0 is left out with a warning instead of being an error."""
     out = {}
     for k, v in values.items():
+        if drop_unset and isinstance(v, int | float) and not isinstance(v, bool) and v == 0 \
+                and measurement_quantity(k) is not None:
+            if warnings is not None:
+                warnings.append(f"{k} is 0 in the file (not entered): ignored")
+            continue
         q = measurement_quantity(k)
         if q is None:
             try:

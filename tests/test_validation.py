@@ -371,3 +371,16 @@ def test_fuzz_cli_option_values(values):
             assert isinstance(a, float) and isinstance(b, float)
     except InputError as exc:
         assert "\n" not in str(exc) and "--flight" in str(exc)
+
+
+def test_unset_processing_measurement_is_ignored(tmp_path):
+    """Vicon writes 0 for a measurement nobody entered: ignored with a warning, not an error."""
+    from mocap_fit.io import load_trial
+    from mocap_fit.io.c3d_writer import write_c3d
+
+    tr = load_trial(SAMPLES / "static.c3d")
+    tr.subject["LeftKneeWidth"] = 0.0
+    write_c3d(tmp_path / "s.c3d", tr)
+    back = load_trial(tmp_path / "s.c3d")
+    assert "LeftKneeWidth" not in back.subject
+    assert any(w.startswith("LeftKneeWidth is 0") for w in back.warnings)

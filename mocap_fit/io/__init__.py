@@ -106,5 +106,5 @@ def checked(trial):
             a = getattr(p, name)
             if a is not None and not np.isfinite(a).all():
                 setattr(p, name, np.where(np.isfinite(a), a, np.nan))
-    trial.subject = validate.subject(trial.subject, src, trial.warnings)
+    trial.subject = validate.subject(trial.subject, src, trial.warnings, drop_unset=True)
     return trial
