@@ -50,11 +50,12 @@ def test_sigterm_leaves_nothing_behind(tmp_path):
     time.sleep(1.5)
     proc.send_signal(signal.SIGTERM)
     proc.wait(timeout=60)
-    if proc.returncode == 0:  # it had finished: the output is whole
-        assert (tmp_path / "out" / "summary.json").exists()
+    assert proc.returncode in (0, 128 + signal.SIGTERM)
+    out = tmp_path / "out"
+    if out.exists():  # the signal came after the output was renamed into place: it is whole
+        assert {"summary.json", "kinematics.csv", "model.json"} <= {p.name for p in out.iterdir()}
     else:
         assert proc.returncode == 128 + signal.SIGTERM
-        assert not (tmp_path / "out").exists()
     assert not _temps(tmp_path)
 
 
