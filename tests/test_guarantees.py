@@ -100,7 +100,7 @@ def test_batch_survives_a_killed_worker(tmp_path):
     psutil = pytest.importorskip("psutil")
     import shutil
 
-    for k in range(4):
+    for k in range(6):  # enough work that the kill lands while trials are still running
         shutil.copy(SAMPLES / "jump.c3d", tmp_path / f"t{k}.c3d")
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "mocap_fit", "batch", str(tmp_path / "*.c3d"),
@@ -125,7 +125,7 @@ def test_batch_survives_a_killed_worker(tmp_path):
     import pandas as pd
 
     summary = pd.read_csv(out / "batch_summary.csv")
-    assert len(summary) == 4
+    assert len(summary) == 6
     assert list(summary.trial) == sorted(summary.trial)
     assert set(summary.status) <= {"ok", "error"}
     # the trial the killed worker left, and those the broken pool interrupted, were run again
