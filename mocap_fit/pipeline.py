@@ -86,7 +86,7 @@ class FitResult:
     roll_prior: np.ndarray | None = None  # (F, S) roll taken from the roll reference
     gravity: float = G0
     reference_intervals: list = field(default_factory=list)  # [(start, stop, kind)]
-    _residuals: dict = field(default_factory=dict, repr=False, compare=False)  # derived, cached
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)  # derived arrays
 
     def determined(self) -> np.ndarray:
         """(F, S) orientation determined by the data (λ_min ≥ WEAK_M2) or by the roll rule."""
@@ -106,8 +106,8 @@ class FitResult:
         """Per-frame residual norms of a state (see the module docstring); computed once per
         state (the states of a result are not modified after the fit)."""
         key = id(state)
-        if key in self._residuals and self._residuals[key][0] is state:
-            return self._residuals[key][1]
+        if key in self._cache and self._cache[key][0] is state:
+            return self._cache[key][1]
         prob = self.problem
         R = state.R
         gaps = np.linalg.norm(joint_gaps(prob, R, state.r), axis=-1)
@@ -121,27 +121,27 @@ class FitResult:
         hres[~self.mom_valid] = np.nan
         mres = marker_residuals(prob, R, state.r)
         out = {"gap": gaps, "gap_velocity": gapv, "P": p, "L": lres, "H": hres, "marker": mres}
-        self._residuals[key] = (state, out)
+        self._cache[key] = (state, out)
         return out
 
     def joint_angles(self) -> tuple[list[str], np.ndarray]:
         """Joint names and ISB joint angles (F, J, 3) of the fitted state, degrees (flexion,
         adduction, internal rotation: see :mod:`mocap_fit.fit.angles`)."""
-        if "joint_angles" not in self._residuals:
+        if "joint_angles" not in self._cache:
             from mocap_fit.fit.angles import joint_angles
 
-            self._residuals["joint_angles"] = joint_angles(self.model, self.after.R)
-        return self._residuals["joint_angles"]
+            self._cache["joint_angles"] = joint_angles(self.model, self.after.R)
+        return self._cache["joint_angles"]
 
     def segment_angles(self) -> tuple[list[str], np.ndarray]:
         """Segment names and lab angles (F, S, 3) of the fitted state, degrees (tilt,
         obliquity, rotation relative to the progression frame)."""
-        if "segment_angles" not in self._residuals:
+        if "segment_angles" not in self._cache:
             from mocap_fit.fit.angles import segment_angles
 
-            self._residuals["segment_angles"] = segment_angles(self.model, self.after.R,
+            self._cache["segment_angles"] = segment_angles(self.model, self.after.R,
                                                                self.after.r)
-        return self._residuals["segment_angles"]
+        return self._cache["segment_angles"]
 
     def joint_centres(self, state: State) -> np.ndarray:
         """(F, J, 3) joint centres: the mean of the parent's and the child's estimate."""
@@ -236,10 +236,10 @@ def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subje
             return model
         return BodyModel.from_json(Path(model))
     st = trial if static is None else static if isinstance(static, Trial) else load_trial(static)
-    if isinstance(functional, str | Path) and str(functional) != "self":
+    if functional is not None and str(functional) == "self":
+        functional = trial  # the fitted trial's own range of motion
+    elif isinstance(functional, str | Path):
         functional = load_trial(functional)
-    elif functional is not None and str(functional) == "self":
-        functional = trial  # the dynamic trial's own range of motion
     return calibrate(st, config, mass=mass, height=height, sex=sex, subject=subject,
                      functional=functional)
 
@@ -288,16 +288,16 @@ def _gravity(gravity, cfg) -> float:
     """--gravity, else the configuration's ``gravity``, else 9.80665 m/s²."""
     if gravity is None:
         gravity = cfg.gravity if cfg is not None and cfg.gravity is not None else G0
-    g = float(gravity)
-    if not (np.isfinite(g) and 9.7 <= g <= 9.9):
-        raise InputError("--gravity", f"must be a local g in m/s² between 9.7 and 9.9, not {g}")
-    return g
+    from mocap_fit import validate
+
+    return validate.number(gravity, "--gravity", "local g (m/s²)", "gravity_m_s2")
 
 
 def rule_joint_centres(trial: Trial, model: BodyModel, cfg, subject: dict | None
                        ) -> np.ndarray | None:
     """The model's joint centres in every frame by the configuration's rules, or None without a
     configuration."""
+    from mocap_fit import validate
     from mocap_fit.model.config import joint_centres, with_joint_rules
 
     if cfg is None:
@@ -305,7 +305,8 @@ def rule_joint_centres(trial: Trial, model: BodyModel, cfg, subject: dict | None
     if model.functional:
         cfg = with_joint_rules(cfg, model.functional)
     sub = {**cfg.defaults, **trial.subject, **model.measurements}
-    sub.update({k: float(v) for k, v in (subject or {}).items() if v is not None})
+    sub.update(validate.subject({k: v for k, v in (subject or {}).items() if v is not None},
+                                "--subject"))
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore", RuntimeWarning)
         return joint_centres(trial, cfg, [j.name for j in model.joints], sub, model.sex)
