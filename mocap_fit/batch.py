@@ -157,8 +157,7 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
             rows += _run_dask(todo, scheduler, progress)
         else:
             rows += _run_local(todo, jobs or os.cpu_count() or 1, progress)
-    order = {str(j.trial): k for k, j in enumerate(all_jobs)}
-    rows.sort(key=lambda r: (r["trial"], order[r["trial"]]))  # sorted by trial, always
+    rows.sort(key=lambda r: r["trial"])  # sorted by trial, always
     summary_path = (out_path or Path.cwd()) / "batch_summary.csv"
     cols = ["trial", "status", "error", "frames", "runtime_s", "warnings", "out", "note"] + [
         f"{b}_{k}" for b in ("before", "after") for k in SUMMARY_FIELDS]

@@ -203,10 +203,8 @@ def calibrate(static, config, mass, height, sex, subject, functional, output, fo
     check_output(output, force, [static])
     with warnings_on_stderr(not quiet):
         trial = load_trial(static)
-        rom = None if functional is None else "self" if functional == "self" else \
-            load_trial(functional)
         model = run_calibration(trial, config, mass=mass, height=height, sex=sex,
-                                subject=parse_subject(subject), functional=rom)
+                                subject=parse_subject(subject), functional=functional)
     model.to_json(output)
     if not quiet:
         click.echo(f"{output}: {len(model.segments)} segments, {len(model.joints)} joints, "

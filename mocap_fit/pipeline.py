@@ -237,9 +237,7 @@ def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subje
         return BodyModel.from_json(Path(model))
     st = trial if static is None else static if isinstance(static, Trial) else load_trial(static)
     if functional is not None and str(functional) == "self":
-        functional = trial  # the fitted trial's own range of motion
-    elif isinstance(functional, str | Path):
-        functional = load_trial(functional)
+        functional = trial  # for a fit, "self" is the fitted trial (not the static)
     return calibrate(st, config, mass=mass, height=height, sex=sex, subject=subject,
                      functional=functional)
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import warnings as _warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -104,7 +105,7 @@ def subject_measurements(trial: Trial, overrides: dict | None) -> dict:
 def calibrate(trial: Trial, config: Config | str | None = None, mass: float | None = None,
               height: float | None = None, sex: str | None = None,
               subject: dict | None = None, return_poses: bool = False,
-              functional: Trial | str | None = None):
+              functional: Trial | str | Path | None = None):
     """Build the subject's body model from a trial (static preferred; a dynamic one works).
 
     Parameters
@@ -118,9 +119,9 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     sex : "male" or "female" (default male, with a warning)
     subject : extra measurements in SI units (``LeftKneeWidth``, ``MarkerDiameter``, ...)
     return_poses : also return the per-frame segment poses used, {name: (R (F, 3, 3), r (F, 3))}
-    functional : a range-of-motion Trial (or "self": this trial) from which the hips and
-        shoulders (SCoRE, or a sphere fit for a child with fewer than three markers) and the
-        knees (SARA, with marker clusters) are located functionally
+    functional : a range-of-motion Trial or trial file (or "self": this trial) from which the
+        hips and shoulders (SCoRE, or a sphere fit for a child with fewer than three markers) and
+        the knees (SARA, with marker clusters) are located functionally
         (:mod:`mocap_fit.model.functional`); their rules are tried before the configuration's and
         are kept in the model (``model.functional``) for the fits that use it
 
@@ -175,9 +176,14 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         from mocap_fit.model.config import joint_centres, with_joint_rules
         from mocap_fit.model.functional import functional_joints
 
-        rom = trial if isinstance(functional, str) and functional == "self" else functional
-        if not isinstance(rom, Trial):
-            raise InputError("--functional", "give a trial, or 'self' for the trial itself")
+        if isinstance(functional, Trial):
+            rom = functional
+        elif str(functional) == "self":
+            rom = trial
+        else:
+            from mocap_fit.io import load_trial
+
+            rom = load_trial(functional)
         rom_markers, _ = resolve_markers(rom, cfg)
         rom_sub = {**cfg.defaults, **subject_measurements(rom, subject)}
         functional_rules, fnotes = functional_joints(
