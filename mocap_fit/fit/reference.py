@@ -45,7 +45,6 @@ from mocap_fit.io.forceplates import G0  # standard gravity, m/s²
 from mocap_fit.runs import intervals
 from mocap_fit.trial import Trial
 
-G = np.array([0.0, 0.0, -G0])
 CONTACT_THRESHOLD_N = 50.0
 MAX_RMS_M = 0.03
 FLOOR_TOL_M = 0.03

@@ -36,6 +36,7 @@ import numpy as np
 from mocap_fit.fit.angles import DEFAULT_ISB_AXES, cardan
 from mocap_fit.geometry.axes import axes_matrix
 from mocap_fit.geometry.inertia import ellipsoid_half_sizes
+from mocap_fit.io.forceplates import G0
 from mocap_fit.model.body import BodyModel
 
 #: OpenSim's Y-up ground from our Z-up lab: v_ground = LAB_TO_Y_UP v_lab
@@ -111,7 +112,7 @@ def _joint(name: str, parent_frame: str, child_frame: str, coords: list[str], fr
 
 
 def osim_text(model: BodyModel, name: str = "mocapfit", up: str = "z",
-              gravity: float = 9.80665) -> str:
+              gravity: float = G0) -> str:
     """The OpenSim 4 model (.osim XML) of a body model (see the module docstring)."""
     Q = ground_rotation(up)
     A = _isb(model)

@@ -24,10 +24,11 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from mocap_fit.geometry.quaternion import matrix_to_quat, quat_mul, quat_to_matrix, skew
+from mocap_fit.io.forceplates import G0
 from mocap_fit.simulate.body14 import Body, joint_order, rotvec_to_matrix
 from mocap_fit.simulate.record import NpzRecord
 
-G = np.array([0.0, 0.0, -9.80665])
+G = np.array([0.0, 0.0, -G0])  # standard gravity
 
 
 def left_jacobian(v: np.ndarray) -> np.ndarray:

@@ -28,11 +28,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from mocap_fit.io.forceplates import G0
 from mocap_fit.model.body import BodyModel, Joint, Segment
 from mocap_fit.simulate.record import NpzRecord
 from mocap_fit.trial import Trial
 
-G = 9.80665
+G = G0  # standard gravity, m/s²
 NAMES = ("link1", "link2", "link3")
 MARKERS_BODY = {"A": (-0.2, 0.0, 0.0), "B": (0.2, 0.0, 0.0), "C": (0.0, 0.0, 0.08),
                 "D": (0.0, 0.08, 0.0)}
