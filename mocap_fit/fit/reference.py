@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mocap_fit.io.forceplates import G0  # standard gravity, m/s²
+from mocap_fit.io.forceplates import G0, cumtrapz  # standard gravity, m/s²; impulses
 from mocap_fit.runs import intervals
 from mocap_fit.trial import Trial
 
@@ -84,13 +84,6 @@ class Reference:
     intervals: list = field(default_factory=list)  # [(start, stop, "flight" | "plates")]
     wrench: tuple | None = None  # (ratio, F (m, 3), Σ COP × F + free (m, 3)) at the analog rate
     gravity: float = G0
-
-
-def cumtrapz(y: np.ndarray, dt: float) -> np.ndarray:
-    """Cumulative trapezoid integral along axis 0, starting at 0."""
-    out = np.zeros_like(y)
-    out[1:] = np.cumsum(0.5 * (y[1:] + y[:-1]) * dt, axis=0)
-    return out
 
 
 def plate_totals(trial: Trial) -> tuple[np.ndarray, np.ndarray] | None:

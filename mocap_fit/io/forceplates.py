@@ -129,6 +129,14 @@ def compute_plate(index: int, ptype: int, corners: np.ndarray, origin: np.ndarra
                       free_moment_pt=free_pt, threshold_n=THRESHOLD_N)
 
 
+def cumtrapz(y: np.ndarray, dt: float) -> np.ndarray:
+    """Cumulative trapezoid integral along axis 0, starting at 0 (a plate force's impulse and
+    its double integral)."""
+    out = np.zeros_like(y)
+    out[1:] = np.cumsum(0.5 * (y[1:] + y[:-1]) * dt, axis=0)
+    return out
+
+
 #: quiet standing: the total vertical force within this fraction of its median ...
 QUIET_TOLERANCE = 0.02
 #: ... for at least this long (s)

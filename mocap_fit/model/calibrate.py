@@ -335,6 +335,8 @@ def _mass_from_dynamics(trial: Trial, cms: dict[str, np.ndarray], fractions: dic
     v0 and 1/m; b is the plates' offset, their mean reading while unloaded (under 50 N). This
     holds only where every contact is on a plate (a jump on plates); an error when it does not
     fit (RMS over 30 mm) or the plates are loaded for less than 0.3 s."""
+    from mocap_fit.io.forceplates import cumtrapz
+
     src = trial.source
     w = np.array([fractions[n] for n in cms])
     c = np.einsum("s,sfk->fk", w, np.stack(list(cms.values()))) / w.sum()
@@ -351,8 +353,7 @@ def _mass_from_dynamics(trial: Trial, cms: dict[str, np.ndarray], fractions: dic
     load = np.where(unloaded, 0.0, fz - b)
     dt = 1.0 / trial.rate
     t = np.arange(n) * dt
-    vel = np.concatenate([[0.0], np.cumsum(0.5 * (load[1:] + load[:-1]) * dt)])
-    pos = np.concatenate([[0.0], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * dt)])
+    pos = cumtrapz(cumtrapz(load, dt), dt)
     ok = np.isfinite(c[:, 2])
     design = np.stack([np.ones(ok.sum()), t[ok], pos[ok]], axis=1)
     y = c[ok, 2] + 0.5 * g * t[ok] ** 2
