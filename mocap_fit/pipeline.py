@@ -150,13 +150,15 @@ class FitResult:
 
     def fitted_markers(self) -> tuple[list[str], np.ndarray]:
         """Model marker labels and their fitted positions (F, M, 3)."""
-        pred = predicted_markers(self.problem, self.after.R, self.after.r)
-        labels, cols = [], []
-        for k, labs in enumerate(self.problem.labels):
-            for m, lab in enumerate(labs):
-                labels.append(lab)
-                cols.append(pred[:, k, m])
-        return labels, np.stack(cols, axis=1)
+        if "fitted_markers" not in self._cache:
+            pred = predicted_markers(self.problem, self.after.R, self.after.r)
+            labels, cols = [], []
+            for k, labs in enumerate(self.problem.labels):
+                for m, lab in enumerate(labs):
+                    labels.append(lab)
+                    cols.append(pred[:, k, m])
+            self._cache["fitted_markers"] = (labels, np.stack(cols, axis=1))
+        return self._cache["fitted_markers"]
 
     def summary(self) -> dict:
         """The content of summary.json."""

@@ -314,6 +314,11 @@ def metrics(model, trial, truth, R, r, w=None, v=None) -> dict:
 
 
 def run_all(long_frames: int, methods: list[str]) -> str:
+    from mocap_fit import jit
+
+    # compiled kernels loaded (or compiled) once per process, as a batch does, before any timing
+    warm = jit.warm_up()
+    print(f"mocap-fit kernels ({jit.backend()}): loaded in {warm:.2f} s")
     rows = []
     for name, trial, truth, model, flight in trials(long_frames):
         rel = rest_relative(model, truth)

@@ -42,25 +42,39 @@ def subtrees(prob: Problem) -> list[np.ndarray]:
 
 
 def determination(prob: Problem, R: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """λ_min of each segment's normal-equation block (F, S), m² (see the module docstring)."""
-    x = predicted_markers(prob, R, r)  # (F, S, K, 3)
-    w = prob.weight
+    """λ_min of each segment's normal-equation block (F, S), m² (see the module docstring).
+
+    Computed from each segment's weighted marker moments (W, Σ w x, Σ w x xᵀ, taken about the
+    root's CM so that no large coordinates cancel), summed over its subtree:
+    H = (Σ w |x − p|²) I − Σ w (x − p)(x − p)ᵀ expanded about the pivot p."""
+    w = np.where(prob.weight > 0, prob.weight, 0.0)
     n_f, n_s = w.shape[:2]
-    parent_joint = {int(c): j for j, c in enumerate(prob.child)}
-    pivot_all = r[:, prob.parent] + np.einsum("fjab,jb->fja", R[:, prob.parent], prob.l_parent)
-    out = np.zeros((n_f, n_s))
-    eye = np.eye(3)
+    root = int(np.setdiff1d(np.arange(n_s), prob.child)[0])
+    origin = r[:, root][:, None]
+    x = predicted_markers(prob, R, r) - origin[:, :, None]  # (F, S, K, 3)
+    x = np.where(w[..., None] > 0, x, 0.0)
+    m0 = w.sum(axis=-1)  # (F, S)
+    xw = x * w[..., None]
+    m1 = xw.sum(axis=2)
+    m2 = np.matmul(np.swapaxes(xw, -1, -2), x)
+    member = np.zeros((n_s, n_s))
     for k, sub in enumerate(subtrees(prob)):
-        xs = x[:, sub].reshape(n_f, -1, 3)
-        ws = w[:, sub].reshape(n_f, -1)
-        xs = np.where(ws[..., None] > 0, xs, 0.0)
+        member[k, sub] = 1.0
+    s0 = m0 @ member.T  # subtree sums (F, S)
+    s1 = np.einsum("ks,fsa->fka", member, m1)
+    s2 = np.einsum("ks,fsab->fkab", member, m2)
+    parent_joint = {int(c): j for j, c in enumerate(prob.child)}
+    pivot_all = (r[:, prob.parent] + np.einsum("fjab,jb->fja", R[:, prob.parent], prob.l_parent)
+                 - origin)
+    p = np.empty((n_f, n_s, 3))
+    for k in range(n_s):
         if k in parent_joint:
-            p = pivot_all[:, parent_joint[k]]
+            p[:, k] = pivot_all[:, parent_joint[k]]
         else:
-            tot = ws.sum(axis=1)
-            p = np.einsum("fm,fma->fa", ws, xs) / np.where(tot > 0, tot, 1.0)[:, None]
-        d = np.where(ws[..., None] > 0, xs - p[:, None], 0.0)
-        h = (np.einsum("fm,fm->f", ws, np.einsum("fma,fma->fm", d, d))[:, None, None] * eye
-             - np.einsum("fm,fma,fmb->fab", ws, d, d))
-        out[:, k] = np.linalg.eigvalsh(h)[:, 0]
+            p[:, k] = s1[:, k] / np.where(s0[:, k] > 0, s0[:, k], 1.0)[:, None]
+    # Σ w (x − p)(x − p)ᵀ = S2 − S1 pᵀ − p S1ᵀ + S0 p pᵀ
+    sp = s1[..., :, None] * p[..., None, :]
+    c = s2 - sp - np.swapaxes(sp, -1, -2) + s0[..., None, None] * p[..., :, None] * p[..., None, :]
+    h = np.trace(c, axis1=-2, axis2=-1)[..., None, None] * np.eye(3) - c
+    out = np.linalg.eigvalsh(h)[..., 0]
     return np.where(np.isfinite(out), np.maximum(out, 0.0), 0.0)

@@ -44,6 +44,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from mocap_fit import jit
 from mocap_fit.fit.independent import IndependentFit, independent_fit, segment_points
 from mocap_fit.fit.problem import (
     Problem,
@@ -199,8 +200,8 @@ def positions(prob: Problem, q: np.ndarray, ref_com, valid_p, amat, a_tilde) -> 
 
 def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
                  ref_valid: np.ndarray | None = None, init: IndependentFit | None = None,
-                 q0: np.ndarray | None = None, max_iter: int = 30, tol: float = 1e-7
-                 ) -> Exact1Result:
+                 q0: np.ndarray | None = None, max_iter: int = 30, tol: float = 1e-7,
+                 backend: str | None = None) -> Exact1Result:
     """Exactly constrained stage 1 (see the module docstring).
 
     Parameters
@@ -208,6 +209,8 @@ def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
     prob : Problem
     ref_com, ref_valid : CM reference (F, 3) and where it applies (F,); None: nowhere
     init : the independent fit (its ``q_init`` is the starting point unless ``q0`` is given)
+    backend : ``"numba"`` (the compiled kernel :func:`mocap_fit.fit.kernels.gauss_newton`) or
+        ``"numpy"`` (:func:`_gauss_newton`, the reference); None: :func:`mocap_fit.jit.backend`
     """
     ind = init or independent_fit(prob)
     q = (ind.q_init if q0 is None else q0).copy()
@@ -224,6 +227,7 @@ def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
     a_tilde = amat - (mu @ amat)[None, :]
     deg = coupled_degenerate(prob)
     roll_rows, roll_w = roll_axes(prob)
+    frozen = frozen_segments(prob, deg, roll_rows)
     its_max = [0]
 
     def solve(rows: np.ndarray, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -237,19 +241,97 @@ def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
                 qs, its, cs = _gauss_newton(prob, seed[pp], prob.meas[sl], prob.weight[sl],
                                             ref_com[sl] if with_p else None,
                                             a_tilde if with_p else amat, roll_rows[sl],
-                                            roll_w[sl], max_iter, tol)
+                                            roll_w[sl], max_iter, tol, frozen=frozen[sl])
                 q_out[pp], c_out[pp] = qs, cs
                 its_max[0] = max(its_max[0], its)
         return q_out, c_out
 
+    if jit.backend(backend) == "numba":
+        compiled = _compiled_solver(prob, valid_p, ref_com, a_tilde, amat, roll_rows, roll_w,
+                                    max_iter, tol, its_max, frozen)
+        solve = compiled  # noqa: F811  (the same solve, compiled)
     every = np.arange(n_f)
     q, cost = solve(every, q)
     q, n_fixed = follow_motion(q, cost, solve)
-    r = positions(prob, q, ref_com, valid_p, amat, a_tilde)
+    if hasattr(solve, "positions"):
+        r = solve.positions(q)
+    else:
+        r = positions(prob, q, ref_com, valid_p, amat, a_tilde)
     no_markers = marker_prob.weight.sum(-1) == 0
-    undetermined = deg & (prob.roll_ref[None, :] < 0) & no_markers
+    undetermined = (deg & (prob.roll_ref[None, :] < 0) & no_markers) | frozen
     return Exact1Result(q=q, r=r, iterations=its_max[0], undetermined=undetermined,
                         reseeded=n_fixed, roll_prior=roll_rows)
+
+
+def frozen_segments(prob: Problem, deg: np.ndarray, roll_rows: np.ndarray) -> np.ndarray:
+    """(F, S): segments that nothing observes in a frame: no valid marker or joint-centre
+    observation on them or on any segment distal to them, fewer than two directions from their
+    joints (``deg``), and no roll prior. They keep their starting orientation (their roll
+    reference's, or the nearest frame's): their increments are fixed at zero, so that rounding
+    noise in a direction of zero curvature never turns them."""
+    from mocap_fit.fit.determination import subtrees
+
+    seen = prob.weight.sum(axis=-1) > 0
+    out = deg & ~roll_rows
+    for s, sub in enumerate(subtrees(prob)):
+        out[:, s] &= ~seen[:, sub].any(axis=1)
+    return out
+
+
+def _compiled_solver(prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, roll_w,
+                     max_iter, tol, its_max, frozen):
+    """The ``solve`` of :func:`exact_stage1` on the compiled kernel (same arguments, same
+    results as the numpy reference's, to rounding)."""
+    from mocap_fit.fit import kernels
+
+    n_s = prob.n_segments
+    lay = kernels.tree_layout(prob.parent, prob.child, n_s, prob.roll_ref)
+    nmk = np.full(n_s, prob.body.shape[1], dtype=np.int64)
+    has = (prob.weight > 0).any(axis=0)  # (S, K): trailing padding is never valid
+    for s in range(n_s):
+        cols = np.flatnonzero(has[s])
+        nmk[s] = cols[-1] + 1 if cols.size else 0
+    body = np.ascontiguousarray(prob.body, dtype=float)
+    mu = prob.masses / prob.total_mass
+    prior_all = ROLL_PRIOR_WEIGHT * np.maximum((prob.weight > 0).sum(axis=-1), 1) * roll_rows
+    ref_all = np.zeros((prob.n_frames, 3)) if ref_com is None else np.nan_to_num(ref_com)
+    common = dict(parent=prob.parent.astype(np.int64), child=prob.child.astype(np.int64),
+                  lpar=np.ascontiguousarray(prob.l_parent, dtype=float),
+                  lchd=np.ascontiguousarray(prob.l_child, dtype=float))
+
+    def solve(rows: np.ndarray, seed: np.ndarray, iterations: int = max_iter
+              ) -> tuple[np.ndarray, np.ndarray]:
+        q_out, c_out = seed.copy(), np.zeros(len(rows))
+        for with_p in (True, False):
+            pp = np.flatnonzero(valid_p[rows] == with_p)
+            if pp.size == 0:
+                continue
+            sl = rows[pp]
+            qs, its, cs, rs = kernels.gauss_newton(
+                np.ascontiguousarray(seed[pp], dtype=float), np.nan_to_num(prob.meas[sl]),
+                np.ascontiguousarray(prob.weight[sl]), body, nmk,
+                np.ascontiguousarray(ref_all[sl]), not with_p,
+                np.ascontiguousarray(a_tilde if with_p else amat), common["parent"],
+                common["child"], common["lpar"], common["lchd"], lay["jorder"], lay["root"],
+                lay["pj"], lay["path_seg"], lay["path_len"], mu, prob.roll_ref.astype(np.int64),
+                np.ascontiguousarray(roll_rows[sl]), np.ascontiguousarray(roll_w[sl]),
+                np.ascontiguousarray(prior_all[sl], dtype=float), lay["pos"], lay["col_ptr"],
+                lay["col_idx"], int(iterations), float(tol), True, DAMPING,
+                np.ascontiguousarray(frozen[sl]))
+            q_out[pp], c_out[pp] = qs, cs
+            its_max[0] = max(its_max[0], int(its.max()))
+            r_out[sl] = rs
+        return q_out, c_out
+
+    r_out = np.full((prob.n_frames, n_s, 3), np.nan)
+
+    def positions(q: np.ndarray) -> np.ndarray:
+        """The CMs (F, S, 3) of orientations q under the constraints (no iteration)."""
+        solve(np.arange(prob.n_frames), q, iterations=0)
+        return r_out.copy()
+
+    solve.positions = positions
+    return solve
 
 
 STEP_RAD = np.radians(20.0)  # a larger rotation between frames is a jump to another minimum
@@ -294,11 +376,17 @@ def follow_motion(q: np.ndarray, cost: np.ndarray, solve) -> tuple[np.ndarray, i
         smooth = rotation_between(qc, q[nb]).max(axis=1) <= STEP_RAD
         ok = smooth & (cc <= cost[rows] * (1.0 + COST_SLACK) + 1e-12)
         refused[rows[~ok], side[~ok]] = True
-        # one candidate per frame: the cheaper where both sides offer one
-        order = np.lexsort((cc, ~ok))
-        take = order[ok[order]]
-        _, first = np.unique(rows[take], return_index=True)
-        take = take[first]
+        # one candidate per frame: the cheaper where both sides offer one; costs equal to
+        # rounding (a segment the cost does not see, such as a hand without markers) are a tie,
+        # given to the previous frame, so that rounding noise never decides
+        take = np.flatnonzero(ok)
+        best: dict[int, int] = {}
+        for i in take[np.argsort(side[take], kind="stable")]:
+            f = int(rows[i])
+            j = best.get(f)
+            if j is None or cc[i] < cc[j] - 1e-9 * max(abs(cc[j]), 1e-300):
+                best[f] = int(i)
+        take = np.array(sorted(best.values()), dtype=int)
         if take.size == 0:
             break
         q[rows[take]] = qc[take]
@@ -309,7 +397,7 @@ def follow_motion(q: np.ndarray, cost: np.ndarray, solve) -> tuple[np.ndarray, i
 
 
 def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max_iter, tol,
-                  newton: bool = True):
+                  newton: bool = True, frozen: np.ndarray | None = None):
     n_s = prob.n_segments
     n_j = len(prob.parent)
     free_t = ref is None
@@ -415,7 +503,16 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max
         # (towards a short gradient step) and the frame tries again next iteration
         hm[:, np.arange(n), np.arange(n)] += base * mu[active, None] + (mu[active, None] - 1.0
                                                                       ).clip(0) * 1e-6 * diag
-        step = -np.linalg.solve(hm, g.reshape(-1, n, 1))[..., 0]
+        gv = g.reshape(-1, n).copy()
+        if frozen is not None and frozen[active].any():
+            # a frozen segment's increment is zero: its rows and columns become the identity's
+            fz = np.repeat(np.concatenate([frozen[active], np.zeros((len(active), nb - n_s),
+                                                                    dtype=bool)], axis=1), 3,
+                           axis=1)
+            hm = np.where(fz[:, :, None] | fz[:, None, :], 0.0, hm)
+            hm[:, np.arange(n), np.arange(n)] += fz
+            gv[fz] = 0.0
+        step = -np.linalg.solve(hm, gv[..., None])[..., 0]
         delta = step.reshape(-1, nb, 3)[:, :n_s]
         q_new = canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), qa)))
         size = np.abs(delta).max(axis=(1, 2))

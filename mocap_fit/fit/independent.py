@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mocap_fit import jit
 from mocap_fit.fit.problem import Problem
 from mocap_fit.geometry.quaternion import (
     attitude_profile,
@@ -100,9 +101,21 @@ def segment_points(prob: Problem, both_sides: bool = True
     return body, meas, weight
 
 
-def independent_fit(prob: Problem) -> IndependentFit:
-    """Per-segment q-method with the CM from the same rigid fit (batched over frames)."""
-    body, meas, w = segment_points(prob)
+def segment_wahba(body: np.ndarray, meas: np.ndarray, w: np.ndarray, backend: str | None = None
+                  ) -> tuple[np.ndarray, ...]:
+    """Each segment's rigid fit in each frame (method.md section 3a): the weighted centroids
+    ā (body) and b̄ (lab), the attitude profile B = Σ w (a − ā)(b − b̄)ᵀ (F, S, 3, 3), whether
+    the fit is degenerate (fewer than two valid points, or centred points on one line), the
+    number of valid points, Σ w |a − ā|² and the q-method's quaternion (F, S, 4).
+
+    ``backend``: the compiled kernel (:func:`mocap_fit.fit.kernels.segment_wahba`, Jacobi
+    eigenvectors) or this numpy reference (LAPACK's ``eigh`` and ``svd``); see mocap_fit.jit."""
+    if jit.backend(backend) == "numba":
+        from mocap_fit.fit import kernels
+
+        return kernels.segment_wahba(np.ascontiguousarray(body, dtype=float),
+                                     np.ascontiguousarray(meas, dtype=float),
+                                     np.ascontiguousarray(w, dtype=float), 1e-6)
     tot = w.sum(axis=-1)
     safe = np.where(tot > 0, tot, 1.0)
     bz = np.where(w[..., None] > 0, meas, 0.0)
@@ -113,9 +126,30 @@ def independent_fit(prob: Problem) -> IndependentFit:
     bmat = attitude_profile(ac, bc, w)
     n_valid = (w > 0).sum(axis=-1)
     degen = degenerate(ac, w) | (n_valid < 2)
+    scale = np.einsum("fsk,fski,fski->fs", w, ac, ac)
     q, _ = q_method(bmat)
+    return abar, bbar, bmat, degen, n_valid, scale, q
+
+
+def _q_method(bmat: np.ndarray, backend: str | None = None) -> np.ndarray:
+    """The q-method's quaternions (..., 4) of attitude profiles (..., 3, 3), on the backend."""
+    if jit.backend(backend) == "numba":
+        from mocap_fit.fit import kernels
+
+        flat = np.ascontiguousarray(bmat.reshape(-1, 3, 3), dtype=float)
+        return kernels.q_method(flat)[0].reshape(bmat.shape[:-2] + (4,))
+    return q_method(bmat)[0]
+
+
+def independent_fit(prob: Problem, backend: str | None = None) -> IndependentFit:
+    """Per-segment q-method with the CM from the same rigid fit (batched over frames).
+
+    A segment the fit leaves undetermined starts stage 1 from its roll reference's starting
+    orientation (itself the reference's fit, or its own reference's, and so on), else from the
+    nearest frame where it is determined: never from an arbitrary eigenvector."""
+    body, meas, w = segment_points(prob)
+    abar, bbar, bmat, degen, n_valid, scale, q = segment_wahba(body, meas, w, backend)
     roll = np.zeros(degen.shape, dtype=bool)
-    q_init = q.copy()
     for s in reference_order(prob):
         ref = int(prob.roll_ref[s])
         if ref < 0:
@@ -123,20 +157,21 @@ def independent_fit(prob: Problem) -> IndependentFit:
         ok_ref = ~degen[:, ref]
         rows = degen[:, s] & ok_ref & (n_valid[:, s] >= 2)
         if rows.any():
-            scale = np.einsum("fk,fki,fki->f", w[:, s], ac[:, s], ac[:, s])
-            qs, _ = q_method(bmat[:, s] + reference_prior(q[:, ref],
-                                                          np.where(scale > 0, scale, 1.0)))
-            q[rows, s] = qs[rows]
+            sc = scale[rows, s]
+            q[rows, s] = _q_method(bmat[rows, s] + reference_prior(q[rows, ref],
+                                                                   np.where(sc > 0, sc, 1.0)),
+                                   backend)
             roll[rows, s] = True
             degen[rows, s] = False
-        # starting values where the segment stays undetermined: its reference's orientation
-        q_init[:, s] = np.where(degen[:, s, None], q[:, ref], q[:, s])
     determined = ~degen
     r = bbar - quat_rotate(q, abar)
-    # starting values: the fit where determined, the reference's orientation where the segment
-    # has one; elsewhere the nearest determined frame (filled below)
-    has_ref = (prob.roll_ref >= 0)[None, :] & np.ones_like(determined)
-    q_init = np.where(determined[..., None], q, np.where(has_ref[..., None], q_init, np.nan))
+    # starting values: the fit where determined; where not, the reference's starting value
+    # (references come first in reference_order); elsewhere the nearest determined frame
+    q_init = np.where(determined[..., None], q, np.nan)
+    for s in reference_order(prob):
+        ref = int(prob.roll_ref[s])
+        if ref >= 0:
+            q_init[:, s] = np.where(determined[:, s, None], q_init[:, s], q_init[:, ref])
     q_fill, _ = fill_gaps(q_init, np.zeros(q_init.shape[:2] + (3,)))
     r_init = bbar - quat_rotate(q_fill, abar)
     r_init = np.where((n_valid >= 1)[..., None], r_init, np.nan)

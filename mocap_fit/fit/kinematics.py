@@ -63,7 +63,7 @@ def linear_momentum(prob: Problem, v: np.ndarray) -> np.ndarray:
 
 def world_inertia(prob: Problem, R: np.ndarray) -> np.ndarray:
     """R_i J_i R_iᵀ (F, S, 3, 3)."""
-    return np.einsum("fsab,sbc,fsdc->fsad", R, prob.inertia, R)
+    return np.matmul(np.matmul(R, prob.inertia), np.swapaxes(R, -1, -2))
 
 
 def angular_momentum(prob: Problem, R, r, w, v) -> np.ndarray:
@@ -79,7 +79,7 @@ def angular_momentum(prob: Problem, R, r, w, v) -> np.ndarray:
 
 def predicted_markers(prob: Problem, R: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Marker positions the model predicts, (F, S, K, 3) like ``prob.meas``."""
-    return r[:, :, None] + np.einsum("fsab,skb->fska", R, prob.body)
+    return r[:, :, None] + np.matmul(prob.body[None], np.swapaxes(R, -1, -2))
 
 
 def marker_residuals(prob: Problem, R, r) -> np.ndarray:

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mocap_fit import jit
 from mocap_fit.fit.kinematics import angular_momentum, com, world_inertia
 from mocap_fit.fit.problem import Problem
 from mocap_fit.fit.reference import Reference, cumtrapz
@@ -218,8 +219,31 @@ def _chunked(fn, prob, R, r, w0, v0, mref, *args):
 
 
 def exact_stage2(prob: Problem, R, r, w0, v0, mref: MomentumReference | None,
-                 metric: str = "identity") -> tuple[np.ndarray, np.ndarray]:
-    """Velocities with Δv_j = 0 and, where the reference applies, ΔL = ΔH = 0 exactly."""
+                 metric: str = "identity", backend: str | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Velocities with Δv_j = 0 and, where the reference applies, ΔL = ΔH = 0 exactly.
+
+    ``backend``: the compiled kernel (:func:`mocap_fit.fit.kernels.stage2_exact`) or the numpy
+    reference (:func:`_exact_stage2`); None: :func:`mocap_fit.jit.backend`."""
+    if metric not in (None, "identity", "kinetic"):
+        raise ValueError(f"unknown metric {metric!r}")
+    if jit.backend(backend) == "numba":
+        from mocap_fit.fit import kernels
+
+        n_f = r.shape[0]
+        lay = kernels.joint_layout(prob.parent, prob.child,
+                                   kernels.tree_layout(prob.parent, prob.child, prob.n_segments,
+                                                       prob.roll_ref)["depth"])
+        use = np.zeros(n_f, dtype=bool) if mref is None else np.asarray(mref.valid, dtype=bool)
+        lref = np.zeros((n_f, 3)) if mref is None else np.where(use[:, None], mref.L, 0.0)
+        href = np.zeros((n_f, 3)) if mref is None else np.where(use[:, None], mref.H, 0.0)
+        c = np.ascontiguousarray
+        return kernels.stage2_exact(
+            c(R, dtype=float), c(r, dtype=float), c(w0, dtype=float), c(v0, dtype=float), use,
+            c(lref), c(href), c(prob.masses, dtype=float), c(prob.inertia, dtype=float),
+            prob.parent.astype(np.int64), prob.child.astype(np.int64),
+            c(prob.l_parent, dtype=float), c(prob.l_child, dtype=float), metric == "kinetic",
+            lay["pos"], lay["col_ptr"], lay["col_idx"])
     return _chunked(_exact_stage2, prob, R, r, w0, v0, mref, metric)
 
 

@@ -216,13 +216,70 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def arrow_array(values):
+    """A pyarrow array of a numpy column, NaN as null. Numbers are wrapped from their buffers:
+    ``pa.array`` would import pandas (0.15 s) to inspect a numpy array."""
+    import pyarrow as pa
+
+    v = np.asarray(values)
+    types = {"f": pa.float64(), "i": pa.int64(), "u": pa.uint64(), "b": pa.bool_()}
+    if v.dtype.kind in "fiu" and v.ndim == 1:
+        v = np.ascontiguousarray(v, dtype={"f": np.float64, "i": np.int64,
+                                           "u": np.uint64}[v.dtype.kind])
+        valid = None
+        n_null = 0
+        if v.dtype.kind == "f":
+            nan = np.isnan(v)
+            n_null = int(nan.sum())
+            if n_null:
+                valid = pa.py_buffer(np.packbits(~nan, bitorder="little"))
+        return pa.Array.from_buffers(types[v.dtype.kind], len(v), [valid, pa.py_buffer(v)],
+                                     null_count=n_null)
+    if v.dtype.kind == "b":
+        return pa.array(v.tolist(), type=pa.bool_())
+    return string_array([None if x is None else str(x) for x in v.tolist()])
+
+
+def repeated_strings(names: list[str], codes: np.ndarray) -> object:
+    """The pyarrow string array ``names[codes]``, built from its buffers with numpy (no Python
+    loop over the rows)."""
+    import pyarrow as pa
+
+    enc = [n.encode("utf-8") for n in names]
+    lens = np.array([len(e) for e in enc], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+    pool = np.frombuffer(b"".join(enc), dtype=np.uint8)
+    row_len = lens[codes]
+    offsets = np.zeros(len(codes) + 1, dtype=np.int32)
+    np.cumsum(row_len, out=offsets[1:])
+    # each row's characters: its name's start in the pool plus 0 .. len − 1
+    first = np.repeat(starts[codes] - offsets[:-1], row_len)
+    data = pool[first + np.arange(offsets[-1])] if offsets[-1] else np.zeros(0, np.uint8)
+    return pa.Array.from_buffers(pa.string(), len(codes), [None, pa.py_buffer(offsets),
+                                                            pa.py_buffer(data)])
+
+
+def string_array(texts: list) -> object:
+    """A pyarrow string array of ``texts`` (None as null), built from its buffers."""
+    import pyarrow as pa
+
+    enc = [b"" if t is None else t.encode("utf-8") for t in texts]
+    offsets = np.zeros(len(enc) + 1, dtype=np.int32)
+    np.cumsum([len(e) for e in enc], out=offsets[1:])
+    null = np.array([t is None for t in texts], dtype=bool)
+    valid = pa.py_buffer(np.packbits(~null, bitorder="little")) if null.any() else None
+    return pa.Array.from_buffers(pa.string(), len(enc), [valid, pa.py_buffer(offsets),
+                                                          pa.py_buffer(b"".join(enc))],
+                                 null_count=int(null.sum()))
+
+
 def delimited_text(columns: dict[str, np.ndarray], delimiter: str = ",",
                    header: bool = True) -> str:
     """Columns as delimited text, floats in their shortest exact (round-trip) form and NaN as an
     empty field, written by pyarrow's CSV writer (far faster than formatting in Python)."""
     import pyarrow as pa
 
-    arrays = [pa.array(np.asarray(v), from_pandas=True) for v in columns.values()]
+    arrays = [arrow_array(v) for v in columns.values()]
     table = pa.Table.from_arrays(arrays, names=list(columns))
     return table_text(table, delimiter, header)
 
@@ -230,19 +287,28 @@ def delimited_text(columns: dict[str, np.ndarray], delimiter: str = ",",
 def table_text(table, delimiter: str = ",", header: bool = True) -> str:
     """A pyarrow table as delimited text: a plain header row, values unquoted unless a value
     needs quotes, null as an empty field."""
+    return table_bytes(table, delimiter, header).decode("utf-8")
+
+
+def table_bytes(table, delimiter: str = ",", header: bool = True) -> bytes:
+    """:func:`table_text` as UTF-8 bytes (no decoding and encoding again on the way to a
+    file)."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
     buf = io.BytesIO()
+    if header:
+        buf.write((delimiter.join(table.column_names) + "\n").encode("utf-8"))
+    start = buf.tell()
     try:
         pacsv.write_csv(table, buf, write_options=pacsv.WriteOptions(
             include_header=False, delimiter=delimiter, quoting_style="none"))
     except pa.ArrowInvalid:  # a text value holding the delimiter, a quote or a line end
-        buf = io.BytesIO()
+        buf.seek(start)
+        buf.truncate()
         pacsv.write_csv(table, buf, write_options=pacsv.WriteOptions(
             include_header=False, delimiter=delimiter, quoting_style="needed"))
-    head = delimiter.join(table.column_names) + "\n" if header else ""
-    return head + buf.getvalue().decode("utf-8")
+    return buf.getvalue()
 
 
 def _frame_columns(markers: np.ndarray, rate: float, first_frame: int, scale: float,

@@ -32,10 +32,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from mocap_fit.fit.kinematics import angular_momentum, com, linear_momentum
-from mocap_fit.io.tables import trc_text
+from mocap_fit.io.tables import arrow_array, repeated_strings, trc_text
 
 KINEMATICS_COLUMNS = ["frame", "time", "segment", "qx", "qy", "qz", "qw", "x", "y", "z", "wx",
                       "wy", "wz", "vx", "vy", "vz"]
@@ -47,16 +46,33 @@ MOMENTUM_COLUMNS = ["frame", "time", "com_x", "com_y", "com_z", "com_ref_x", "co
                     "H_before", "H_after"]
 
 
-def _long(frames, time, names, name_col, arrays: dict) -> pd.DataFrame:
+Columns = dict  # column name -> (rows,) array, in the table's column order; a Names is text
+
+
+class Names:
+    """A text column that repeats a few names: ``names[codes]`` (written without building the
+    strings in Python)."""
+
+    def __init__(self, names: list[str], codes: np.ndarray):
+        self.names, self.codes = list(names), np.asarray(codes, dtype=np.int32)
+
+    def __len__(self) -> int:
+        return len(self.codes)
+
+    def to_numpy(self) -> np.ndarray:
+        return np.array(self.names, dtype=object)[self.codes]
+
+
+def _long(frames, time, names, name_col, arrays: dict, order: list[str]) -> Columns:
     n_f, n_s = len(frames), len(names)
     data = {"frame": np.repeat(frames, n_s), "time": np.repeat(time, n_s),
-            name_col: np.tile(np.array(names, dtype=object), n_f)}
+            name_col: Names(names, np.tile(np.arange(n_s), n_f))}
     for k, v in arrays.items():
         data[k] = np.asarray(v).reshape(n_f * n_s)
-    return pd.DataFrame(data)
+    return {c: data[c] for c in order}
 
 
-def kinematics_frame(res) -> pd.DataFrame:
+def kinematics_frame(res) -> Columns:
     a = res.after
     cols = {}
     for i, c in enumerate("xyzw"):
@@ -67,10 +83,10 @@ def kinematics_frame(res) -> pd.DataFrame:
         cols[f"w{c}"] = a.w[..., i]
     for i, c in enumerate("xyz"):
         cols[f"v{c}"] = a.v[..., i]
-    return _long(res.frames, res.time, res.problem.names, "segment", cols)[KINEMATICS_COLUMNS]
+    return _long(res.frames, res.time, res.problem.names, "segment", cols, KINEMATICS_COLUMNS)
 
 
-def joints_frame(res, before_res=None, after_res=None) -> pd.DataFrame:
+def joints_frame(res, before_res=None, after_res=None) -> Columns:
     before_res = before_res or res.residuals(res.before)
     after_res = after_res or res.residuals(res.after)
     jc = res.joint_centres(res.after)
@@ -78,10 +94,10 @@ def joints_frame(res, before_res=None, after_res=None) -> pd.DataFrame:
             "gap_before_m": before_res["gap"], "gap_after_m": after_res["gap"],
             "gap_velocity_before_m_s": before_res["gap_velocity"],
             "gap_velocity_after_m_s": after_res["gap_velocity"]}
-    return _long(res.frames, res.time, res.problem.joint_names, "joint", cols)[JOINT_COLUMNS]
+    return _long(res.frames, res.time, res.problem.joint_names, "joint", cols, JOINT_COLUMNS)
 
 
-def momentum_frame(res, before_res=None, after_res=None) -> pd.DataFrame:
+def momentum_frame(res, before_res=None, after_res=None) -> Columns:
     before_res = before_res or res.residuals(res.before)
     after_res = after_res or res.residuals(res.after)
     prob, a = res.problem, res.after
@@ -104,19 +120,19 @@ def momentum_frame(res, before_res=None, after_res=None) -> pd.DataFrame:
     for key in ("P", "L", "H"):
         data[f"{key}_before"] = before_res[key]
         data[f"{key}_after"] = after_res[key]
-    return pd.DataFrame(data)[MOMENTUM_COLUMNS]
+    return {c: data[c] for c in MOMENTUM_COLUMNS}
 
 
 DETERMINATION_COLUMNS = ["frame", "time", "segment", "determination_m2", "roll_from_reference",
                          "determined"]
 
 
-def determination_frame(res) -> pd.DataFrame:
+def determination_frame(res) -> Columns:
     cols = {"determination_m2": res.determination,
             "roll_from_reference": res.roll_prior.astype(int),
             "determined": res.determined().astype(int)}
-    return _long(res.frames, res.time, res.problem.names, "segment",
-                 cols)[DETERMINATION_COLUMNS]
+    return _long(res.frames, res.time, res.problem.names, "segment", cols,
+                 DETERMINATION_COLUMNS)
 
 
 FORMATS = ("csv", "parquet")
@@ -127,38 +143,49 @@ ANGLE_COLUMNS = ["frame", "time", "joint", "flexion_deg", "adduction_deg",
 SEGMENT_ANGLE_COLUMNS = ["frame", "time", "segment", "tilt_deg", "obliquity_deg", "rotation_deg"]
 
 
-def angles_frame(frames, time, names, angles) -> pd.DataFrame:
+def angles_frame(frames, time, names, angles) -> Columns:
     """The long table of ``angles``: (F, J, 3) degrees."""
     cols = {c: angles[..., i] for i, c in enumerate(ANGLE_COLUMNS[3:])}
-    return _long(frames, time, names, "joint", cols)[ANGLE_COLUMNS]
+    return _long(frames, time, names, "joint", cols, ANGLE_COLUMNS)
 
 
-def segment_angles_frame(frames, time, names, angles) -> pd.DataFrame:
+def segment_angles_frame(frames, time, names, angles) -> Columns:
     """The long table of ``segment_angles``: (F, S, 3) degrees."""
     cols = {c: angles[..., i] for i, c in enumerate(SEGMENT_ANGLE_COLUMNS[3:])}
-    return _long(frames, time, names, "segment", cols)[SEGMENT_ANGLE_COLUMNS]
+    return _long(frames, time, names, "segment", cols, SEGMENT_ANGLE_COLUMNS)
 
 
-def write_table(frame: pd.DataFrame, out: Path, name: str, fmt: str = "csv") -> Path:
-    """Write one table as ``out/name.csv`` or ``out/name.parquet``; returns the path."""
+def arrow_table(columns: Columns):
+    """The pyarrow table of ``columns`` (NaN as null: an empty CSV field)."""
     import pyarrow as pa
 
+    arrays = []
+    for v in columns.values():
+        if isinstance(v, Names):
+            arrays.append(repeated_strings(v.names, v.codes))
+        else:
+            arrays.append(arrow_array(v))
+    return pa.Table.from_arrays(arrays, names=list(columns))
+
+
+def write_table(columns: Columns, out: Path, name: str, fmt: str = "csv") -> Path:
+    """Write one table as ``out/name.csv`` or ``out/name.parquet``; returns the path."""
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, not {fmt!r}")
-    table = pa.Table.from_pandas(frame, preserve_index=False)
+    table = arrow_table(columns)
     path = Path(out) / f"{name}.{fmt}"
     if fmt == "csv":
-        from mocap_fit.io.tables import table_text
+        from mocap_fit.io.tables import table_bytes
 
-        path.write_text(table_text(table), encoding="utf-8")
+        path.write_bytes(table_bytes(table))
     else:
         import pyarrow.parquet as pq
 
-        pq.write_table(table.replace_schema_metadata(None), path)
+        pq.write_table(table, path)
     return path
 
 
-def markers_frame(res) -> pd.DataFrame:
+def markers_frame(res) -> Columns:
     """The fitted markers as the wide table of ``markers_fit``."""
     labels, pos = res.fitted_markers()
     n = pos.shape[0]
@@ -166,7 +193,7 @@ def markers_frame(res) -> pd.DataFrame:
     flat = pos.reshape(n, -1)
     names = [f"{lab}_{a}" for lab in labels for a in "xyz"]
     data.update({c: flat[:, k] for k, c in enumerate(names)})
-    return pd.DataFrame(data)
+    return data
 
 
 def write_tables(res, out: Path, stem: str, fmt: str = "csv", residuals=None,
@@ -174,26 +201,42 @@ def write_tables(res, out: Path, stem: str, fmt: str = "csv", residuals=None,
     """Write the tables (CSV or Parquet), the TRC (``up``: its vertical axis, "z" as the lab or
     "y" as OpenSim's models) and the OpenSim model and motion into ``out`` (a fresh temporary
     folder). ``residuals``: the (before, after) residual dicts when the caller has them."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from mocap_fit.report.opensim import mot_text, osim_text
 
     rb, ra = residuals or (res.residuals(res.before), res.residuals(res.after))
-    write_table(kinematics_frame(res), out, "kinematics", fmt)
-    write_table(joints_frame(res, rb, ra), out, "joints", fmt)
-    write_table(momentum_frame(res, rb, ra), out, "momentum", fmt)
-    if res.determination is not None:
-        write_table(determination_frame(res), out, "determination", fmt)
-    write_table(markers_frame(res), out, "markers_fit", fmt)
-    write_table(angles_frame(res.frames, res.time, *res.joint_angles()), out, "angles", fmt)
-    write_table(segment_angles_frame(res.frames, res.time, *res.segment_angles()), out,
-                "segment_angles", fmt)
-    labels, pos = res.fitted_markers()
     tr = res.trial
-    jc = res.joint_centres(res.after)
-    trc_labels = labels + [f"{j}_centre" for j in res.problem.joint_names]
-    trc_pos = np.concatenate([pos, jc], axis=1)
-    (out / f"{stem}_fit.trc").write_text(trc_text(trc_labels, trc_pos, tr.rate, tr.first_frame,
-                                                  units="mm", up=up, name=f"{stem}_fit.trc"))
-    (out / f"{stem}.osim").write_text(osim_text(res.model, name=stem, up=up,
-                                                gravity=res.gravity))
-    (out / f"{stem}.mot").write_text(mot_text(res.model, res.time, res.after.R, res.after.r,
-                                              name=stem))
+    # the columns are computed here, the files written by two threads (pyarrow's writers run
+    # without the GIL); a writer's error is raised by .result()
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        jobs = [pool.submit(write_table, kinematics_frame(res), out, "kinematics", fmt),
+                pool.submit(write_table, joints_frame(res, rb, ra), out, "joints", fmt),
+                pool.submit(write_table, momentum_frame(res, rb, ra), out, "momentum", fmt)]
+        if res.determination is not None:
+            jobs.append(pool.submit(write_table, determination_frame(res), out, "determination",
+                                    fmt))
+        jobs.append(pool.submit(write_table, markers_frame(res), out, "markers_fit", fmt))
+        jobs.append(pool.submit(write_table, angles_frame(res.frames, res.time,
+                                                          *res.joint_angles()), out, "angles",
+                                fmt))
+        jobs.append(pool.submit(write_table, segment_angles_frame(res.frames, res.time,
+                                                                  *res.segment_angles()),
+                                out, "segment_angles", fmt))
+        labels, pos = res.fitted_markers()
+        jc = res.joint_centres(res.after)
+        trc_labels = labels + [f"{j}_centre" for j in res.problem.joint_names]
+        trc_pos = np.concatenate([pos, jc], axis=1)
+        jobs.append(pool.submit(_write_bytes, out / f"{stem}_fit.trc", lambda: trc_text(
+            trc_labels, trc_pos, tr.rate, tr.first_frame, units="mm", up=up,
+            name=f"{stem}_fit.trc")))
+        (out / f"{stem}.osim").write_text(osim_text(res.model, name=stem, up=up,
+                                                    gravity=res.gravity))
+        jobs.append(pool.submit(_write_bytes, out / f"{stem}.mot", lambda: mot_text(
+            res.model, res.time, res.after.R, res.after.r, name=stem)))
+        for job in jobs:
+            job.result()
+
+
+def _write_bytes(path: Path, make_text) -> None:
+    path.write_bytes(make_text().encode("utf-8"))

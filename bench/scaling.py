@@ -1,0 +1,81 @@
+"""Benchmark (not a test): cost against trial length, and the compiled kernels' start-up cost.
+
+Run by ``make bench``. Each size runs in its own process (one BLAS thread), so that its peak
+memory is its own: the exact stage 1 alone and the whole ``fit_trial`` (a given model, no files),
+frames per second and peak resident memory. Then the first-call cost of the compiled kernels:
+compiling them into an empty numba cache, and loading them from that cache in a new process (what
+every later process, and every batch worker, pays).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+sys.path.insert(0, os.path.dirname(__file__))
+from common import machine  # noqa: E402
+
+CHILD = r"""
+import json, resource, sys, time
+sys.path.insert(0, {bench!r})
+from common import long_trial
+import numpy as np
+from mocap_fit import jit
+jit.warm_up()
+from mocap_fit.fit.exact1 import exact_stage1
+from mocap_fit.fit.independent import independent_fit
+from mocap_fit.fit.kinematics import com
+from mocap_fit.fit.problem import build_problem
+from mocap_fit.pipeline import fit_trial
+n = {frames}
+body, trial, R, r = long_trial(n)
+prob = build_problem(body.model, trial)
+ref = com(prob, r)
+valid = np.ones(n, dtype=bool)
+ind = independent_fit(prob)
+t0 = time.perf_counter(); exact_stage1(prob, ref, valid, init=ind); t1 = time.perf_counter()
+fit_trial(trial, model=body.model, method="exact", phases="none"); t2 = time.perf_counter()
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+print(json.dumps({{"frames": n, "stage1_s": t1 - t0, "fit_s": t2 - t1, "peak_mb": peak}}))
+"""
+
+JIT = r"""
+import json, time
+t0 = time.perf_counter()
+from mocap_fit import jit
+t1 = time.perf_counter()
+w = jit.warm_up()
+print(json.dumps({"import_s": t1 - t0, "warm_s": w}))
+"""
+
+
+def _run(code: str, env: dict) -> dict:
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                         text=True, env=env).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--sizes", default="1000,10000,30000,100000")
+    args = ap.parse_args(argv)
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    print(f"machine: {machine()}")
+    print("frames    stage 1 exact (frames/s)   whole fit_trial (frames/s)   peak memory (MB)")
+    for n in (int(s) for s in args.sizes.split(",")):
+        row = _run(CHILD.format(bench=os.path.dirname(os.path.abspath(__file__)), frames=n), env)
+        print(f"{n:7d}   {n / row['stage1_s']:12,.0f} ({row['stage1_s']:6.2f} s)   "
+              f"{n / row['fit_s']:12,.0f} ({row['fit_s']:6.2f} s)   {row['peak_mb']:10.0f}")
+    with tempfile.TemporaryDirectory() as cache:
+        cold = _run(JIT, {**env, "NUMBA_CACHE_DIR": cache})
+        warm = _run(JIT, {**env, "NUMBA_CACHE_DIR": cache})
+    print(f"compiled kernels: compiled into an empty cache {cold['warm_s']:.2f} s; loaded from "
+          f"the cache by a new process {warm['warm_s']:.2f} s (numba imported on first use)")
+
+
+if __name__ == "__main__":
+    main()

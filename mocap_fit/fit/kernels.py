@@ -1,0 +1,1110 @@
+"""Compiled kernels (numba) of the fitting core, one frame at a time.
+
+Each kernel computes what a numpy function of the fit computes, and that numpy function stays the
+reference (``mocap_fit.jit`` chooses; the tests hold the two equal):
+
+- :func:`gauss_newton` is :func:`mocap_fit.fit.exact1._gauss_newton`, the exact stage 1
+  (method.md section 5, "Exact constraints"): the same Gauss-Newton with Newton's second-order
+  terms from the third step on, the same Marquardt damping and the same acceptance test, frame by
+  frame. What differs is the linear algebra. The normal matrix of the chain is assembled in its
+  tree structure: a marker on segment k depends on the orientations of k's ancestors only, so
+  block (i, i') is non-zero only where one of the two is an ancestor of the other. With the root
+  translation t as one more block (coupled to all), eliminated last, and the segments eliminated
+  leaves first, a block LDLᵀ factorisation has no fill. Where the CM reference applies, P = 0
+  (Σ μ_i r_i = r_c*) is kept as a linear constraint on (δ, Δt) and solved through its 3×3 Schur
+  complement; this is the same step as the reference's, which eliminates t first (the constrained
+  problem's reduced Hessian is Zᵀ H Z with Z = [I; −M], M = ∂(Σ μ_i r_i)/∂δ), and the damping is
+  put on the reduced diagonal exactly as there.
+
+Conventions are those of the fit (frames first; quaternions scalar-last; R body -> lab;
+lab-frame increments R <- exp([δ]×) R).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# ------------------------------------------------------------------------------------------------
+# small dense helpers (3-vectors and 3x3 matrices)
+
+
+@njit(cache=True, inline="always")
+def _quat_to_mat(q, out):
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    out[0, 0] = 1 - 2 * (yy + zz)
+    out[0, 1] = 2 * (xy - wz)
+    out[0, 2] = 2 * (xz + wy)
+    out[1, 0] = 2 * (xy + wz)
+    out[1, 1] = 1 - 2 * (xx + zz)
+    out[1, 2] = 2 * (yz - wx)
+    out[2, 0] = 2 * (xz - wy)
+    out[2, 1] = 2 * (yz + wx)
+    out[2, 2] = 1 - 2 * (xx + yy)
+
+
+@njit(cache=True)
+def _inv3(a, out):
+    """Inverse of a 3x3 matrix by cofactors."""
+    c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+    c01 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+    c02 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+    det = a[0, 0] * c00 + a[0, 1] * c01 + a[0, 2] * c02
+    inv = 1.0 / det
+    out[0, 0] = c00 * inv
+    out[1, 0] = c01 * inv
+    out[2, 0] = c02 * inv
+    out[0, 1] = (a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]) * inv
+    out[1, 1] = (a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]) * inv
+    out[2, 1] = (a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]) * inv
+    out[0, 2] = (a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]) * inv
+    out[1, 2] = (a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]) * inv
+    out[2, 2] = (a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]) * inv
+
+
+@njit(cache=True)
+def _add_sym_block(h, p1, p2, blk):
+    """Add block blk at (p1, p2) of the symmetric block matrix h, and its transpose at
+    (p2, p1) (once on the diagonal)."""
+    if p1 == p2:
+        for a in range(3):
+            for b in range(3):
+                h[p1, p1, a, b] += blk[a, b]
+    else:
+        for a in range(3):
+            for b in range(3):
+                h[p1, p2, a, b] += blk[a, b]
+                h[p2, p1, b, a] += blk[a, b]
+
+
+# ------------------------------------------------------------------------------------------------
+# block LDLᵀ on a fixed (fill-free) block pattern
+
+
+@njit(cache=True)
+def _ldl(a, col_ptr, col_idx, lmat, dinv):
+    """Factor the symmetric block matrix a (nb, nb, 3, 3), lower triangle in the pattern, in
+    place order 0..nb-1: a = L D Lᵀ. col_idx[col_ptr[p]:col_ptr[p+1]] are the rows i > p of
+    column p's non-zero blocks (the pattern after fill, ascending)."""
+    nb = a.shape[0]
+    for p in range(nb):
+        _inv3(a[p, p], dinv[p])
+        for u in range(col_ptr[p], col_ptr[p + 1]):
+            i = col_idx[u]
+            for r in range(3):
+                for c in range(3):
+                    lmat[i, p, r, c] = (a[i, p, r, 0] * dinv[p, 0, c] + a[i, p, r, 1]
+                                        * dinv[p, 1, c] + a[i, p, r, 2] * dinv[p, 2, c])
+        for u in range(col_ptr[p], col_ptr[p + 1]):
+            i = col_idx[u]
+            for v in range(col_ptr[p], u + 1):
+                k = col_idx[v]  # k <= i
+                for r in range(3):
+                    for c in range(3):
+                        a[i, k, r, c] -= (lmat[i, p, r, 0] * a[k, p, c, 0] + lmat[i, p, r, 1]
+                                          * a[k, p, c, 1] + lmat[i, p, r, 2] * a[k, p, c, 2])
+
+
+@njit(cache=True)
+def _ldl_solve(col_ptr, col_idx, lmat, dinv, b, x):
+    """x = (L D Lᵀ)⁻¹ b for b, x (nb, 3); b is overwritten."""
+    nb = b.shape[0]
+    for p in range(nb):
+        for u in range(col_ptr[p], col_ptr[p + 1]):
+            i = col_idx[u]
+            for r in range(3):
+                b[i, r] -= lmat[i, p, r, 0] * b[p, 0] + lmat[i, p, r, 1] * b[p, 1] + lmat[
+                    i, p, r, 2] * b[p, 2]
+    for p in range(nb):
+        for r in range(3):
+            x[p, r] = dinv[p, r, 0] * b[p, 0] + dinv[p, r, 1] * b[p, 1] + dinv[p, r, 2] * b[p, 2]
+    for p in range(nb - 1, -1, -1):
+        for u in range(col_ptr[p], col_ptr[p + 1]):
+            i = col_idx[u]
+            for r in range(3):
+                x[p, r] -= lmat[i, p, 0, r] * x[i, 0] + lmat[i, p, 1, r] * x[i, 1] + lmat[
+                    i, p, 2, r] * x[i, 2]
+
+
+# ------------------------------------------------------------------------------------------------
+# exact stage 1
+
+
+@njit(cache=True)
+def _evaluate(q, meas, wgt, body, nmk, ref, free_t, parent, child, lpar, lchd, jorder, root, mu,
+              roll_ref, roll_rows, roll_w, prior_w, R, lp, lc, r, c, res):
+    """Cost of orientations q (S, 4) for one frame; fills R, the joint levers lp = R_p L_pj and
+    lc = R_c L_cj, the CMs r (with the root translation), the rotated markers c and the
+    residuals res (0 where a marker is missing)."""
+    n_s = q.shape[0]
+    for s in range(n_s):
+        _quat_to_mat(q[s], R[s])
+    for j in range(parent.shape[0]):
+        p, ch = parent[j], child[j]
+        for a in range(3):
+            lp[j, a] = R[p, a, 0] * lpar[j, 0] + R[p, a, 1] * lpar[j, 1] + R[p, a, 2] * lpar[j, 2]
+            lc[j, a] = R[ch, a, 0] * lchd[j, 0] + R[ch, a, 1] * lchd[j, 1] + R[ch, a, 2] * lchd[
+                j, 2]
+    for a in range(3):
+        r[root, a] = 0.0
+    for u in range(jorder.shape[0]):
+        j = jorder[u]
+        for a in range(3):
+            r[child[j], a] = r[parent[j], a] + lp[j, a] - lc[j, a]
+    for s in range(n_s):
+        for m in range(nmk[s]):
+            for a in range(3):
+                c[s, m, a] = (R[s, a, 0] * body[s, m, 0] + R[s, a, 1] * body[s, m, 1]
+                              + R[s, a, 2] * body[s, m, 2])
+    t0 = 0.0
+    t1 = 0.0
+    t2 = 0.0
+    if free_t:
+        tot = 0.0
+        for s in range(n_s):
+            for m in range(nmk[s]):
+                w = wgt[s, m]
+                if w > 0:
+                    tot += w
+                    t0 -= w * (r[s, 0] + c[s, m, 0] - meas[s, m, 0])
+                    t1 -= w * (r[s, 1] + c[s, m, 1] - meas[s, m, 1])
+                    t2 -= w * (r[s, 2] + c[s, m, 2] - meas[s, m, 2])
+        if tot > 0:
+            t0 /= tot
+            t1 /= tot
+            t2 /= tot
+    else:
+        t0, t1, t2 = ref[0], ref[1], ref[2]
+        for s in range(n_s):
+            t0 -= mu[s] * r[s, 0]
+            t1 -= mu[s] * r[s, 1]
+            t2 -= mu[s] * r[s, 2]
+    cost = 0.0
+    for s in range(n_s):
+        r[s, 0] += t0
+        r[s, 1] += t1
+        r[s, 2] += t2
+        for m in range(nmk[s]):
+            w = wgt[s, m]
+            if w > 0:
+                e2 = 0.0
+                for a in range(3):
+                    d = r[s, a] + c[s, m, a] - meas[s, m, a]
+                    res[s, m, a] = d
+                    e2 += d * d
+                cost += 0.5 * w * e2
+            else:
+                res[s, m, 0] = 0.0
+                res[s, m, 1] = 0.0
+                res[s, m, 2] = 0.0
+    for s in range(n_s):
+        rf = roll_ref[s]
+        if rf >= 0 and roll_rows[s]:
+            e = 0.0
+            for a in range(3):
+                cv = R[s, a, 0] * roll_w[s, 0] + R[s, a, 1] * roll_w[s, 1] + R[s, a, 2] * roll_w[
+                    s, 2]
+                e += cv * R[rf, a, 1]
+            cost += 0.5 * prior_w[s] * e * e
+    return cost
+
+
+@njit(cache=True)
+def _skew_add(h, v, scale):
+    """h += scale [v]×."""
+    h[0, 1] -= scale * v[2]
+    h[0, 2] += scale * v[1]
+    h[1, 0] += scale * v[2]
+    h[1, 2] -= scale * v[0]
+    h[2, 0] -= scale * v[1]
+    h[2, 1] += scale * v[0]
+
+
+@njit(cache=True)
+def _sym_outer_add(h, u, v, scale):
+    """h += scale (½(u vᵀ + v uᵀ) − (u·v) I)."""
+    dot = u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+    for a in range(3):
+        for b in range(3):
+            h[a, b] += scale * 0.5 * (u[a] * v[b] + v[a] * u[b])
+        h[a, a] -= scale * dot
+
+
+@njit(cache=True)
+def gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpar, lchd, jorder,
+                 root, pj, path_seg, path_len, mu, roll_ref, roll_rows, roll_w, prior_w, pos,
+                 col_ptr, col_idx, max_iter, tol, newton, damping, frozen):
+    """Exact stage 1 on frames (F, ...): q (F, S, 4), iterations per frame (F,), final cost
+    (F,) and the CMs (F, S, 3) of the final orientations under the constraints.
+
+    ``amat`` (S, J) weights the joints' second-order terms (the reference's ``amat``: the path
+    matrix with the root free, Ã = A − 1 μᵀA under the CM reference); ``pos`` (S + 1,) is each
+    block's place in the elimination order (segments leaves first, then t); ``frozen`` (F, S)
+    marks segments whose increment is held at zero (exact1.frozen_segments)."""
+    n_f, n_s = q0.shape[0], q0.shape[1]
+    n_j = parent.shape[0]
+    k_max = body.shape[1]
+    nb = n_s + 1
+    n = 3 * nb
+    q_out = q0.copy()
+    iters = np.zeros(n_f, dtype=np.int64)
+    final = np.zeros(n_f)
+    r_out = np.empty((n_f, n_s, 3))
+    R = np.empty((n_s, 3, 3))
+    lp = np.empty((n_j, 3))
+    lc = np.empty((n_j, 3))
+    r = np.empty((n_s, 3))
+    c = np.zeros((n_s, k_max, 3))
+    res = np.zeros((n_s, k_max, 3))
+    h = np.zeros((nb, nb, 3, 3))
+    lmat = np.zeros((nb, nb, 3, 3))
+    dinv = np.zeros((nb, 3, 3))
+    g = np.zeros((nb, 3))
+    b = np.zeros((nb, 3))
+    x = np.zeros((nb, 3))
+    xc = np.zeros((3, nb, 3))
+    sr = np.zeros((n_s, 3))
+    crt = np.zeros((n_s, 3, 3))
+    vv = np.zeros((path_seg.shape[1], 3))
+    mvec = np.zeros((n_s, 3))
+    rho = np.zeros(3)
+    diag = np.zeros(n)
+    q = np.empty((n_s, 4))
+    qn = np.empty((n_s, 4))
+    ey = np.zeros(3)
+    cmat = np.zeros((3, 3))
+    cxr = np.zeros(3)
+    cvec = np.zeros(3)
+    evec = np.zeros(3)
+    cs = np.zeros(3)
+    blk = np.zeros((3, 3))
+    js = np.zeros(3)
+    schur = np.zeros((3, 3))
+    sinv = np.zeros((3, 3))
+    cy = np.zeros(3)
+    lam = np.zeros(3)
+    for f in range(n_f):
+        for s in range(n_s):
+            for a in range(4):
+                q[s, a] = q0[f, s, a]
+        mu_lm = 1.0
+        its = 0
+        have = False  # the buffers hold the evaluation of q
+        cost = 0.0
+        for it in range(1, max_iter + 1):
+            its = it
+            if not have:
+                cost = _evaluate(q, meas[f], wgt[f], body, nmk, ref[f], free_t, parent, child,
+                                 lpar, lchd, jorder, root, mu, roll_ref, roll_rows[f], roll_w[f],
+                                 prior_w[f], R, lp, lc, r, c, res)
+            h[:] = 0.0
+            g[:] = 0.0
+            wtot = 0.0
+            for k in range(n_s):
+                wk = 0.0
+                cs0 = 0.0
+                cs1 = 0.0
+                cs2 = 0.0
+                cmat[:] = 0.0
+                cxr[:] = 0.0
+                for a in range(3):
+                    sr[k, a] = 0.0
+                    for bb in range(3):
+                        crt[k, a, bb] = 0.0
+                for m in range(nmk[k]):
+                    w = wgt[f, k, m]
+                    if w > 0:
+                        wk += w
+                        c0, c1, c2 = c[k, m, 0], c[k, m, 1], c[k, m, 2]
+                        e0, e1, e2 = res[k, m, 0], res[k, m, 1], res[k, m, 2]
+                        cs0 += w * c0
+                        cs1 += w * c1
+                        cs2 += w * c2
+                        sr[k, 0] += w * e0
+                        sr[k, 1] += w * e1
+                        sr[k, 2] += w * e2
+                        cvec[0], cvec[1], cvec[2] = c0, c1, c2
+                        evec[0], evec[1], evec[2] = e0, e1, e2
+                        for a in range(3):
+                            for bb in range(3):
+                                cmat[a, bb] += w * cvec[a] * cvec[bb]
+                                crt[k, a, bb] += w * cvec[a] * evec[bb]
+                        cxr[0] += w * (c1 * e2 - c2 * e1)
+                        cxr[1] += w * (c2 * e0 - c0 * e2)
+                        cxr[2] += w * (c0 * e1 - c1 * e0)
+                wtot += wk
+                if wk == 0.0:
+                    continue
+                cs[0], cs[1], cs[2] = cs0, cs1, cs2
+                trc = cmat[0, 0] + cmat[1, 1] + cmat[2, 2]
+                npath = path_len[k]
+                for d in range(npath):
+                    seg = path_seg[k, d]
+                    for a in range(3):
+                        vv[d, a] = 0.0
+                    if d < npath - 1:
+                        jin = pj[seg]
+                        for a in range(3):
+                            vv[d, a] += lc[jin, a]
+                    if d >= 1:
+                        jout = pj[path_seg[k, d - 1]]
+                        for a in range(3):
+                            vv[d, a] -= lp[jout, a]
+                pt = pos[n_s]
+                for d1 in range(npath):
+                    s1 = path_seg[k, d1]
+                    p1 = pos[s1]
+                    va = vv[d1]
+                    # gradient: −v × Σwρ (+ Σ w c × ρ on the segment itself)
+                    g[p1, 0] -= va[1] * sr[k, 2] - va[2] * sr[k, 1]
+                    g[p1, 1] -= va[2] * sr[k, 0] - va[0] * sr[k, 2]
+                    g[p1, 2] -= va[0] * sr[k, 1] - va[1] * sr[k, 0]
+                    if d1 == 0:
+                        for a in range(3):
+                            g[p1, a] += cxr[a]
+                    # block (s1, t): −W [v]× (+ [Σ w c]× on the segment itself)
+                    blk[:] = 0.0
+                    _skew_add(blk, va, -wk)
+                    if d1 == 0:
+                        _skew_add(blk, cs, 1.0)
+                    _add_sym_block(h, p1, pt, blk)
+                    for d2 in range(d1 + 1):
+                        s2 = path_seg[k, d2]
+                        p2 = pos[s2]
+                        vb = vv[d2]
+                        # Σ w J_aᵀ J_b, J = [v]× − δ(own) [c]×, with [x]×ᵀ[y]× = (x·y)I − y xᵀ
+                        dab = va[0] * vb[0] + va[1] * vb[1] + va[2] * vb[2]
+                        for a in range(3):
+                            for bb in range(3):
+                                blk[a, bb] = -wk * vb[a] * va[bb]
+                            blk[a, a] += wk * dab
+                        if d2 == 0:
+                            dac = va[0] * cs[0] + va[1] * cs[1] + va[2] * cs[2]
+                            for a in range(3):
+                                for bb in range(3):
+                                    blk[a, bb] += cs[a] * va[bb]
+                                blk[a, a] -= dac
+                        if d1 == 0:
+                            dcb = cs[0] * vb[0] + cs[1] * vb[1] + cs[2] * vb[2]
+                            for a in range(3):
+                                for bb in range(3):
+                                    blk[a, bb] += vb[a] * cs[bb]
+                                blk[a, a] -= dcb
+                        if d1 == 0 and d2 == 0:
+                            for a in range(3):
+                                for bb in range(3):
+                                    blk[a, bb] -= cmat[a, bb]
+                                blk[a, a] += trc
+                        _add_sym_block(h, p1, p2, blk)  # block (s1, s2) and its transpose
+                for a in range(3):
+                    h[pt, pt, a, a] += wk
+                    g[pt, a] += sr[k, a]
+            if newton and it > 2:
+                for k in range(n_s):
+                    if not roll_rows[f, k]:
+                        pk = pos[k]
+                        trr = crt[k, 0, 0] + crt[k, 1, 1] + crt[k, 2, 2]
+                        for a in range(3):
+                            for bb in range(3):
+                                h[pk, pk, a, bb] += 0.5 * (crt[k, a, bb] + crt[k, bb, a])
+                            h[pk, pk, a, a] -= trr
+                for j in range(n_j):
+                    for a in range(3):
+                        rho[a] = 0.0
+                    for k in range(n_s):
+                        ak = amat[k, j]
+                        if ak != 0.0:
+                            for a in range(3):
+                                rho[a] += ak * sr[k, a]
+                    sp, sc = parent[j], child[j]
+                    if not roll_rows[f, sp]:
+                        _sym_outer_add(h[pos[sp], pos[sp]], lp[j], rho, 1.0)
+                    if not roll_rows[f, sc]:
+                        _sym_outer_add(h[pos[sc], pos[sc]], lc[j], rho, -1.0)
+            for s in range(n_s):
+                rf = roll_ref[s]
+                if rf >= 0 and roll_rows[f, s]:
+                    wr = prior_w[f, s]
+                    for a in range(3):
+                        cvec[a] = (R[s, a, 0] * roll_w[f, s, 0] + R[s, a, 1] * roll_w[f, s, 1]
+                                 + R[s, a, 2] * roll_w[f, s, 2])
+                        ey[a] = R[rf, a, 1]
+                    e = cvec[0] * ey[0] + cvec[1] * ey[1] + cvec[2] * ey[2]
+                    js[0] = cvec[1] * ey[2] - cvec[2] * ey[1]
+                    js[1] = cvec[2] * ey[0] - cvec[0] * ey[2]
+                    js[2] = cvec[0] * ey[1] - cvec[1] * ey[0]
+                    ps, pr = pos[s], pos[rf]
+                    for a in range(3):
+                        for bb in range(3):
+                            jj = wr * js[a] * js[bb]
+                            h[ps, ps, a, bb] += jj
+                            h[pr, pr, a, bb] += jj
+                            h[ps, pr, a, bb] -= jj
+                            h[pr, ps, a, bb] -= jj
+                        g[ps, a] += wr * e * js[a]
+                        g[pr, a] -= wr * e * js[a]
+            # Marquardt damping on the diagonal of the matrix the reference solves: the full one
+            # with the root free, the reduced Zᵀ H Z under the CM reference
+            pt = pos[n_s]
+            if not free_t:
+                for s in range(n_s):
+                    for a in range(3):
+                        mvec[s, a] = 0.0
+                for k in range(n_s):
+                    npath = path_len[k]
+                    for d in range(npath):
+                        seg = path_seg[k, d]
+                        vsum0 = 0.0
+                        vsum1 = 0.0
+                        vsum2 = 0.0
+                        if d < npath - 1:
+                            jin = pj[seg]
+                            vsum0 += lc[jin, 0]
+                            vsum1 += lc[jin, 1]
+                            vsum2 += lc[jin, 2]
+                        if d >= 1:
+                            jout = pj[path_seg[k, d - 1]]
+                            vsum0 -= lp[jout, 0]
+                            vsum1 -= lp[jout, 1]
+                            vsum2 -= lp[jout, 2]
+                        mvec[seg, 0] += mu[k] * vsum0
+                        mvec[seg, 1] += mu[k] * vsum1
+                        mvec[seg, 2] += mu[k] * vsum2
+                ndiag = 3 * n_s
+                for s in range(n_s):
+                    ps = pos[s]
+                    m0, m1, m2 = mvec[s, 0], mvec[s, 1], mvec[s, 2]
+                    for a in range(3):
+                        # column a of M_s = [m]×: m × e_a
+                        if a == 0:
+                            col = (0.0, m2, -m1)
+                        elif a == 1:
+                            col = (-m2, 0.0, m0)
+                        else:
+                            col = (m1, -m0, 0.0)
+                        hd = h[ps, ps, a, a]
+                        cross = (h[ps, pt, a, 0] * col[0] + h[ps, pt, a, 1] * col[1]
+                                 + h[ps, pt, a, 2] * col[2])
+                        quad = 0.0
+                        for b1 in range(3):
+                            for b2 in range(3):
+                                quad += col[b1] * h[pt, pt, b1, b2] * col[b2]
+                        diag[3 * s + a] = abs(hd - 2.0 * cross + quad)
+            else:
+                ndiag = n
+                for s in range(nb):
+                    ps = pos[s] if s < n_s else pt
+                    for a in range(3):
+                        diag[3 * s + a] = abs(h[ps, ps, a, a])
+            dmean = 0.0
+            for i in range(ndiag):
+                dmean += diag[i]
+            dmean /= ndiag
+            extra = mu_lm - 1.0
+            if extra < 0.0:
+                extra = 0.0
+            for s in range(nb if free_t else n_s):
+                ps = pos[s] if s < n_s else pt
+                for a in range(3):
+                    dg = diag[3 * s + a]
+                    base = damping * dg + 1e-12 * dmean + 1e-30
+                    h[ps, ps, a, a] += base * mu_lm + extra * 1e-6 * dg
+            for s in range(n_s):
+                if frozen[f, s]:
+                    ps = pos[s]
+                    for p in range(nb):
+                        for a in range(3):
+                            for bb in range(3):
+                                h[ps, p, a, bb] = 0.0
+                                h[p, ps, a, bb] = 0.0
+                    for a in range(3):
+                        h[ps, ps, a, a] = 1.0
+                        g[ps, a] = 0.0
+                        mvec[s, a] = 0.0  # its increment is zero: no part in the constraint
+            _ldl(h, col_ptr, col_idx, lmat, dinv)
+            for p in range(nb):
+                for a in range(3):
+                    b[p, a] = -g[p, a]
+            _ldl_solve(col_ptr, col_idx, lmat, dinv, b, x)
+            if not free_t:
+                # the constraint C x = 0, C = [M | I]: x = y − X λ, (C X) λ = C y, X = H⁻¹ Cᵀ
+                for col in range(3):
+                    for p in range(nb):
+                        for a in range(3):
+                            b[p, a] = 0.0
+                    for s in range(n_s):
+                        # row col of M_s, as a vector over the block's 3 columns: (Mᵀ)_s e_col
+                        m0, m1, m2 = mvec[s, 0], mvec[s, 1], mvec[s, 2]
+                        ps = pos[s]
+                        # M_s = [m]×; (M_sᵀ)[:, col] = M_s[col, :]
+                        if col == 0:
+                            b[ps, 0], b[ps, 1], b[ps, 2] = 0.0, -m2, m1
+                        elif col == 1:
+                            b[ps, 0], b[ps, 1], b[ps, 2] = m2, 0.0, -m0
+                        else:
+                            b[ps, 0], b[ps, 1], b[ps, 2] = -m1, m0, 0.0
+                    b[pt, col] = 1.0
+                    _ldl_solve(col_ptr, col_idx, lmat, dinv, b, xc[col])
+                schur[:] = 0.0
+                cy[:] = 0.0
+                for row in range(3):
+                    for s in range(n_s):
+                        m0, m1, m2 = mvec[s, 0], mvec[s, 1], mvec[s, 2]
+                        ps = pos[s]
+                        if row == 0:
+                            mr = (0.0, -m2, m1)
+                        elif row == 1:
+                            mr = (m2, 0.0, -m0)
+                        else:
+                            mr = (-m1, m0, 0.0)
+                        for a in range(3):
+                            cy[row] += mr[a] * x[ps, a]
+                            for col in range(3):
+                                schur[row, col] += mr[a] * xc[col, ps, a]
+                    cy[row] += x[pt, row]
+                    for col in range(3):
+                        schur[row, col] += xc[col, pt, row]
+                _inv3(schur, sinv)
+                for a in range(3):
+                    lam[a] = sinv[a, 0] * cy[0] + sinv[a, 1] * cy[1] + sinv[a, 2] * cy[2]
+                for s in range(n_s):
+                    ps = pos[s]
+                    for a in range(3):
+                        x[ps, a] -= xc[0, ps, a] * lam[0] + xc[1, ps, a] * lam[1] + xc[
+                            2, ps, a] * lam[2]
+            size = 0.0
+            for s in range(n_s):
+                ps = pos[s]
+                d0, d1, d2 = x[ps, 0], x[ps, 1], x[ps, 2]
+                for dd in (d0, d1, d2):
+                    if abs(dd) > size:
+                        size = abs(dd)
+                th = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                if th > 1e-12:
+                    kk = np.sin(0.5 * th) / th
+                else:
+                    kk = 0.5
+                px, py, pz, pw = d0 * kk, d1 * kk, d2 * kk, np.cos(0.5 * th)
+                qx, qy, qz, qw = q[s, 0], q[s, 1], q[s, 2], q[s, 3]
+                nx = pw * qx + px * qw + py * qz - pz * qy
+                ny = pw * qy - px * qz + py * qw + pz * qx
+                nz = pw * qz + px * qy - py * qx + pz * qw
+                nw = pw * qw - px * qx - py * qy - pz * qz
+                nrm = np.sqrt(nx * nx + ny * ny + nz * nz + nw * nw)
+                if nw / nrm < 0:
+                    nrm = -nrm
+                qn[s, 0] = nx / nrm
+                qn[s, 1] = ny / nrm
+                qn[s, 2] = nz / nrm
+                qn[s, 3] = nw / nrm
+            ok = True
+            have = False
+            if size > 1e-3 or it <= 3:
+                cost_new = _evaluate(qn, meas[f], wgt[f], body, nmk, ref[f], free_t, parent,
+                                     child, lpar, lchd, jorder, root, mu, roll_ref, roll_rows[f],
+                                     roll_w[f], prior_w[f], R, lp, lc, r, c, res)
+                ok = cost_new <= cost * (1 + 1e-12) + 1e-30
+                if ok:
+                    have = True
+                    cost = cost_new
+            if ok:
+                for s in range(n_s):
+                    for a in range(4):
+                        q[s, a] = qn[s, a]
+            if ok:
+                mu_lm = max(mu_lm / 3.0, 1.0)
+            else:
+                mu_lm = mu_lm * 10.0
+            if (ok and size <= tol) or mu_lm > 1e12:
+                break
+        if not have:
+            cost = _evaluate(q, meas[f], wgt[f], body, nmk, ref[f], free_t, parent, child, lpar,
+                             lchd, jorder, root, mu, roll_ref, roll_rows[f], roll_w[f],
+                             prior_w[f], R, lp, lc, r, c, res)
+        for s in range(n_s):
+            for a in range(4):
+                q_out[f, s, a] = q[s, a]
+            for a in range(3):
+                r_out[f, s, a] = r[s, a]
+        iters[f] = its
+        final[f] = cost
+    return q_out, iters, final, r_out
+
+
+# ------------------------------------------------------------------------------------------------
+# set-up in Python: the tree, the elimination order and the fill-free pattern
+
+
+def tree_layout(parent: np.ndarray, child: np.ndarray, n_s: int, roll_ref: np.ndarray) -> dict:
+    """The arrays :func:`gauss_newton` needs about the tree: joints in topological order, the
+    root, each segment's parent joint, its path to the root, and the block pattern of the
+    normal matrix (ancestor pairs, roll-prior pairs, the root translation coupled to all) with
+    its elimination order (deepest segments first, t last) and the fill of that order."""
+    parent = np.asarray(parent, dtype=np.int64)
+    child = np.asarray(child, dtype=np.int64)
+    pj = np.full(n_s, -1, dtype=np.int64)
+    for j, ch in enumerate(child):
+        pj[ch] = j
+    roots = np.flatnonzero(pj < 0)
+    root = int(roots[0])
+    depth = np.zeros(n_s, dtype=np.int64)
+    paths = []
+    for s in range(n_s):
+        path = [s]
+        while pj[path[-1]] >= 0:
+            path.append(int(parent[pj[path[-1]]]))
+        paths.append(path)
+        depth[s] = len(path) - 1
+    jorder = np.array(sorted(range(len(parent)), key=lambda j: depth[child[j]]), dtype=np.int64)
+    width = max(len(p) for p in paths)
+    path_seg = np.full((n_s, width), -1, dtype=np.int64)
+    path_len = np.array([len(p) for p in paths], dtype=np.int64)
+    for s, p in enumerate(paths):
+        path_seg[s, :len(p)] = p
+    nb = n_s + 1
+    order = sorted(range(n_s), key=lambda s: (-depth[s], s)) + [n_s]
+    pairs = [(a, b) for p in paths for a in p for b in p]
+    pairs += [(n_s, s) for s in range(n_s)]
+    pairs += [(s, int(roll_ref[s])) for s in range(n_s) if roll_ref[s] >= 0]
+    pos, col_ptr, col_idx, fill = block_pattern(pairs, nb, order)
+    return {"jorder": jorder, "root": root, "pj": pj, "path_seg": path_seg,
+            "path_len": path_len, "pos": pos, "col_ptr": col_ptr, "col_idx": col_idx,
+            "fill": fill, "depth": depth}
+
+
+def block_pattern(pairs: list[tuple[int, int]], nb: int, order: list[int]
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The lower-triangle pattern of a symmetric block matrix with non-zero blocks ``pairs``,
+    in elimination ``order`` (block b is eliminated at place pos[b]), after the fill of that
+    order: pos (nb,), col_ptr (nb + 1,), col_idx, and the number of non-zero blocks."""
+    pos = np.empty(nb, dtype=np.int64)
+    pos[np.asarray(order)] = np.arange(nb)
+    pat = np.eye(nb, dtype=bool)
+    for a, b in pairs:
+        pat[pos[a], pos[b]] = pat[pos[b], pos[a]] = True
+    for p in range(nb):  # symbolic elimination
+        rows = np.flatnonzero(pat[p + 1:, p]) + p + 1
+        pat[np.ix_(rows, rows)] = True
+    col_ptr = np.zeros(nb + 1, dtype=np.int64)
+    idx: list[int] = []
+    for p in range(nb):
+        rows = np.flatnonzero(pat[p + 1:, p]) + p + 1
+        idx.extend(rows.tolist())
+        col_ptr[p + 1] = len(idx)
+    return pos, col_ptr, np.array(idx, dtype=np.int64), int(pat.sum())
+
+
+def joint_layout(parent: np.ndarray, child: np.ndarray, depth: np.ndarray) -> dict:
+    """Block pattern of stage 2's Schur complement A W⁻¹ Aᵀ: one block per joint (joints that
+    share a segment are coupled), then L and H (coupled to all); joints eliminated from the
+    leaves, L and H last."""
+    n_j = len(parent)
+    segs = [{int(parent[j]), int(child[j])} for j in range(n_j)]
+    pairs = [(a, b) for a in range(n_j) for b in range(a) if segs[a] & segs[b]]
+    pairs += [(n_j + e, x) for e in (0, 1) for x in range(n_j + 2)]
+    order = sorted(range(n_j), key=lambda j: (-depth[int(child[j])], j)) + [n_j, n_j + 1]
+    pos, col_ptr, col_idx, fill = block_pattern(pairs, n_j + 2, order)
+    return {"pos": pos, "col_ptr": col_ptr, "col_idx": col_idx, "fill": fill}
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the kernels on a two-segment problem."""
+    parent = np.array([0])
+    child = np.array([1])
+    roll_ref = np.array([-1, -1])
+    lay = tree_layout(parent, child, 2, roll_ref)
+    body = np.array([[[0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.1]]] * 2)
+    q0 = np.zeros((1, 2, 4))
+    q0[..., 3] = 1.0
+    meas = body[None] + np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -0.3]])[None, :, None]
+    wgt = np.ones((1, 2, 3))
+    lpar = np.array([[0.0, 0.0, -0.15]])
+    lchd = np.array([[0.0, 0.0, 0.15]])
+    mu = np.array([0.5, 0.5])
+    amat = np.array([[0.0], [1.0]])
+    segment_wahba(body, meas, wgt, 1e-6)
+    jl = joint_layout(parent, child, lay["depth"])
+    rot = np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy()
+    for kinetic in (False, True):
+        stage2_exact(rot, np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), np.zeros((1, 2, 3)),
+                     np.ones(1, dtype=np.bool_), np.zeros((1, 3)), np.zeros((1, 3)), mu,
+                     np.broadcast_to(np.eye(3), (2, 3, 3)).copy(), parent, child, lpar, lchd,
+                     kinetic, jl["pos"], jl["col_ptr"], jl["col_idx"])
+    q_method(np.eye(3)[None])
+    for free_t in (True, False):
+        gauss_newton(q0, meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)), free_t, amat,
+                     parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
+                     lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
+                     np.zeros((1, 2, 3)), np.zeros((1, 2)), lay["pos"], lay["col_ptr"],
+                     lay["col_idx"], 5, 1e-7, True, 1e-9, np.zeros((1, 2), np.bool_))
+
+
+# ------------------------------------------------------------------------------------------------
+# the independent fit: one Wahba problem per segment and frame (q-method by Jacobi rotations)
+
+
+@njit(cache=True)
+def _jacobi_eigen(a, v):
+    """Eigen-decomposition of the symmetric matrix a (n, n) in place by cyclic Jacobi rotations:
+    on return its diagonal holds the eigenvalues and the columns of v the eigenvectors."""
+    n = a.shape[0]
+    for i in range(n):
+        for j in range(n):
+            v[i, j] = 1.0 if i == j else 0.0
+    for _sweep in range(60):
+        off = 0.0
+        tot = 0.0
+        for i in range(n):
+            tot += a[i, i] * a[i, i]
+            for j in range(i + 1, n):
+                off += a[i, j] * a[i, j]
+        if off == 0.0 or off <= 1e-34 * (tot + 2.0 * off):
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = a[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / np.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(n):
+                    akp, akq = a[k, p], a[k, q]
+                    a[k, p] = c * akp - s * akq
+                    a[k, q] = s * akp + c * akq
+                for k in range(n):
+                    apk, aqk = a[p, k], a[q, k]
+                    a[p, k] = c * apk - s * aqk
+                    a[q, k] = s * apk + c * aqk
+                a[p, q] = 0.0
+                a[q, p] = 0.0
+                for k in range(n):
+                    vkp, vkq = v[k, p], v[k, q]
+                    v[k, p] = c * vkp - s * vkq
+                    v[k, q] = s * vkp + c * vkq
+
+
+@njit(cache=True)
+def _q_method_one(bmat, kbuf, vbuf, q):
+    """Davenport's q-method for one attitude profile B (3, 3): q (4,) with w >= 0; returns the
+    eigenvalue gap λ1 − λ2 (geometry.quaternion.q_method)."""
+    sigma = bmat[0, 0] + bmat[1, 1] + bmat[2, 2]
+    for i in range(3):
+        for j in range(3):
+            kbuf[i, j] = bmat[i, j] + bmat[j, i]
+        kbuf[i, i] -= sigma
+    z0 = bmat[1, 2] - bmat[2, 1]
+    z1 = bmat[2, 0] - bmat[0, 2]
+    z2 = bmat[0, 1] - bmat[1, 0]
+    kbuf[0, 3] = kbuf[3, 0] = z0
+    kbuf[1, 3] = kbuf[3, 1] = z1
+    kbuf[2, 3] = kbuf[3, 2] = z2
+    kbuf[3, 3] = sigma
+    _jacobi_eigen(kbuf, vbuf)
+    best = 0
+    for i in range(1, 4):
+        if kbuf[i, i] > kbuf[best, best]:
+            best = i
+    second = -np.inf
+    for i in range(4):
+        if i != best and kbuf[i, i] > second:
+            second = kbuf[i, i]
+    sign = -1.0 if vbuf[3, best] < 0 else 1.0
+    for i in range(4):
+        q[i] = sign * vbuf[i, best]
+    return kbuf[best, best] - second
+
+
+@njit(cache=True)
+def q_method(bmat):
+    """Batched q-method: bmat (N, 3, 3) -> q (N, 4) (w >= 0) and the eigenvalue gap (N,)."""
+    n = bmat.shape[0]
+    q = np.empty((n, 4))
+    gap = np.empty(n)
+    kbuf = np.empty((4, 4))
+    vbuf = np.empty((4, 4))
+    for i in range(n):
+        gap[i] = _q_method_one(bmat[i], kbuf, vbuf, q[i])
+    return q, gap
+
+
+@njit(cache=True)
+def segment_wahba(body, meas, wgt, tol):
+    """Per frame and segment: the weighted centroids abar (body) and bbar (lab), the attitude
+    profile B = Σ w (a − ā)(b − b̄)ᵀ, whether the centred body points span fewer than two
+    directions (second singular value of Σ w (a − ā)(a − ā)ᵀ at most ``tol`` times the first,
+    or fewer than two valid points), the number of valid points, Σ w |a − ā|² and the q-method's
+    quaternion: what :func:`mocap_fit.fit.independent.independent_fit` computes with numpy."""
+    n_f, n_s, k = wgt.shape
+    abar = np.zeros((n_f, n_s, 3))
+    bbar = np.zeros((n_f, n_s, 3))
+    bmat = np.zeros((n_f, n_s, 3, 3))
+    degen = np.zeros((n_f, n_s), dtype=np.bool_)
+    n_valid = np.zeros((n_f, n_s), dtype=np.int64)
+    scale = np.zeros((n_f, n_s))
+    q = np.zeros((n_f, n_s, 4))
+    mm = np.empty((3, 3))
+    vm = np.empty((3, 3))
+    kbuf = np.empty((4, 4))
+    vbuf = np.empty((4, 4))
+    ac = np.empty(3)
+    bc = np.empty(3)
+    for f in range(n_f):
+        for s in range(n_s):
+            tot = 0.0
+            nv = 0
+            for m in range(k):
+                w = wgt[f, s, m]
+                if w > 0:
+                    tot += w
+                    nv += 1
+                    for a in range(3):
+                        abar[f, s, a] += w * body[s, m, a]
+                        bbar[f, s, a] += w * meas[f, s, m, a]
+            safe = tot if tot > 0 else 1.0
+            for a in range(3):
+                abar[f, s, a] /= safe
+                bbar[f, s, a] /= safe
+            mm[:] = 0.0
+            for m in range(k):
+                w = wgt[f, s, m]
+                if w > 0:
+                    for a in range(3):
+                        ac[a] = body[s, m, a] - abar[f, s, a]
+                        bc[a] = meas[f, s, m, a] - bbar[f, s, a]
+                    for a in range(3):
+                        for b in range(3):
+                            bmat[f, s, a, b] += w * ac[a] * bc[b]
+                            mm[a, b] += w * ac[a] * ac[b]
+            scale[f, s] = mm[0, 0] + mm[1, 1] + mm[2, 2]
+            _jacobi_eigen(mm, vm)
+            e0, e1, e2 = abs(mm[0, 0]), abs(mm[1, 1]), abs(mm[2, 2])
+            hi = max(e0, max(e1, e2))
+            lo = min(e0, min(e1, e2))
+            mid = e0 + e1 + e2 - hi - lo
+            degen[f, s] = (not (mid > tol * max(hi, 1e-300))) or nv < 2
+            n_valid[f, s] = nv
+            _q_method_one(bmat[f, s], kbuf, vbuf, q[f, s])
+    return abar, bbar, bmat, degen, n_valid, scale, q
+
+
+# ------------------------------------------------------------------------------------------------
+# exact stage 2: the KKT solve of every frame through its block-sparse Schur complement
+
+
+@njit(cache=True)
+def _mat3_mul(a, b, out):
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+
+
+@njit(cache=True)
+def _mat3_mul_bt_add(a, b, out, scale):
+    """out += scale · a bᵀ."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] += scale * (a[i, 0] * b[j, 0] + a[i, 1] * b[j, 1] + a[i, 2] * b[j, 2])
+
+
+@njit(cache=True)
+def _skew_set(v, out, scale):
+    out[0, 0] = 0.0
+    out[1, 1] = 0.0
+    out[2, 2] = 0.0
+    out[0, 1] = -scale * v[2]
+    out[0, 2] = scale * v[1]
+    out[1, 0] = scale * v[2]
+    out[1, 2] = -scale * v[0]
+    out[2, 0] = -scale * v[1]
+    out[2, 1] = scale * v[0]
+
+
+@njit(cache=True)
+def stage2_exact(R, r, w0, v0, use, lref, href, masses, inertia, parent, child, lpar, lchd,
+                 kinetic, pos, col_ptr, col_idx):
+    """Velocities (ω, v) (F, S, 3) closest to (w0, v0) in the metric W (identity, or the
+    kinetic-energy metric) with Δv_j = 0 and, where ``use``, ΔL = ΔH = 0 exactly:
+    :func:`mocap_fit.fit.stage2._exact_stage2` frame by frame, with the Schur complement
+    A W⁻¹ Aᵀ assembled block by block and factored on its fill-free pattern (``joint_layout``)."""
+    n_f, n_s = r.shape[0], r.shape[1]
+    n_j = parent.shape[0]
+    nb = n_j + 2
+    bl, bh = n_j, n_j + 1
+    w_out = np.empty((n_f, n_s, 3))
+    v_out = np.empty((n_f, n_s, 3))
+    jw = np.empty((n_s, 3, 3))
+    wom = np.empty((n_s, 3, 3))  # W⁻¹ blocks, ω
+    wv = np.empty((n_s, 3, 3))  # W⁻¹ blocks, v
+    xs = np.empty((n_j, 2, 3, 3))  # A_j,ω_s for the joint's parent (0) and child (1)
+    rx = np.empty((n_s, 3, 3))  # m_s [ρ_s]×
+    tmp = np.empty((3, 3))
+    tmp2 = np.empty((3, 3))
+    hmat = np.zeros((nb, nb, 3, 3))
+    lmat = np.zeros((nb, nb, 3, 3))
+    dinv = np.zeros((nb, 3, 3))
+    rhs = np.zeros((nb, 3))
+    lam = np.zeros((nb, 3))
+    x0w = np.empty((n_s, 3))
+    x0v = np.empty((n_s, 3))
+    rho = np.empty(3)
+    lv = np.empty(3)
+    total = 0.0
+    for s in range(n_s):
+        total += masses[s]
+    for f in range(n_f):
+        for s in range(n_s):
+            for a in range(3):
+                x0w[s, a] = w0[f, s, a] if np.isfinite(w0[f, s, a]) else 0.0
+                x0v[s, a] = v0[f, s, a] if np.isfinite(v0[f, s, a]) else 0.0
+            _mat3_mul(R[f, s], inertia[s], tmp)
+            for a in range(3):
+                for b in range(3):
+                    jw[s, a, b] = (tmp[a, 0] * R[f, s, b, 0] + tmp[a, 1] * R[f, s, b, 1]
+                                   + tmp[a, 2] * R[f, s, b, 2])
+            if kinetic:
+                _inv3(jw[s], wom[s])
+                for a in range(3):
+                    for b in range(3):
+                        wv[s, a, b] = 0.0
+                    wv[s, a, a] = 1.0 / masses[s]
+            else:
+                for a in range(3):
+                    for b in range(3):
+                        wom[s, a, b] = 0.0
+                        wv[s, a, b] = 0.0
+                    wom[s, a, a] = 1.0
+                    wv[s, a, a] = 1.0
+        rc0 = 0.0
+        rc1 = 0.0
+        rc2 = 0.0
+        for s in range(n_s):
+            rc0 += masses[s] * r[f, s, 0]
+            rc1 += masses[s] * r[f, s, 1]
+            rc2 += masses[s] * r[f, s, 2]
+        rc0 /= total
+        rc1 /= total
+        rc2 /= total
+        for s in range(n_s):
+            rho[0], rho[1], rho[2] = r[f, s, 0] - rc0, r[f, s, 1] - rc1, r[f, s, 2] - rc2
+            _skew_set(rho, rx[s], masses[s])
+        for j in range(n_j):
+            p, c = parent[j], child[j]
+            for a in range(3):
+                lv[a] = R[f, p, a, 0] * lpar[j, 0] + R[f, p, a, 1] * lpar[j, 1] + R[
+                    f, p, a, 2] * lpar[j, 2]
+            _skew_set(lv, xs[j, 0], -1.0)
+            for a in range(3):
+                lv[a] = R[f, c, a, 0] * lchd[j, 0] + R[f, c, a, 1] * lchd[j, 1] + R[
+                    f, c, a, 2] * lchd[j, 2]
+            _skew_set(lv, xs[j, 1], 1.0)
+        hmat[:] = 0.0
+        rhs[:] = 0.0
+        on = use[f]
+        # joint rows: A_j x0 and the blocks between joints that share a segment
+        for j in range(n_j):
+            pj_ = pos[j]
+            segs = (parent[j], child[j])
+            for e in range(2):
+                s = segs[e]
+                eps = 1.0 if e == 0 else -1.0
+                for a in range(3):
+                    rhs[pj_, a] += (xs[j, e, a, 0] * x0w[s, 0] + xs[j, e, a, 1] * x0w[s, 1]
+                                    + xs[j, e, a, 2] * x0w[s, 2]) + eps * x0v[s, a]
+                _mat3_mul(xs[j, e], wom[s], tmp)  # A_j,ω_s W⁻¹_ω
+                for j2 in range(j + 1):
+                    segs2 = (parent[j2], child[j2])
+                    for e2 in range(2):
+                        if segs2[e2] != s:
+                            continue
+                        eps2 = 1.0 if e2 == 0 else -1.0
+                        p1, p2 = pos[j], pos[j2]
+                        blk = tmp2
+                        blk[:] = 0.0
+                        _mat3_mul_bt_add(tmp, xs[j2, e2], blk, 1.0)
+                        for a in range(3):
+                            for b in range(3):
+                                blk[a, b] += eps * eps2 * wv[s, a, b]
+                        _add_sym_block(hmat, p1, p2, blk)
+                if on:
+                    # with L: ε m_s W⁻¹_v ; with H: A_j,ω W⁻¹_ω J_wᵀ + ε W⁻¹_v (m[ρ]×)ᵀ
+                    pl, ph = pos[bl], pos[bh]
+                    blk = tmp2
+                    for a in range(3):
+                        for b in range(3):
+                            blk[a, b] = eps * masses[s] * wv[s, a, b]
+                    _add_sym_block(hmat, pj_, pl, blk)
+                    blk[:] = 0.0
+                    _mat3_mul_bt_add(tmp, jw[s], blk, 1.0)
+                    _mat3_mul_bt_add(wv[s], rx[s], blk, eps)
+                    _add_sym_block(hmat, pj_, ph, blk)
+        pl, ph = pos[bl], pos[bh]
+        if on:
+            for s in range(n_s):
+                m = masses[s]
+                for a in range(3):
+                    rhs[pl, a] += m * x0v[s, a]
+                    rhs[ph, a] += (jw[s, a, 0] * x0w[s, 0] + jw[s, a, 1] * x0w[s, 1]
+                                   + jw[s, a, 2] * x0w[s, 2] + rx[s, a, 0] * x0v[s, 0]
+                                   + rx[s, a, 1] * x0v[s, 1] + rx[s, a, 2] * x0v[s, 2])
+                    for b in range(3):
+                        hmat[pl, pl, a, b] += m * m * wv[s, a, b]
+                # L–H: m W⁻¹_v (m[ρ]×)ᵀ
+                tmp2[:] = 0.0
+                _mat3_mul_bt_add(wv[s], rx[s], tmp2, m)
+                _add_sym_block(hmat, pl, ph, tmp2)
+                # H–H: J_w W⁻¹_ω J_wᵀ + (m[ρ]×) W⁻¹_v (m[ρ]×)ᵀ
+                _mat3_mul(jw[s], wom[s], tmp)
+                _mat3_mul_bt_add(tmp, jw[s], hmat[ph, ph], 1.0)
+                _mat3_mul(rx[s], wv[s], tmp)
+                _mat3_mul_bt_add(tmp, rx[s], hmat[ph, ph], 1.0)
+            for a in range(3):
+                rhs[pl, a] -= lref[f, a]
+                rhs[ph, a] -= href[f, a]
+        else:
+            for a in range(3):
+                hmat[pl, pl, a, a] = 1.0
+                hmat[ph, ph, a, a] = 1.0
+        _ldl(hmat, col_ptr, col_idx, lmat, dinv)
+        _ldl_solve(col_ptr, col_idx, lmat, dinv, rhs, lam)
+        # x = x0 − W⁻¹ Aᵀ λ
+        for s in range(n_s):
+            for a in range(3):
+                w_out[f, s, a] = 0.0
+                v_out[f, s, a] = 0.0
+        for j in range(n_j):
+            lj = lam[pos[j]]
+            segs = (parent[j], child[j])
+            for e in range(2):
+                s = segs[e]
+                eps = 1.0 if e == 0 else -1.0
+                for a in range(3):
+                    w_out[f, s, a] += (xs[j, e, 0, a] * lj[0] + xs[j, e, 1, a] * lj[1]
+                                       + xs[j, e, 2, a] * lj[2])
+                    v_out[f, s, a] += eps * lj[a]
+        if on:
+            ll, lh = lam[pl], lam[ph]
+            for s in range(n_s):
+                for a in range(3):
+                    w_out[f, s, a] += jw[s, 0, a] * lh[0] + jw[s, 1, a] * lh[1] + jw[
+                        s, 2, a] * lh[2]
+                    v_out[f, s, a] += masses[s] * ll[a] + (rx[s, 0, a] * lh[0] + rx[s, 1, a]
+                                                           * lh[1] + rx[s, 2, a] * lh[2])
+        for s in range(n_s):
+            for a in range(3):
+                lv[a] = w_out[f, s, a]
+            for a in range(3):
+                w_out[f, s, a] = x0w[s, a] - (wom[s, a, 0] * lv[0] + wom[s, a, 1] * lv[1]
+                                              + wom[s, a, 2] * lv[2])
+            for a in range(3):
+                lv[a] = v_out[f, s, a]
+            for a in range(3):
+                v_out[f, s, a] = x0v[s, a] - (wv[s, a, 0] * lv[0] + wv[s, a, 1] * lv[1]
+                                              + wv[s, a, 2] * lv[2])
+    return w_out, v_out
