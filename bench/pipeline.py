@@ -15,6 +15,7 @@ from common import long_trial, machine, timed  # noqa: E402, I001  (sets one BLA
 
 import numpy as np  # noqa: E402
 
+from mocap_fit import jit  # noqa: E402
 from mocap_fit.fit.exact1 import exact_stage1  # noqa: E402
 from mocap_fit.fit.kinematics import com  # noqa: E402
 from mocap_fit.fit.problem import build_problem  # noqa: E402
@@ -31,6 +32,7 @@ def main(argv=None) -> None:
     ap.add_argument("--paper-frames", type=int, default=500)
     args = ap.parse_args(argv)
     body, trial, R, r = long_trial(args.frames)
+    jit.warm_up()  # the compiled kernels, loaded before any timing
     prob = build_problem(body.model, trial)
     ref_com = com(prob, r)
     valid = np.ones(trial.n_frames, dtype=bool)
@@ -42,6 +44,7 @@ def main(argv=None) -> None:
                     phases=[], source="flight")
     mref = momentum_reference(prob, ref, Rm, s1.r, w, v, trial.rate)
     _, t_s2 = timed(exact_stage2, prob, Rm, s1.r, w, v, mref)
+    _, t_s2_np = timed(exact_stage2, prob, Rm, s1.r, w, v, mref, backend="numpy")
     sl = slice(0, n)
     sub_ref = type(mref)(L=mref.L[sl], H=mref.H[sl], valid=mref.valid[sl], notes=[])
     _, t_v = timed(algo_v, prob, Rm[sl], s1.r[sl], w[sl], v[sl], sub_ref)
@@ -52,7 +55,8 @@ def main(argv=None) -> None:
     print(f"machine: {machine()}")
     print(f"14 segments, {args.frames} frames")
     print(f"differentiator (Savitzky-Golay):  {args.frames / t_diff:10.0f} frames/s")
-    print(f"stage 2 exact (KKT, Schur):       {args.frames / t_s2:10.0f} frames/s")
+    print(f"stage 2 exact (KKT, Schur):       {args.frames / t_s2:10.0f} frames/s "
+          f"(numpy reference {args.frames / t_s2_np:,.0f})")
     print(f"stage 2 Algo_v (paper, 15x10):    {n / t_v:10.0f} frames/s (on {n} frames)")
     print(f"whole pipeline, exact:            {args.frames / t_all:10.0f} frames/s")
     print(f"whole pipeline, paper:            {n / t_paper:10.0f} frames/s (on {n} frames)")

@@ -195,6 +195,12 @@ def _run_local(todo: list[Job], n_jobs: int, progress: bool) -> list[dict]:
         from concurrent.futures import ProcessPoolExecutor, as_completed
         from concurrent.futures.process import BrokenProcessPool
 
+        from mocap_fit import jit
+
+        # the compiled kernels are compiled (once, into numba's cache) or checked here, before
+        # the workers start: each worker then only loads them, instead of every worker
+        # compiling them at the same time
+        jit.warm_up()
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(n_jobs, len(todo)), mp_context=ctx) as pool:
             futures = {pool.submit(run_job, job): i for i, job in enumerate(todo)}
@@ -246,6 +252,9 @@ def _run_dask(todo: list[Job], scheduler: str, progress: bool) -> list[dict]:
                          ) from None
     cluster = None
     if scheduler == "dask":
+        from mocap_fit import jit
+
+        jit.warm_up()  # the local workers then load the kernels from numba's cache
         cluster = LocalCluster(processes=True, threads_per_worker=1)
         client = Client(cluster)
     else:

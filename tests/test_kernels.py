@@ -17,6 +17,7 @@ from conftest import C3D_DIR, ROOT, require_shared
 
 from mocap_fit import jit
 from mocap_fit.fit import kernels
+from mocap_fit.fit.determination import determination
 from mocap_fit.fit.exact1 import exact_stage1
 from mocap_fit.fit.independent import independent_fit, segment_points, segment_wahba
 from mocap_fit.fit.kinematics import com
@@ -110,6 +111,16 @@ def test_independent_kernel_equals_reference(synthetic):
     own = a.determined & ~a.roll_from_reference
     assert d[own].max() < 1e-9
     assert np.abs(a.r - b.r)[own].max() < 1e-12
+
+
+def test_determination_kernel_equals_reference(synthetic):
+    prob = synthetic[0]
+    s1 = exact_stage1(prob, None, None)
+    R = quat_to_matrix(s1.q)
+    a = determination(prob, R, s1.r, backend="numba")
+    b = determination(prob, R, s1.r, backend="numpy")
+    assert np.allclose(a, b, rtol=1e-9, atol=1e-14)
+    assert ((a < 1e-12) == (b < 1e-12)).all()  # the same degenerate blocks (λ_min at rounding)
 
 
 def test_q_method_kernel_against_eigh():

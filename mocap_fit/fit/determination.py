@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mocap_fit import jit
 from mocap_fit.fit.kinematics import predicted_markers
 from mocap_fit.fit.problem import Problem
 
@@ -41,12 +42,30 @@ def subtrees(prob: Problem) -> list[np.ndarray]:
     return out
 
 
-def determination(prob: Problem, R: np.ndarray, r: np.ndarray) -> np.ndarray:
+def determination(prob: Problem, R: np.ndarray, r: np.ndarray, backend: str | None = None
+                  ) -> np.ndarray:
     """λ_min of each segment's normal-equation block (F, S), m² (see the module docstring).
+
+    ``backend``: the compiled kernel (:func:`mocap_fit.fit.kernels.determination`, one frame at
+    a time) or this numpy reference; None: :func:`mocap_fit.jit.backend`.
 
     Computed from each segment's weighted marker moments (W, Σ w x, Σ w x xᵀ, taken about the
     root's CM so that no large coordinates cancel), summed over its subtree:
     H = (Σ w |x − p|²) I − Σ w (x − p)(x − p)ᵀ expanded about the pivot p."""
+    if jit.backend(backend) == "numba":
+        from mocap_fit.fit import kernels
+
+        member = np.zeros((prob.n_segments, prob.n_segments), dtype=bool)
+        for k, sub in enumerate(subtrees(prob)):
+            member[k, sub] = True
+        pivot = np.full(prob.n_segments, -1, dtype=np.int64)
+        for j, c in enumerate(prob.child):
+            pivot[int(c)] = j
+        ca = np.ascontiguousarray
+        return kernels.determination(ca(R, dtype=float), ca(r, dtype=float),
+                                     ca(prob.body, dtype=float), ca(prob.weight, dtype=float),
+                                     member, pivot, prob.parent.astype(np.int64),
+                                     ca(prob.l_parent, dtype=float))
     w = np.where(prob.weight > 0, prob.weight, 0.0)
     n_f, n_s = w.shape[:2]
     root = int(np.setdiff1d(np.arange(n_s), prob.child)[0])

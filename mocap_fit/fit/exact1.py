@@ -293,11 +293,17 @@ def _compiled_solver(prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, 
         nmk[s] = cols[-1] + 1 if cols.size else 0
     body = np.ascontiguousarray(prob.body, dtype=float)
     mu = prob.masses / prob.total_mass
-    prior_all = ROLL_PRIOR_WEIGHT * np.maximum((prob.weight > 0).sum(axis=-1), 1) * roll_rows
+    c = np.ascontiguousarray
+    prior_all = c(ROLL_PRIOR_WEIGHT * np.maximum((prob.weight > 0).sum(axis=-1), 1) * roll_rows,
+                  dtype=float)
     ref_all = np.zeros((prob.n_frames, 3)) if ref_com is None else np.nan_to_num(ref_com)
-    common = dict(parent=prob.parent.astype(np.int64), child=prob.child.astype(np.int64),
-                  lpar=np.ascontiguousarray(prob.l_parent, dtype=float),
-                  lchd=np.ascontiguousarray(prob.l_child, dtype=float))
+    # the whole trial's arrays, read in place by the kernel (a missing marker has weight 0 and
+    # its NaN position is never read)
+    meas, wgt = c(prob.meas, dtype=float), c(prob.weight, dtype=float)
+    roll_rows_c, roll_w_c, frozen_c = c(roll_rows), c(roll_w, dtype=float), c(frozen)
+    parent, child = prob.parent.astype(np.int64), prob.child.astype(np.int64)
+    lpar, lchd = c(prob.l_parent, dtype=float), c(prob.l_child, dtype=float)
+    roll_ref = prob.roll_ref.astype(np.int64)
 
     def solve(rows: np.ndarray, seed: np.ndarray, iterations: int = max_iter
               ) -> tuple[np.ndarray, np.ndarray]:
@@ -306,18 +312,13 @@ def _compiled_solver(prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, 
             pp = np.flatnonzero(valid_p[rows] == with_p)
             if pp.size == 0:
                 continue
-            sl = rows[pp]
+            sl = rows[pp].astype(np.int64)
             qs, its, cs, rs = kernels.gauss_newton(
-                np.ascontiguousarray(seed[pp], dtype=float), np.nan_to_num(prob.meas[sl]),
-                np.ascontiguousarray(prob.weight[sl]), body, nmk,
-                np.ascontiguousarray(ref_all[sl]), not with_p,
-                np.ascontiguousarray(a_tilde if with_p else amat), common["parent"],
-                common["child"], common["lpar"], common["lchd"], lay["jorder"], lay["root"],
-                lay["pj"], lay["path_seg"], lay["path_len"], mu, prob.roll_ref.astype(np.int64),
-                np.ascontiguousarray(roll_rows[sl]), np.ascontiguousarray(roll_w[sl]),
-                np.ascontiguousarray(prior_all[sl], dtype=float), lay["pos"], lay["col_ptr"],
-                lay["col_idx"], int(iterations), float(tol), True, DAMPING,
-                np.ascontiguousarray(frozen[sl]))
+                c(seed[pp], dtype=float), meas, wgt, body, nmk, ref_all, not with_p,
+                c(a_tilde if with_p else amat), parent, child, lpar, lchd, lay["jorder"],
+                lay["root"], lay["pj"], lay["path_seg"], lay["path_len"], mu, roll_ref,
+                roll_rows_c, roll_w_c, prior_all, lay["pos"], lay["col_ptr"], lay["col_idx"],
+                int(iterations), float(tol), True, DAMPING, frozen_c, sl)
             q_out[pp], c_out[pp] = qs, cs
             its_max[0] = max(its_max[0], int(its.max()))
             r_out[sl] = rs

@@ -236,14 +236,16 @@ def _sym_outer_add(h, u, v, scale):
 @njit(cache=True)
 def gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpar, lchd, jorder,
                  root, pj, path_seg, path_len, mu, roll_ref, roll_rows, roll_w, prior_w, pos,
-                 col_ptr, col_idx, max_iter, tol, newton, damping, frozen):
+                 col_ptr, col_idx, max_iter, tol, newton, damping, frozen, rows):
     """Exact stage 1 on frames (F, ...): q (F, S, 4), iterations per frame (F,), final cost
     (F,) and the CMs (F, S, 3) of the final orientations under the constraints.
 
     ``amat`` (S, J) weights the joints' second-order terms (the reference's ``amat``: the path
     matrix with the root free, Ã = A − 1 μᵀA under the CM reference); ``pos`` (S + 1,) is each
     block's place in the elimination order (segments leaves first, then t); ``frozen`` (F, S)
-    marks segments whose increment is held at zero (exact1.frozen_segments)."""
+    marks segments whose increment is held at zero (exact1.frozen_segments). The data arrays
+    (meas, wgt, ref, roll_rows, roll_w, prior_w, frozen) are the whole trial's, read at the frames
+    ``rows`` (one per starting value in q0), so that no copy of them is made."""
     n_f, n_s = q0.shape[0], q0.shape[1]
     n_j = parent.shape[0]
     k_max = body.shape[1]
@@ -286,10 +288,11 @@ def gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpa
     sinv = np.zeros((3, 3))
     cy = np.zeros(3)
     lam = np.zeros(3)
-    for f in range(n_f):
+    for fi in range(n_f):
+        f = rows[fi]
         for s in range(n_s):
             for a in range(4):
-                q[s, a] = q0[f, s, a]
+                q[s, a] = q0[fi, s, a]
         mu_lm = 1.0
         its = 0
         have = False  # the buffers hold the evaluation of q
@@ -626,11 +629,11 @@ def gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpa
                              prior_w[f], R, lp, lc, r, c, res)
         for s in range(n_s):
             for a in range(4):
-                q_out[f, s, a] = q[s, a]
+                q_out[fi, s, a] = q[s, a]
             for a in range(3):
-                r_out[f, s, a] = r[s, a]
-        iters[f] = its
-        final[f] = cost
+                r_out[fi, s, a] = r[s, a]
+        iters[fi] = its
+        final[fi] = cost
     return q_out, iters, final, r_out
 
 
@@ -726,6 +729,8 @@ def warm_up() -> None:
     mu = np.array([0.5, 0.5])
     amat = np.array([[0.0], [1.0]])
     segment_wahba(body, meas, wgt, 1e-6)
+    determination(np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy(), np.zeros((1, 2, 3)), body,
+                  wgt, np.ones((2, 2), np.bool_), np.array([-1, 0]), parent, lpar)
     jl = joint_layout(parent, child, lay["depth"])
     rot = np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy()
     for kinetic in (False, True):
@@ -739,7 +744,8 @@ def warm_up() -> None:
                      parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
                      lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
                      np.zeros((1, 2, 3)), np.zeros((1, 2)), lay["pos"], lay["col_ptr"],
-                     lay["col_idx"], 5, 1e-7, True, 1e-9, np.zeros((1, 2), np.bool_))
+                     lay["col_idx"], 5, 1e-7, True, 1e-9, np.zeros((1, 2), np.bool_),
+                     np.zeros(1, np.int64))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1108,3 +1114,67 @@ def stage2_exact(R, r, w0, v0, use, lref, href, masses, inertia, parent, child, 
                 v_out[f, s, a] = x0v[s, a] - (wv[s, a, 0] * lv[0] + wv[s, a, 1] * lv[1]
                                               + wv[s, a, 2] * lv[2])
     return w_out, v_out
+
+
+# ------------------------------------------------------------------------------------------------
+# determination: λ_min of each segment's block of the stage-1 normal equations
+
+
+@njit(cache=True)
+def determination(R, r, body, wgt, member, pivot_joint, parent, lpar):
+    """λ_min (F, S) of H_kk = Σ w (|d|² I − d dᵀ), d = x − p_k, over the valid markers x of k's
+    subtree (``member[k, s]``), p_k its proximal joint centre (``pivot_joint[k]``, seen from the
+    parent) or, for the root, the markers' weighted centroid: what
+    :func:`mocap_fit.fit.determination.determination` computes with numpy."""
+    n_f, n_s = r.shape[0], r.shape[1]
+    k_max = body.shape[1]
+    out = np.zeros((n_f, n_s))
+    x = np.empty((n_s, k_max, 3))
+    h = np.empty((3, 3))
+    v = np.empty((3, 3))
+    p = np.empty(3)
+    d = np.empty(3)
+    for f in range(n_f):
+        for s in range(n_s):
+            for m in range(k_max):
+                for a in range(3):
+                    x[s, m, a] = (r[f, s, a] + R[f, s, a, 0] * body[s, m, 0]
+                                  + R[f, s, a, 1] * body[s, m, 1] + R[f, s, a, 2] * body[s, m, 2])
+        for k in range(n_s):
+            j = pivot_joint[k]
+            if j >= 0:
+                ps = parent[j]
+                for a in range(3):
+                    p[a] = (r[f, ps, a] + R[f, ps, a, 0] * lpar[j, 0] + R[f, ps, a, 1] * lpar[j, 1]
+                            + R[f, ps, a, 2] * lpar[j, 2])
+            else:
+                tot = 0.0
+                p[:] = 0.0
+                for s in range(n_s):
+                    if member[k, s]:
+                        for m in range(k_max):
+                            w = wgt[f, s, m]
+                            if w > 0:
+                                tot += w
+                                for a in range(3):
+                                    p[a] += w * x[s, m, a]
+                if tot > 0:
+                    for a in range(3):
+                        p[a] /= tot
+            h[:] = 0.0
+            for s in range(n_s):
+                if member[k, s]:
+                    for m in range(k_max):
+                        w = wgt[f, s, m]
+                        if w > 0:
+                            for a in range(3):
+                                d[a] = x[s, m, a] - p[a]
+                            dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+                            for a in range(3):
+                                for b in range(3):
+                                    h[a, b] -= w * d[a] * d[b]
+                                h[a, a] += w * dd
+            _jacobi_eigen(h, v)
+            lo = min(h[0, 0], min(h[1, 1], h[2, 2]))
+            out[f, k] = lo if (np.isfinite(lo) and lo > 0.0) else 0.0
+    return out
