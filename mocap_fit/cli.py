@@ -171,6 +171,13 @@ trc_up_option = click.option(
 format_option = click.option(
     "--format", "table_format", type=click.Choice(["csv", "parquet"]), default="csv",
     show_default=True, help="Format of the tables (the same columns and values in both).")
+smooth_option = click.option(
+    "--smooth", default="none", show_default=True, metavar="none|auto|F",
+    help="Exact method only: fit the whole trajectory at once with a roughness penalty "
+         "(a cut-off F in Hz, or 'auto' per segment by generalised cross-validation); 'none' "
+         "fits each frame on its own.")
+
+
 functional_option = click.option(
     "--functional", metavar="ROM|self", default=None,
     help="Locate hips and shoulders (SCoRE / sphere fit) and clustered knees (SARA) "
@@ -307,6 +314,7 @@ def format_summary(s: dict, out) -> str:
               help="Local g, m/s² (default: the configuration's, else 9.80665).")
 @click.option("--metric", type=click.Choice(["identity", "kinetic"]), default="identity",
               show_default=True, help="Stage-2 metric of the exact method.")
+@smooth_option
 @click.option("--out", "out_dir", type=click.Path(), help="Output folder "
               "(default: <trial stem>.mocapfit beside the trial).")
 @click.option("--force", is_flag=True, help="Replace an existing output folder.")
@@ -320,8 +328,8 @@ def format_summary(s: dict, out) -> str:
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def fit(trial, config, model_path, static, mass, height, sex, subject, functional, method,
-        flight, phases, gravity, metric, out_dir, force, no_rrd, no_plots, table_format, trc_up,
-        view, strict, quiet, debug):
+        flight, phases, gravity, metric, smooth, out_dir, force, no_rrd, no_plots, table_format,
+        trc_up, view, strict, quiet, debug):
     """Fit TRIAL (C3D, CSV or TRC) and write tables, plots and a Rerun recording."""
     from pathlib import Path
 
@@ -334,6 +342,7 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
         validate.number(height, "--height", "height", "height_m")
     if model_path and static:
         raise InputError("--model", "give --model or --static, not both")
+    smooth = _smooth_value(smooth, method)
     out = Path(out_dir) if out_dir else default_out_dir(trial)
     if out.exists() and not force:
         raise InputError(out, "already exists (use --force to replace it)")
@@ -344,7 +353,7 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
                             height=height, sex=sex, subject=parse_subject(subject),
                             method=method, flight=parse_flight(flight), phases=phases,
                             metric=metric, gravity=gravity, progress=progress,
-                            functional=functional)
+                            functional=functional, smooth=smooth)
         progress("writing", str(out))
         res.save(out, rrd=not no_rrd, plots=not no_plots, force=force, fmt=table_format,
                  trc_up=trc_up)
@@ -380,6 +389,7 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
 @click.option("--phases", type=click.Choice(["auto", "none"]), default="auto", show_default=True)
 @click.option("--gravity", type=float, default=None, metavar="G",
               help="Local g, m/s² (default: the configuration's, else 9.80665).")
+@smooth_option
 @click.option("--out", "out_dir", type=click.Path(), help="Folder for the outputs and "
               "batch_summary.csv (default: each trial's folder; the summary in the current one).")
 @click.option("--force", is_flag=True, help="Refit trials that are up to date.")
@@ -393,8 +403,8 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, method, phases,
-          gravity, out_dir, force, scheduler, no_rrd, no_plots, table_format, trc_up, quiet,
-          debug):
+          gravity, smooth, out_dir, force, scheduler, no_rrd, no_plots, table_format, trc_up,
+          quiet, debug):
     """Fit every trial in INPUTS (files, folders or globs); one bad trial never stops the rest.
 
     Exit code 1 when any trial failed."""
@@ -404,7 +414,7 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
         raise InputError("--model", "give --model or --static, not both")
     options = {"config": config, "mass": mass, "height": height, "sex": sex,
                "subject": parse_subject(subject), "method": method, "phases": phases,
-               "gravity": gravity,
+               "gravity": gravity, "smooth": _smooth_value(smooth, method),
                "rrd": not no_rrd, "plots": not no_plots, "fmt": table_format,
                "trc_up": trc_up}
     rows = run_batch(list(inputs), out=out_dir, jobs=jobs, static=static, model=model_path,
@@ -416,6 +426,17 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
             click.echo(f"mocap-fit: {r['error']}", err=True)
     if any(r["status"] == "error" for r in rows):
         sys.exit(1)
+
+
+def _smooth_value(smooth, method):
+    """--smooth checked before any work: none, auto or a cut-off in Hz, with --method exact."""
+    from mocap_fit.fit.smooth import parse_smooth
+
+    value = parse_smooth(smooth)
+    if value != "none" and method != "exact":
+        raise InputError("--smooth", f"the smoother is a method of --method exact, not of "
+                                     f"--method {method}")
+    return value
 
 
 @main.command()

@@ -86,6 +86,8 @@ class FitResult:
     roll_prior: np.ndarray | None = None  # (F, S) roll taken from the roll reference
     gravity: float = G0
     reference_intervals: list = field(default_factory=list)  # [(start, stop, kind)]
+    smoothing: dict | None = None  # --smooth: cut-offs (Hz) per segment, iterations; None: off
+    orientation_sd: np.ndarray | None = None  # (F, S) smoother's posterior SD, rad
     _cache: dict = field(default_factory=dict, repr=False, compare=False)  # derived arrays
 
     def determined(self) -> np.ndarray:
@@ -195,6 +197,7 @@ class FitResult:
             "before": block(self.before), "after": block(self.after),
             "gravity_m_s2": self.gravity,
             "determination": self.determination_summary(),
+            "smoothing": self.smoothing,
             "iterations": self.iterations, "runtime_s": self.runtime_s,
             "frames_per_s": self.trial.n_frames / self.runtime_s if self.runtime_s else None,
             "warnings": self.warnings,
@@ -318,7 +321,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
               method: str = "exact", flight: list[tuple[float, float]] | None = None,
               phases: str = "auto", metric: str = "identity", gravity: float | None = None,
               schedule: Schedule | None = None, velocity_schedule: VelocitySchedule | None = None,
-              progress=None, functional=None) -> FitResult:
+              progress=None, functional=None, smooth="none") -> FitResult:
     """Fit a trial: the independent fit, stage 1 and stage 2.
 
     Parameters
@@ -335,6 +338,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     progress : callable(stage: str, detail: str) or None
     functional : a range-of-motion trial (path or Trial), or "self" (this trial), for functional
         hips, shoulders and knees in the calibration (:mod:`mocap_fit.model.functional`)
+    smooth : "none" (each frame on its own, then Savitzky-Golay), "auto" or a cut-off in Hz:
+        the exact method's trajectory smoother (:mod:`mocap_fit.fit.smooth`)
 
     Examples
     --------
@@ -342,7 +347,13 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     >>> result = fit_trial("jump.c3d", static="static.c3d")  # doctest: +SKIP
     >>> result.summary()["after"]["joint_gap_max_m"]  # doctest: +SKIP
     """
+    from mocap_fit.fit.smooth import parse_smooth
     from mocap_fit.io import load_trial
+
+    smooth = parse_smooth(smooth)
+    if smooth != "none" and method != "exact":
+        raise InputError("--smooth", "the smoother is a method of --method exact, not of "
+                                     f"--method {method}")
 
     if method not in METHODS:
         raise InputError("--method", f"must be one of {', '.join(METHODS)}, not {method!r}")
@@ -351,6 +362,9 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     say = progress or (lambda *_: None)
     t0 = _time.perf_counter()
     tr = trial if isinstance(trial, Trial) else load_trial(trial)
+    if isinstance(smooth, float) and smooth >= tr.rate / 2:
+        raise InputError(tr.source or "--smooth", f"--smooth {smooth:g} Hz is at or above the "
+                                                  f"Nyquist frequency ({tr.rate / 2:g} Hz)")
     if tr.n_frames < 3:
         raise InputError(tr.source, f"{tr.n_frames} frames: a fit needs at least 3 (velocities "
                                     "are differentiated over time)")
@@ -443,7 +457,23 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         warns.append("orientation not determined even through the joints (kept from the nearest "
                      f"frame): {', '.join(parts)}")
     say("stage 2", "velocities")
-    w0, v0 = differentiate(q1, r1, tr.rate)
+    smoothing, orientation_sd = None, None
+    if smooth != "none":
+        say("smoothing", f"cut-off {smooth}")
+        from mocap_fit.fit.smooth import smooth_stage1
+
+        sm = smooth_stage1(prob, q1, np.where(on[:, None], target, np.nan) if on.any()
+                           else None, on if on.any() else None, cutoff=smooth)
+        q1, r1, R1 = sm.q, sm.r, quat_to_matrix(sm.q)
+        det = determination(prob, R1, r1)
+        w0, v0 = sm.w, sm.v
+        smoothing = {"cutoff_hz": {n: float(f) for n, f in zip(prob.names, sm.cutoff_hz,
+                                                                strict=True)},
+                     "requested": smooth, "iterations": sm.iterations}
+        iterations["smoother"] = sm.iterations
+        orientation_sd = sm.orientation_sd
+    else:
+        w0, v0 = differentiate(q1, r1, tr.rate)
     mref = momentum_reference(prob, ref, R1, r1, w0, v0, tr.rate)
     if method == "paper":
         w2, v2, its = algo_v(prob, R1, r1, w0, v0, mref, velocity_schedule)
@@ -468,4 +498,5 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                      mom_valid=mref.valid, phases=ref.phases, reference_source=ref.source,
                      iterations=iterations, runtime_s=runtime, warnings=warns,
                      before_valid=ind.determined, determination=det, roll_prior=roll_prior,
-                     gravity=g, reference_intervals=list(ref.intervals))
+                     gravity=g, reference_intervals=list(ref.intervals), smoothing=smoothing,
+                     orientation_sd=orientation_sd)

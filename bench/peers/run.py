@@ -332,6 +332,13 @@ def run_all(long_frames: int, methods: list[str]) -> str:
             results["mocap-fit exact"] = (metrics(model, trial, truth, res.after.R, res.after.r,
                                                   res.after.w, res.after.v),
                                           trial.n_frames / res.runtime_s, trial.n_frames / t_all)
+            t0 = time.perf_counter()
+            res = fit_trial(trial, model=model, method="exact", flight=flight,
+                            phases="auto" if flight else "none", smooth="auto")
+            t_all = time.perf_counter() - t0
+            results["mocap-fit exact --smooth auto"] = (
+                metrics(model, trial, truth, res.after.R, res.after.r, res.after.w, res.after.v),
+                trial.n_frames / res.runtime_s, trial.n_frames / t_all)
             peers = (("OpenSim IK", run_opensim, ()), ("biorbd IK (LM)", run_biorbd, (False,)),
                      ("biorbd Kalman", run_biorbd, (True,)))
             for label, fn, extra in peers:
@@ -368,12 +375,22 @@ def format_results(rows) -> str:
             ratios = []
             mine = ours[0]
             for label, (m, solve, _run) in results.items():
-                if label != "mocap-fit exact" and m is not None:
+                if not label.startswith("mocap-fit") and m is not None:
                     w_ratio = m["omega_rmse_deg_s"] / max(mine["omega_rmse_deg_s"], 1e-12)
                     h_ratio = m["H_err_max"] / max(mine["H_err_max"], 1e-12)
                     ratios.append(f"{label}: speed {ours[1] / solve:.1f}x (solve), "
                                   f"ω RMSE {w_ratio:.1f}x, H error {h_ratio:.1f}x")
             out += ["", "Ours over theirs: " + "; ".join(ratios) + "."]
+            sm = results.get("mocap-fit exact --smooth auto")
+            kal = results.get("biorbd Kalman")
+            if sm and sm[0] is not None and kal and kal[0] is not None:
+                a, k = sm[0], kal[0]
+                out += ["", "Smoother (issue 17) against the Kalman filter: orientation mean "
+                        f"{a['orient_mean_deg']:.2f}° vs {k['orient_mean_deg']:.2f}°, marker RMS "
+                        f"{a['marker_rms_mm']:.2f} vs {k['marker_rms_mm']:.2f} mm, ω RMSE "
+                        f"{a['omega_rmse_deg_s'] / k['omega_rmse_deg_s']:.2f}x its (target "
+                        f"≤ 0.5x), H error {a['H_err_max'] / k['H_err_max']:.2f}x its (target "
+                        f"≤ 0.33x); cost {ours[1] / sm[1]:.1f}x the per-frame exact fit's."]
         out.append("")
     return "\n".join(out)
 

@@ -216,18 +216,9 @@ def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
     q = (ind.q_init if q0 is None else q0).copy()
     n_f = q.shape[0]
     marker_prob = prob
-    if prob.joint_meas is not None:
-        # the configuration's joint centres observed like markers (one per joint)
-        body, meas, weight = segment_points(prob, both_sides=False)
-        prob = replace(prob, body=body, meas=meas, weight=weight)
     valid_p = (np.zeros(n_f, dtype=bool) if ref_valid is None or ref_com is None
                else np.asarray(ref_valid, dtype=bool))
-    amat = path_matrix(prob)
-    mu = prob.masses / prob.total_mass
-    a_tilde = amat - (mu @ amat)[None, :]
-    deg = coupled_degenerate(prob)
-    roll_rows, roll_w = roll_axes(prob)
-    frozen = frozen_segments(prob, deg, roll_rows)
+    prob, amat, a_tilde, deg, roll_rows, roll_w, frozen = stage1_setup(prob)
     its_max = [0]
 
     def solve(rows: np.ndarray, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -261,6 +252,26 @@ def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
     undetermined = (deg & (prob.roll_ref[None, :] < 0) & no_markers) | frozen
     return Exact1Result(q=q, r=r, iterations=its_max[0], undetermined=undetermined,
                         reseeded=n_fixed, roll_prior=roll_rows)
+
+
+def stage1_setup(prob: Problem):
+    """What every stage-1 solve of a problem shares (computed once, kept in ``prob.cache``):
+    the problem with the configuration's joint centres observed like markers (one per joint),
+    the path matrix A and Ã = A − 1 μᵀA, the coupled degeneracy, the roll prior's rows and
+    vectors, and the frozen segments."""
+    if "stage1_setup" not in prob.cache:
+        obs = prob
+        if prob.joint_meas is not None:
+            body, meas, weight = segment_points(prob, both_sides=False)
+            obs = replace(prob, body=body, meas=meas, weight=weight, cache={})
+        amat = path_matrix(obs)
+        mu = obs.masses / obs.total_mass
+        a_tilde = amat - (mu @ amat)[None, :]
+        deg = coupled_degenerate(obs)
+        roll_rows, roll_w = roll_axes(obs)
+        frozen = frozen_segments(obs, deg, roll_rows)
+        prob.cache["stage1_setup"] = (obs, amat, a_tilde, deg, roll_rows, roll_w, frozen)
+    return prob.cache["stage1_setup"]
 
 
 def frozen_segments(prob: Problem, deg: np.ndarray, roll_rows: np.ndarray) -> np.ndarray:
@@ -398,7 +409,12 @@ def follow_motion(q: np.ndarray, cost: np.ndarray, solve) -> tuple[np.ndarray, i
 
 
 def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max_iter, tol,
-                  newton: bool = True, frozen: np.ndarray | None = None):
+                  newton: bool = True, frozen: np.ndarray | None = None,
+                  assemble_only: bool = False):
+    """Exact stage 1 by Gauss-Newton on frames (the numpy reference; see the module docstring):
+    q, the largest iteration count, the final cost per frame. With ``assemble_only``: the cost
+    (F,), the Gauss-Newton matrix (F, n, n) (n = 3S with the CM reference, 3S + 3 with the root
+    translation free, last) and gradient (F, n) at q, without iterating."""
     n_s = prob.n_segments
     n_j = len(prob.parent)
     free_t = ref is None
@@ -498,6 +514,8 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max
             g[:, s] += (wr * e)[:, None] * js
             g[:, ref_s] -= (wr * e)[:, None] * js
         hm = h.reshape(-1, n, n)
+        if assemble_only:  # the Gauss-Newton normal equations at q (fit.smooth uses them)
+            return cost, hm, g.reshape(-1, n)
         diag = np.abs(np.einsum("fii->fi", hm))
         base = DAMPING * diag + 1e-12 * diag.mean(axis=1, keepdims=True) + 1e-30
         # Levenberg-Marquardt safeguard: a step must lower the cost, else the damping grows

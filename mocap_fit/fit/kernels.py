@@ -22,6 +22,8 @@ lab-frame increments R <- exp([δ]×) R).
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numba import njit
 
@@ -234,6 +236,190 @@ def _sym_outer_add(h, u, v, scale):
 
 
 @njit(cache=True)
+def _constraint_vectors(lp, lc, mu, pj, path_seg, path_len, mvec):
+    """m_s with M_s = [m_s]× = ∂(Σ μ_k r_k)/∂δ_s: the CM constraint's block for segment s."""
+    n_s = mvec.shape[0]
+    for s in range(n_s):
+        for a in range(3):
+            mvec[s, a] = 0.0
+    for k in range(n_s):
+        npath = path_len[k]
+        for d in range(npath):
+            seg = path_seg[k, d]
+            vsum0 = 0.0
+            vsum1 = 0.0
+            vsum2 = 0.0
+            if d < npath - 1:
+                jin = pj[seg]
+                vsum0 += lc[jin, 0]
+                vsum1 += lc[jin, 1]
+                vsum2 += lc[jin, 2]
+            if d >= 1:
+                jout = pj[path_seg[k, d - 1]]
+                vsum0 -= lp[jout, 0]
+                vsum1 -= lp[jout, 1]
+                vsum2 -= lp[jout, 2]
+            mvec[seg, 0] += mu[k] * vsum0
+            mvec[seg, 1] += mu[k] * vsum1
+            mvec[seg, 2] += mu[k] * vsum2
+
+
+@njit(cache=True)
+def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj, path_seg,
+              path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt, cmat, cxr, cvec,
+              evec, cs, vv, blk, rho, ey, js):
+    """Stage 1's Gauss-Newton matrix h (tree blocks, the root translation last) and gradient g
+    of frame f from its evaluation (c, res, R, lp, lc), with Newton's second-order terms where
+    ``newton`` and it > 2 (see :func:`gauss_newton`)."""
+    n_s = nmk.shape[0]
+    n_j = parent.shape[0]
+    h[:] = 0.0
+    g[:] = 0.0
+    for k in range(n_s):
+        wk = 0.0
+        cs0 = 0.0
+        cs1 = 0.0
+        cs2 = 0.0
+        cmat[:] = 0.0
+        cxr[:] = 0.0
+        for a in range(3):
+            sr[k, a] = 0.0
+            for bb in range(3):
+                crt[k, a, bb] = 0.0
+        for m in range(nmk[k]):
+            w = wgt[f, k, m]
+            if w > 0:
+                wk += w
+                c0, c1, c2 = c[k, m, 0], c[k, m, 1], c[k, m, 2]
+                e0, e1, e2 = res[k, m, 0], res[k, m, 1], res[k, m, 2]
+                cs0 += w * c0
+                cs1 += w * c1
+                cs2 += w * c2
+                sr[k, 0] += w * e0
+                sr[k, 1] += w * e1
+                sr[k, 2] += w * e2
+                cvec[0], cvec[1], cvec[2] = c0, c1, c2
+                evec[0], evec[1], evec[2] = e0, e1, e2
+                for a in range(3):
+                    for bb in range(3):
+                        cmat[a, bb] += w * cvec[a] * cvec[bb]
+                        crt[k, a, bb] += w * cvec[a] * evec[bb]
+                cxr[0] += w * (c1 * e2 - c2 * e1)
+                cxr[1] += w * (c2 * e0 - c0 * e2)
+                cxr[2] += w * (c0 * e1 - c1 * e0)
+        if wk == 0.0:
+            continue
+        cs[0], cs[1], cs[2] = cs0, cs1, cs2
+        trc = cmat[0, 0] + cmat[1, 1] + cmat[2, 2]
+        npath = path_len[k]
+        for d in range(npath):
+            seg = path_seg[k, d]
+            for a in range(3):
+                vv[d, a] = 0.0
+            if d < npath - 1:
+                jin = pj[seg]
+                for a in range(3):
+                    vv[d, a] += lc[jin, a]
+            if d >= 1:
+                jout = pj[path_seg[k, d - 1]]
+                for a in range(3):
+                    vv[d, a] -= lp[jout, a]
+        pt = pos[n_s]
+        for d1 in range(npath):
+            s1 = path_seg[k, d1]
+            p1 = pos[s1]
+            va = vv[d1]
+            # gradient: −v × Σwρ (+ Σ w c × ρ on the segment itself)
+            g[p1, 0] -= va[1] * sr[k, 2] - va[2] * sr[k, 1]
+            g[p1, 1] -= va[2] * sr[k, 0] - va[0] * sr[k, 2]
+            g[p1, 2] -= va[0] * sr[k, 1] - va[1] * sr[k, 0]
+            if d1 == 0:
+                for a in range(3):
+                    g[p1, a] += cxr[a]
+            # block (s1, t): −W [v]× (+ [Σ w c]× on the segment itself)
+            blk[:] = 0.0
+            _skew_add(blk, va, -wk)
+            if d1 == 0:
+                _skew_add(blk, cs, 1.0)
+            _add_sym_block(h, p1, pt, blk)
+            for d2 in range(d1 + 1):
+                s2 = path_seg[k, d2]
+                p2 = pos[s2]
+                vb = vv[d2]
+                # Σ w J_aᵀ J_b, J = [v]× − δ(own) [c]×, with [x]×ᵀ[y]× = (x·y)I − y xᵀ
+                dab = va[0] * vb[0] + va[1] * vb[1] + va[2] * vb[2]
+                for a in range(3):
+                    for bb in range(3):
+                        blk[a, bb] = -wk * vb[a] * va[bb]
+                    blk[a, a] += wk * dab
+                if d2 == 0:
+                    dac = va[0] * cs[0] + va[1] * cs[1] + va[2] * cs[2]
+                    for a in range(3):
+                        for bb in range(3):
+                            blk[a, bb] += cs[a] * va[bb]
+                        blk[a, a] -= dac
+                if d1 == 0:
+                    dcb = cs[0] * vb[0] + cs[1] * vb[1] + cs[2] * vb[2]
+                    for a in range(3):
+                        for bb in range(3):
+                            blk[a, bb] += vb[a] * cs[bb]
+                        blk[a, a] -= dcb
+                if d1 == 0 and d2 == 0:
+                    for a in range(3):
+                        for bb in range(3):
+                            blk[a, bb] -= cmat[a, bb]
+                        blk[a, a] += trc
+                _add_sym_block(h, p1, p2, blk)  # block (s1, s2) and its transpose
+        for a in range(3):
+            h[pt, pt, a, a] += wk
+            g[pt, a] += sr[k, a]
+    if newton and it > 2:
+        for k in range(n_s):
+            if not roll_rows[f, k]:
+                pk = pos[k]
+                trr = crt[k, 0, 0] + crt[k, 1, 1] + crt[k, 2, 2]
+                for a in range(3):
+                    for bb in range(3):
+                        h[pk, pk, a, bb] += 0.5 * (crt[k, a, bb] + crt[k, bb, a])
+                    h[pk, pk, a, a] -= trr
+        for j in range(n_j):
+            for a in range(3):
+                rho[a] = 0.0
+            for k in range(n_s):
+                ak = amat[k, j]
+                if ak != 0.0:
+                    for a in range(3):
+                        rho[a] += ak * sr[k, a]
+            sp, sc = parent[j], child[j]
+            if not roll_rows[f, sp]:
+                _sym_outer_add(h[pos[sp], pos[sp]], lp[j], rho, 1.0)
+            if not roll_rows[f, sc]:
+                _sym_outer_add(h[pos[sc], pos[sc]], lc[j], rho, -1.0)
+    for s in range(n_s):
+        rf = roll_ref[s]
+        if rf >= 0 and roll_rows[f, s]:
+            wr = prior_w[f, s]
+            for a in range(3):
+                cvec[a] = (R[s, a, 0] * roll_w[f, s, 0] + R[s, a, 1] * roll_w[f, s, 1]
+                         + R[s, a, 2] * roll_w[f, s, 2])
+                ey[a] = R[rf, a, 1]
+            e = cvec[0] * ey[0] + cvec[1] * ey[1] + cvec[2] * ey[2]
+            js[0] = cvec[1] * ey[2] - cvec[2] * ey[1]
+            js[1] = cvec[2] * ey[0] - cvec[0] * ey[2]
+            js[2] = cvec[0] * ey[1] - cvec[1] * ey[0]
+            ps, pr = pos[s], pos[rf]
+            for a in range(3):
+                for bb in range(3):
+                    jj = wr * js[a] * js[bb]
+                    h[ps, ps, a, bb] += jj
+                    h[pr, pr, a, bb] += jj
+                    h[ps, pr, a, bb] -= jj
+                    h[pr, ps, a, bb] -= jj
+                g[ps, a] += wr * e * js[a]
+                g[pr, a] -= wr * e * js[a]
+
+
+@njit(cache=True)
 def gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpar, lchd, jorder,
                  root, pj, path_seg, path_len, mu, roll_ref, roll_rows, roll_w, prior_w, pos,
                  col_ptr, col_idx, max_iter, tol, newton, damping, frozen, rows):
@@ -303,179 +489,14 @@ def gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpa
                 cost = _evaluate(q, meas[f], wgt[f], body, nmk, ref[f], free_t, parent, child,
                                  lpar, lchd, jorder, root, mu, roll_ref, roll_rows[f], roll_w[f],
                                  prior_w[f], R, lp, lc, r, c, res)
-            h[:] = 0.0
-            g[:] = 0.0
-            wtot = 0.0
-            for k in range(n_s):
-                wk = 0.0
-                cs0 = 0.0
-                cs1 = 0.0
-                cs2 = 0.0
-                cmat[:] = 0.0
-                cxr[:] = 0.0
-                for a in range(3):
-                    sr[k, a] = 0.0
-                    for bb in range(3):
-                        crt[k, a, bb] = 0.0
-                for m in range(nmk[k]):
-                    w = wgt[f, k, m]
-                    if w > 0:
-                        wk += w
-                        c0, c1, c2 = c[k, m, 0], c[k, m, 1], c[k, m, 2]
-                        e0, e1, e2 = res[k, m, 0], res[k, m, 1], res[k, m, 2]
-                        cs0 += w * c0
-                        cs1 += w * c1
-                        cs2 += w * c2
-                        sr[k, 0] += w * e0
-                        sr[k, 1] += w * e1
-                        sr[k, 2] += w * e2
-                        cvec[0], cvec[1], cvec[2] = c0, c1, c2
-                        evec[0], evec[1], evec[2] = e0, e1, e2
-                        for a in range(3):
-                            for bb in range(3):
-                                cmat[a, bb] += w * cvec[a] * cvec[bb]
-                                crt[k, a, bb] += w * cvec[a] * evec[bb]
-                        cxr[0] += w * (c1 * e2 - c2 * e1)
-                        cxr[1] += w * (c2 * e0 - c0 * e2)
-                        cxr[2] += w * (c0 * e1 - c1 * e0)
-                wtot += wk
-                if wk == 0.0:
-                    continue
-                cs[0], cs[1], cs[2] = cs0, cs1, cs2
-                trc = cmat[0, 0] + cmat[1, 1] + cmat[2, 2]
-                npath = path_len[k]
-                for d in range(npath):
-                    seg = path_seg[k, d]
-                    for a in range(3):
-                        vv[d, a] = 0.0
-                    if d < npath - 1:
-                        jin = pj[seg]
-                        for a in range(3):
-                            vv[d, a] += lc[jin, a]
-                    if d >= 1:
-                        jout = pj[path_seg[k, d - 1]]
-                        for a in range(3):
-                            vv[d, a] -= lp[jout, a]
-                pt = pos[n_s]
-                for d1 in range(npath):
-                    s1 = path_seg[k, d1]
-                    p1 = pos[s1]
-                    va = vv[d1]
-                    # gradient: −v × Σwρ (+ Σ w c × ρ on the segment itself)
-                    g[p1, 0] -= va[1] * sr[k, 2] - va[2] * sr[k, 1]
-                    g[p1, 1] -= va[2] * sr[k, 0] - va[0] * sr[k, 2]
-                    g[p1, 2] -= va[0] * sr[k, 1] - va[1] * sr[k, 0]
-                    if d1 == 0:
-                        for a in range(3):
-                            g[p1, a] += cxr[a]
-                    # block (s1, t): −W [v]× (+ [Σ w c]× on the segment itself)
-                    blk[:] = 0.0
-                    _skew_add(blk, va, -wk)
-                    if d1 == 0:
-                        _skew_add(blk, cs, 1.0)
-                    _add_sym_block(h, p1, pt, blk)
-                    for d2 in range(d1 + 1):
-                        s2 = path_seg[k, d2]
-                        p2 = pos[s2]
-                        vb = vv[d2]
-                        # Σ w J_aᵀ J_b, J = [v]× − δ(own) [c]×, with [x]×ᵀ[y]× = (x·y)I − y xᵀ
-                        dab = va[0] * vb[0] + va[1] * vb[1] + va[2] * vb[2]
-                        for a in range(3):
-                            for bb in range(3):
-                                blk[a, bb] = -wk * vb[a] * va[bb]
-                            blk[a, a] += wk * dab
-                        if d2 == 0:
-                            dac = va[0] * cs[0] + va[1] * cs[1] + va[2] * cs[2]
-                            for a in range(3):
-                                for bb in range(3):
-                                    blk[a, bb] += cs[a] * va[bb]
-                                blk[a, a] -= dac
-                        if d1 == 0:
-                            dcb = cs[0] * vb[0] + cs[1] * vb[1] + cs[2] * vb[2]
-                            for a in range(3):
-                                for bb in range(3):
-                                    blk[a, bb] += vb[a] * cs[bb]
-                                blk[a, a] -= dcb
-                        if d1 == 0 and d2 == 0:
-                            for a in range(3):
-                                for bb in range(3):
-                                    blk[a, bb] -= cmat[a, bb]
-                                blk[a, a] += trc
-                        _add_sym_block(h, p1, p2, blk)  # block (s1, s2) and its transpose
-                for a in range(3):
-                    h[pt, pt, a, a] += wk
-                    g[pt, a] += sr[k, a]
-            if newton and it > 2:
-                for k in range(n_s):
-                    if not roll_rows[f, k]:
-                        pk = pos[k]
-                        trr = crt[k, 0, 0] + crt[k, 1, 1] + crt[k, 2, 2]
-                        for a in range(3):
-                            for bb in range(3):
-                                h[pk, pk, a, bb] += 0.5 * (crt[k, a, bb] + crt[k, bb, a])
-                            h[pk, pk, a, a] -= trr
-                for j in range(n_j):
-                    for a in range(3):
-                        rho[a] = 0.0
-                    for k in range(n_s):
-                        ak = amat[k, j]
-                        if ak != 0.0:
-                            for a in range(3):
-                                rho[a] += ak * sr[k, a]
-                    sp, sc = parent[j], child[j]
-                    if not roll_rows[f, sp]:
-                        _sym_outer_add(h[pos[sp], pos[sp]], lp[j], rho, 1.0)
-                    if not roll_rows[f, sc]:
-                        _sym_outer_add(h[pos[sc], pos[sc]], lc[j], rho, -1.0)
-            for s in range(n_s):
-                rf = roll_ref[s]
-                if rf >= 0 and roll_rows[f, s]:
-                    wr = prior_w[f, s]
-                    for a in range(3):
-                        cvec[a] = (R[s, a, 0] * roll_w[f, s, 0] + R[s, a, 1] * roll_w[f, s, 1]
-                                 + R[s, a, 2] * roll_w[f, s, 2])
-                        ey[a] = R[rf, a, 1]
-                    e = cvec[0] * ey[0] + cvec[1] * ey[1] + cvec[2] * ey[2]
-                    js[0] = cvec[1] * ey[2] - cvec[2] * ey[1]
-                    js[1] = cvec[2] * ey[0] - cvec[0] * ey[2]
-                    js[2] = cvec[0] * ey[1] - cvec[1] * ey[0]
-                    ps, pr = pos[s], pos[rf]
-                    for a in range(3):
-                        for bb in range(3):
-                            jj = wr * js[a] * js[bb]
-                            h[ps, ps, a, bb] += jj
-                            h[pr, pr, a, bb] += jj
-                            h[ps, pr, a, bb] -= jj
-                            h[pr, ps, a, bb] -= jj
-                        g[ps, a] += wr * e * js[a]
-                        g[pr, a] -= wr * e * js[a]
+            _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj,
+                      path_seg, path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt,
+                      cmat, cxr, cvec, evec, cs, vv, blk, rho, ey, js)
             # Marquardt damping on the diagonal of the matrix the reference solves: the full one
             # with the root free, the reduced Zᵀ H Z under the CM reference
             pt = pos[n_s]
             if not free_t:
-                for s in range(n_s):
-                    for a in range(3):
-                        mvec[s, a] = 0.0
-                for k in range(n_s):
-                    npath = path_len[k]
-                    for d in range(npath):
-                        seg = path_seg[k, d]
-                        vsum0 = 0.0
-                        vsum1 = 0.0
-                        vsum2 = 0.0
-                        if d < npath - 1:
-                            jin = pj[seg]
-                            vsum0 += lc[jin, 0]
-                            vsum1 += lc[jin, 1]
-                            vsum2 += lc[jin, 2]
-                        if d >= 1:
-                            jout = pj[path_seg[k, d - 1]]
-                            vsum0 -= lp[jout, 0]
-                            vsum1 -= lp[jout, 1]
-                            vsum2 -= lp[jout, 2]
-                        mvec[seg, 0] += mu[k] * vsum0
-                        mvec[seg, 1] += mu[k] * vsum1
-                        mvec[seg, 2] += mu[k] * vsum2
+                _constraint_vectors(lp, lc, mu, pj, path_seg, path_len, mvec)
                 ndiag = 3 * n_s
                 for s in range(n_s):
                     ps = pos[s]
@@ -642,6 +663,19 @@ def gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpa
 
 
 def tree_layout(parent: np.ndarray, child: np.ndarray, n_s: int, roll_ref: np.ndarray) -> dict:
+    """:func:`_tree_layout`, computed once per tree (its arrays are shared: do not modify)."""
+    return _tree_layout_cached(tuple(int(p) for p in parent), tuple(int(c) for c in child),
+                               int(n_s), tuple(int(r) for r in roll_ref))
+
+
+@functools.lru_cache(maxsize=32)
+def _tree_layout_cached(parent: tuple, child: tuple, n_s: int, roll_ref: tuple) -> dict:
+    # (not made read-only: numba would compile a second signature for read-only arrays)
+    return _tree_layout(np.array(parent, dtype=np.int64), np.array(child, dtype=np.int64), n_s,
+                        np.array(roll_ref, dtype=np.int64))
+
+
+def _tree_layout(parent: np.ndarray, child: np.ndarray, n_s: int, roll_ref: np.ndarray) -> dict:
     """The arrays :func:`gauss_newton` needs about the tree: joints in topological order, the
     root, each segment's parent joint, its path to the root, and the block pattern of the
     normal matrix (ancestor pairs, roll-prior pairs, the root translation coupled to all) with
@@ -1178,3 +1212,139 @@ def determination(R, r, body, wgt, member, pivot_joint, parent, lpar):
             lo = min(h[0, 0], min(h[1, 1], h[2, 2]))
             out[f, k] = lo if (np.isfinite(lo) and lo > 0.0) else 0.0
     return out
+
+
+# ------------------------------------------------------------------------------------------------
+# the smoother's blocks (fit.smooth): each frame's reduced normal equations, and the banded matrix
+
+
+@njit(cache=True)
+def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpar, lchd,
+                     jorder, root, pj, path_seg, path_len, mu, roll_ref, roll_rows, roll_w,
+                     prior_w, pos, rows, with_eq):
+    """Per frame ``rows[i]`` at orientations q[i]: the marker (and roll-prior) cost, and, with
+    ``with_eq``, stage 1's Gauss-Newton matrix and gradient reduced to the 3S orientation
+    increments, in segment order (n = 3S): under the CM reference through the constraint's null
+    space Z = [I; −M], with the root free by eliminating its translation."""
+    n_f, n_s = q.shape[0], q.shape[1]
+    n_j = parent.shape[0]
+    k_max = body.shape[1]
+    nb = n_s + 1
+    n = 3 * n_s
+    cost = np.zeros(n_f)
+    hred = np.zeros((n_f if with_eq else 0, n, n))
+    gred = np.zeros((n_f if with_eq else 0, n))
+    R = np.empty((n_s, 3, 3))
+    lp = np.empty((n_j, 3))
+    lc = np.empty((n_j, 3))
+    r = np.empty((n_s, 3))
+    c = np.zeros((n_s, k_max, 3))
+    res = np.zeros((n_s, k_max, 3))
+    h = np.zeros((nb, nb, 3, 3))
+    g = np.zeros((nb, 3))
+    sr = np.zeros((n_s, 3))
+    crt = np.zeros((n_s, 3, 3))
+    vv = np.zeros((path_seg.shape[1], 3))
+    mvec = np.zeros((n_s, 3))
+    rho = np.zeros(3)
+    ey = np.zeros(3)
+    cmat = np.zeros((3, 3))
+    cxr = np.zeros(3)
+    cvec = np.zeros(3)
+    evec = np.zeros(3)
+    cs = np.zeros(3)
+    blk = np.zeros((3, 3))
+    js = np.zeros(3)
+    mt = np.zeros((n_s, 3, 3))  # Z's lower blocks: −M_s for the CM reference, −H_tt⁻¹ H_ts free
+    htt_inv = np.zeros((3, 3))
+    wq = np.zeros((n_s, 3, 3))
+    for i in range(n_f):
+        f = rows[i]
+        cost[i] = _evaluate(q[i], meas[f], wgt[f], body, nmk, ref[f], free_t, parent, child, lpar,
+                            lchd, jorder, root, mu, roll_ref, roll_rows[f], roll_w[f], prior_w[f],
+                            R, lp, lc, r, c, res)
+        if not with_eq:
+            continue
+        _assemble(f, 1, False, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj, path_seg,
+                  path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt, cmat, cxr,
+                  cvec, evec, cs, vv, blk, rho, ey, js)
+        pt = pos[n_s]
+        if free_t:
+            _inv3(h[pt, pt], htt_inv)
+            for s in range(n_s):
+                ps = pos[s]
+                for a in range(3):
+                    for b in range(3):
+                        mt[s, a, b] = -(htt_inv[a, 0] * h[pt, ps, 0, b] + htt_inv[a, 1]
+                                        * h[pt, ps, 1, b] + htt_inv[a, 2] * h[pt, ps, 2, b])
+        else:
+            _constraint_vectors(lp, lc, mu, pj, path_seg, path_len, mvec)
+            for s in range(n_s):
+                _skew_set(mvec[s], mt[s], -1.0)
+        # reduced blocks (s, s2): h_ss2 + h_st T_s2 + T_sᵀ (h_ts2 + h_tt T_s2), T = mt
+        for s2 in range(n_s):
+            p2 = pos[s2]
+            for a in range(3):
+                for b in range(3):
+                    wq[s2, a, b] = h[pt, p2, a, b] + (h[pt, pt, a, 0] * mt[s2, 0, b]
+                                                      + h[pt, pt, a, 1] * mt[s2, 1, b]
+                                                      + h[pt, pt, a, 2] * mt[s2, 2, b])
+        for s in range(n_s):
+            ps = pos[s]
+            for s2 in range(s, n_s):
+                p2 = pos[s2]
+                for a in range(3):
+                    for b in range(3):
+                        v = (h[ps, p2, a, b] + h[ps, pt, a, 0] * mt[s2, 0, b]
+                             + h[ps, pt, a, 1] * mt[s2, 1, b] + h[ps, pt, a, 2] * mt[s2, 2, b]
+                             + mt[s, 0, a] * wq[s2, 0, b] + mt[s, 1, a] * wq[s2, 1, b]
+                             + mt[s, 2, a] * wq[s2, 2, b])
+                        hred[i, 3 * s + a, 3 * s2 + b] = v
+                        hred[i, 3 * s2 + b, 3 * s + a] = v
+            for a in range(3):
+                v = g[ps, a]
+                for k in range(3):
+                    v += mt[s, k, a] * g[pt, k]
+                gred[i, 3 * s + a] = v
+    return cost, hred, gred
+
+
+@njit(cache=True)
+def banded_normal(hred, p00, p01, p02, mu_lm):
+    """The smoother's normal matrix in LAPACK's upper banded storage (u + 1, F·n), u = 2n + 2:
+    the frames' reduced marker blocks hred (F, n, n) plus the roughness blocks of each segment on
+    the diagonal (p00), one frame apart (p01) and two apart (p02), (·, S, 3, 3); Marquardt
+    damping mu_lm |diag| (+ 1e-12 of its mean) on the diagonal."""
+    n_f, n = hred.shape[0], hred.shape[1]
+    n_s = n // 3
+    u = 2 * n + 2
+    ab = np.zeros((u + 1, n_f * n))
+    tot = 0.0
+    for t in range(n_f):
+        for i in range(n):
+            for j in range(i, n):
+                ab[u + i - j, t * n + j] = hred[t, i, j]
+        for s in range(n_s):
+            for a in range(3):
+                for b in range(a, 3):
+                    ab[u + a - b, t * n + 3 * s + b] += p00[t, s, a, b]
+        for i in range(n):
+            tot += abs(ab[u, t * n + i])
+    floor = 1e-12 * tot / (n_f * n) + 1e-30
+    for k in range(n_f * n):
+        ab[u, k] += mu_lm * abs(ab[u, k]) + floor
+    for t in range(n_f - 1):
+        for s in range(n_s):
+            for a in range(3):
+                for b in range(3):
+                    r_ = t * n + 3 * s + a
+                    c_ = (t + 1) * n + 3 * s + b
+                    ab[u + r_ - c_, c_] += p01[t, s, a, b]
+    for t in range(n_f - 2):
+        for s in range(n_s):
+            for a in range(3):
+                for b in range(3):
+                    r_ = t * n + 3 * s + a
+                    c_ = (t + 2) * n + 3 * s + b
+                    ab[u + r_ - c_, c_] += p02[t, s, a, b]
+    return ab

@@ -11,7 +11,7 @@ locating a segment whose markers alone cannot); NaN where a rule's inputs are ab
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,6 +41,8 @@ class Problem:
     unused_markers: list[str]
     missing_markers: list[str]  # model markers the trial does not have
     joint_meas: np.ndarray | None = None  # (F, J, 3) rule-based joint centres, NaN if unknown
+    # set-up derived from the arrays above and reused by the solvers (never the results)
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def n_frames(self) -> int:

@@ -9,6 +9,7 @@ first and last half windows, the derivative of the polynomial through the first 
 
 from __future__ import annotations
 
+import functools
 from math import factorial
 
 import numpy as np
@@ -20,6 +21,27 @@ def _poly_pinv(window: int, order: int) -> np.ndarray:
     return np.linalg.pinv(np.vander(x, order + 1, increasing=True))
 
 
+@functools.lru_cache(maxsize=64)
+def _weights(window: int, order: int, deriv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The filter's weights for unit sample spacing: the centre (window,), the first half
+    window's rows (half, window) and the last half window's (half, window)."""
+    half = window // 2
+    pinv = _poly_pinv(window, order)  # coefficients a_p of sum a_p t^p, t = 0..window-1
+
+    # derivative of order `deriv` at position t: sum_p a_p p!/(p-deriv)! t^(p-deriv)
+    def weights(t: np.ndarray) -> np.ndarray:  # (len(t), window)
+        w = np.zeros((len(t), window))
+        for p in range(deriv, order + 1):
+            w += np.outer(factorial(p) / factorial(p - deriv) * t ** (p - deriv), pinv[p])
+        return w
+
+    out = (weights(np.array([float(half)]))[0], weights(np.arange(half, dtype=float)),
+           weights(np.arange(window - half, window, dtype=float)))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
 def savgol(x: np.ndarray, window: int, order: int, deriv: int = 0, delta: float = 1.0
            ) -> np.ndarray:
     """Savitzky–Golay filter of ``x`` (F, ...) along axis 0; ``window`` odd, ≤ F, > order."""
@@ -28,20 +50,12 @@ def savgol(x: np.ndarray, window: int, order: int, deriv: int = 0, delta: float 
     if window % 2 != 1 or window > n or order >= window:
         raise ValueError("window must be odd, at most the length, and above the order")
     half = window // 2
-    pinv = _poly_pinv(window, order)  # coefficients a_p of sum a_p t^p, t = 0..window-1
-    # derivative of order `deriv` at position t: sum_p a_p p!/(p-deriv)! t^(p-deriv)
-    def weights(t: np.ndarray) -> np.ndarray:  # (len(t), window)
-        w = np.zeros((len(t), window))
-        for p in range(deriv, order + 1):
-            w += np.outer(factorial(p) / factorial(p - deriv) * t ** (p - deriv), pinv[p])
-        return w / delta**deriv
-
+    centre, lo, hi = _weights(int(window), int(order), int(deriv))
+    scale = 1.0 / delta**deriv
     flat = x.reshape(n, -1)
     out = np.empty_like(flat)
-    centre = weights(np.array([float(half)]))[0]
     windows = np.lib.stride_tricks.sliding_window_view(flat, window, axis=0)  # (n-w+1, m, w)
-    out[half:n - half] = windows @ centre
-    edge = weights(np.arange(half, dtype=float))  # (half, window)
-    out[:half] = edge @ flat[:window]
-    out[n - half:] = weights(np.arange(window - half, window, dtype=float)) @ flat[n - window:]
+    out[half:n - half] = windows @ (centre * scale)
+    out[:half] = (lo * scale) @ flat[:window]
+    out[n - half:] = (hi * scale) @ flat[n - window:]
     return out.reshape(x.shape)

@@ -75,10 +75,22 @@ def differentiate(q: np.ndarray, r: np.ndarray, rate: float, window: int | None 
     qd = np.full(q.shape, np.nan)
     qs = np.full(q.shape, np.nan)
     v = np.full(r.shape, np.nan)
-    for s in range(q.shape[1]):  # per segment: each has its own missing stretches
-        qd[:, s] = _savgol_runs(qc[:, s], window, dt, 1)
-        qs[:, s] = _savgol_runs(qc[:, s], window, dt, 0)
-        v[:, s] = _savgol_runs(r[:, s], window, dt, 1)
+    # per segment, each with its own missing stretches; segments with the same stretches (most
+    # often: none) are filtered together
+    okq = np.isfinite(qc).all(axis=-1)  # (F, S)
+    okr = np.isfinite(r).all(axis=-1)
+    groups: dict[tuple[bytes, bytes], list[int]] = {}
+    for s in range(q.shape[1]):
+        groups.setdefault((okq[:, s].tobytes(), okr[:, s].tobytes()), []).append(s)
+    for (kq, kr), segs in groups.items():
+        if kq == kr:
+            both = np.concatenate([qc[:, segs], r[:, segs]], axis=-1)  # (F, n, 7)
+            d1 = _savgol_runs(both, window, dt, 1)
+            qd[:, segs], v[:, segs] = d1[..., :4], d1[..., 4:]
+        else:
+            qd[:, segs] = _savgol_runs(qc[:, segs], window, dt, 1)
+            v[:, segs] = _savgol_runs(r[:, segs], window, dt, 1)
+        qs[:, segs] = _savgol_runs(qc[:, segs], window, dt, 0)
     qs = qs / np.linalg.norm(qs, axis=-1, keepdims=True)
     w = 2.0 * quat_mul(qd, quat_conj(qs))[..., :3]
     return w, v

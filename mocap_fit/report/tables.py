@@ -16,7 +16,8 @@ on, the same columns and values), both through pyarrow. :func:`mocap_fit.load_re
   over time (:mod:`mocap_fit.report.opensim`)
 - ``determination.csv``: frame,time,segment,determination_m2,roll_from_reference,determined
   (λ_min of the segment's block of the stage-1 normal equations, m²; see
-  :mod:`mocap_fit.fit.determination`)
+  :mod:`mocap_fit.fit.determination`), and with ``--smooth`` orientation_sd_deg (the
+  smoother's posterior SD of the orientation, marginal per segment: :mod:`mocap_fit.fit.smooth`)
 
 - ``angles.csv``: frame,time,joint,flexion_deg,adduction_deg,internal_rotation_deg (ISB joint
   coordinate systems, Plug-in Gait signs; the shoulder's columns hold ISB's Y-X-Y angles: see
@@ -131,8 +132,11 @@ def determination_frame(res) -> Columns:
     cols = {"determination_m2": res.determination,
             "roll_from_reference": res.roll_prior.astype(int),
             "determined": res.determined().astype(int)}
-    return _long(res.frames, res.time, res.problem.names, "segment", cols,
-                 DETERMINATION_COLUMNS)
+    order = list(DETERMINATION_COLUMNS)
+    if getattr(res, "orientation_sd", None) is not None:  # --smooth: the posterior SD
+        cols["orientation_sd_deg"] = np.degrees(res.orientation_sd)
+        order.append("orientation_sd_deg")
+    return _long(res.frames, res.time, res.problem.names, "segment", cols, order)
 
 
 FORMATS = ("csv", "parquet")

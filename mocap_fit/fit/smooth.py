@@ -1,0 +1,508 @@
+"""A trajectory smoother on the exact constraint manifold (``--smooth none|auto|F``, issue 17).
+
+The exact stage 1 fits every frame on its own. The smoother fits the whole trial at once, in the
+same chain parametrisation: the unknowns are the segment orientations of every frame, every CM
+follows from them through the joints (so Δr_ij = 0 by construction), and where the CM reference
+applies P = 0 eliminates the root translation, as in stage 1. It minimises
+
+    Σ_t ½ Σ_s X_s |r_k + R_k a_s − b_s|²(t)  +  ½ Σ_i λ_i Σ_t |a_i(t) − a_i(t − 1)|²,
+    a_i(t) = log(R_i(t + 1) R_i(t)ᵀ)   (lab-frame rotation vector from frame t to t + 1)
+
+the marker residuals (and the stage-1 roll prior) plus a roughness penalty on the second
+differences of each orientation in the tangent space: the MAP estimate under a random-
+acceleration prior, the family of Rauch-Tung-Striebel smoothers and of Reinsch/Whittaker splines.
+
+Solution. Gauss-Newton with lab-frame increments R_i(t) <- exp([δ_i(t)]×) R_i(t) over all frames
+at once. A frame's marker block is stage 1's normal matrix reduced to the 3S orientation
+increments: under the CM reference through the null space of the constraint, with the root free
+by eliminating its translation. The roughness term couples a segment's increments at t − 1, t and
+t + 1 through the exact Jacobians of the logarithm:
+
+    ∂a/∂δ(t + 1) = J_l⁻¹(a),   ∂a/∂δ(t) = −J_r⁻¹(a)
+
+The normal equations are therefore block-banded over frames, with a bandwidth of two frames. They
+are solved by a banded Cholesky factorisation (LAPACK's, through scipy) in O(frames), with
+Levenberg-Marquardt damping. The per-frame solution of stage 1 is the starting point.
+
+The cut-off F. For one scalar series observed with information h, the penalty λ gives the
+zero-phase gain
+
+    G(f) = 1 / (1 + λ (2 sin(π f / f_s))⁴ / h),   λ = h (2 sin(π F / f_s))⁻⁴
+
+so that G(F) = ½. This is the gain of a second-order Butterworth filter run forwards and
+backwards (|H|² = 1 / (1 + (tan(π f / f_s) / tan(π F / f_s))⁴)), which is also ½ at F. Below
+f_s / 4 the two gains agree to 0.015 for F ≤ f_s / 16 and to 0.06 for F ≤ f_s / 8: sin against
+tan, so the smoother's stop band falls off a little more slowly (``tests/test_smooth.py``).
+Segment i takes λ_i from the information h_i of its per-frame estimate: 3 / trace of its 3 x 3
+block of the inverse of the frame's reduced normal matrix (the other segments free), the median
+over frames, in m². ``auto`` chooses F_i for each segment by generalised
+cross-validation of that scalar smoother on the per-frame solution's orientation increments,
+using the circulant approximation of the smoother matrix.
+
+Velocities. ω follows from the smoothed trajectory without a differentiating filter: the central
+mean of the increments on either side of a frame, ω(t) = (a(t − 1) + a(t)) / (2 Δt), and
+one-sided at the ends. The CM velocities are the central differences of the chained CMs.
+Stage 2 then enforces the momentum constraints exactly, as after the per-frame fit.
+
+Missing markers are simply absent terms: a segment without markers in some frames is carried
+through the gap by the prior. The posterior uncertainty is reported per segment and frame
+(``orientation_sd``, rad). It comes from each segment's own scalar smoother, with the marker
+noise estimated from the residuals. This is a marginal approximation: the coupling between
+segments is left out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mocap_fit import jit
+from mocap_fit.errors import InputError
+from mocap_fit.fit.exact1 import (
+    ROLL_PRIOR_WEIGHT,
+    _gauss_newton,
+    rotvec_quat,
+    stage1_setup,
+)
+from mocap_fit.fit.problem import Problem
+from mocap_fit.geometry.quaternion import (
+    canonical_sign,
+    quat_conj,
+    quat_mul,
+    quat_normalize,
+    skew,
+)
+
+CUTOFF_GRID_HZ = np.geomspace(0.5, 60.0, 48)  # the cut-offs ``auto`` chooses among
+
+
+@dataclass
+class SmoothResult:
+    q: np.ndarray  # (F, S, 4)
+    r: np.ndarray  # (F, S, 3)
+    w: np.ndarray  # (F, S, 3) ω from the smoothed trajectory, lab frame, rad/s
+    v: np.ndarray  # (F, S, 3) CM velocities, m/s
+    cutoff_hz: np.ndarray  # (S,) the cut-off of each segment
+    penalty: np.ndarray  # (S,) λ_i
+    iterations: int
+    orientation_sd: np.ndarray  # (F, S) posterior SD of the orientation (marginal), rad
+    cost: float
+
+
+def penalty_for_cutoff(cutoff_hz, rate: float, information=1.0):
+    """λ = h (2 sin(π F / f_s))⁻⁴: the penalty with gain ½ at F for information h."""
+    f = np.asarray(cutoff_hz, dtype=float)
+    if np.any(f <= 0) or np.any(f >= rate / 2):
+        raise ValueError(f"a cut-off must lie between 0 and the Nyquist frequency ({rate / 2:g} "
+                         f"Hz), not {cutoff_hz}")
+    return np.asarray(information) * (2.0 * np.sin(np.pi * f / rate)) ** -4
+
+
+def gain(freq_hz, cutoff_hz: float, rate: float):
+    """The smoother's zero-phase gain at ``freq_hz`` for the cut-off F (see the docstring)."""
+    x = np.sin(np.pi * np.asarray(freq_hz, dtype=float) / rate) / np.sin(np.pi * cutoff_hz / rate)
+    return 1.0 / (1.0 + x**4)
+
+
+def increments(q: np.ndarray) -> np.ndarray:
+    """a(t) = log(R(t + 1) R(t)ᵀ) (F − 1, S, 3), lab-frame rotation vectors, rad."""
+    rel = quat_mul(q[1:], quat_conj(q[:-1]))
+    rel = np.where(rel[..., 3:4] < 0, -rel, rel)
+    v = rel[..., :3]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    th = 2.0 * np.arctan2(s, rel[..., 3:4])
+    k = np.where(s > 1e-12, th / np.where(s > 1e-12, s, 1.0), 2.0)
+    return v * k
+
+
+def jl_inv(a: np.ndarray) -> np.ndarray:
+    """J_l⁻¹(a) (..., 3, 3): log(exp([δ]×) exp([a]×)) = a + J_l⁻¹(a) δ + O(δ²).
+    J_r⁻¹(a) = J_l⁻¹(a)ᵀ."""
+    th = np.linalg.norm(a, axis=-1)[..., None, None]
+    ax = skew(a)
+    small = th < 1e-5
+    ths = np.where(small, 1.0, th)
+    coef = np.where(small, 1.0 / 12.0,
+                    1.0 / ths**2 - (1.0 + np.cos(ths)) / (2.0 * ths * np.sin(ths)))
+    return np.eye(3) - 0.5 * ax + coef * (ax @ ax)
+
+
+def gcv_cutoff(z: np.ndarray, rate: float, grid=CUTOFF_GRID_HZ) -> float:
+    """The cut-off minimising generalised cross-validation of the scalar smoother on the series
+    z (F, d), with the circulant (FFT) approximation of its smoother matrix; z is detrended and
+    mirrored first, so that its ends do not wrap."""
+    z = np.asarray(z, dtype=float)
+    n = z.shape[0]
+    t = np.arange(n)
+    a = np.polyfit(t, z, 1)
+    zd = z - (np.outer(t, a[0]) + a[1])
+    zz = np.concatenate([zd, zd[::-1]])
+    spec = np.abs(np.fft.rfft(zz, axis=0)) ** 2
+    m = zz.shape[0]
+    freqs = np.fft.rfftfreq(m, d=1.0 / rate)
+    weight = np.where((freqs == 0) | (freqs == freqs[-1]), 1.0, 2.0)  # rfft's one-sided bins
+    best, best_v = None, np.inf
+    for f in grid:
+        if f >= rate / 2.2:
+            break
+        g = gain(freqs, f, rate)
+        rss = np.sum(weight[:, None] * ((1 - g)[:, None] ** 2) * spec) / m
+        tr = np.sum(weight * g)
+        v = (rss / m) / (1.0 - tr / m) ** 2
+        if v < best_v:
+            best, best_v = float(f), v
+    return best if best is not None else float(grid[0])
+
+
+def _banded_normal(hred, p00, p01, p02, mu_lm: float, compiled: bool) -> np.ndarray:
+    """The smoother's normal matrix in upper banded storage (see
+    :func:`mocap_fit.fit.kernels.banded_normal`, which this is the numpy reference of)."""
+    if compiled:
+        from mocap_fit.fit import kernels
+
+        return kernels.banded_normal(np.ascontiguousarray(hred), np.ascontiguousarray(p00),
+                                     np.ascontiguousarray(p01), np.ascontiguousarray(p02),
+                                     float(mu_lm))
+    n_f, n, _ = hred.shape
+    n_s = n // 3
+    u = 2 * n + 2
+    d0 = hred.copy()
+    for s in range(n_s):
+        d0[:, 3 * s:3 * s + 3, 3 * s:3 * s + 3] += p00[:, s]
+    ab = np.zeros((u + 1, n_f * n))
+    i, j = np.triu_indices(n)
+    for t in range(n_f):
+        ab[u + i - j, t * n + j] = d0[t, i, j]
+    dg = ab[u]
+    ab[u] = dg + mu_lm * np.abs(dg) + 1e-12 * np.abs(dg).mean() + 1e-30
+    a, b = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+    for k, blocks in ((1, p01), (2, p02)):
+        for t in range(blocks.shape[0]):
+            for s in range(n_s):
+                rr = t * n + 3 * s + a
+                cc = (t + k) * n + 3 * s + b
+                ab[u + rr - cc, cc] += blocks[t, s]
+    return ab
+
+
+def _penta_inverse_diagonal(h: np.ndarray, lam: float) -> np.ndarray:
+    """diag((diag(h) + λ D2ᵀD2)⁻¹) (F,) of one scalar smoother: the posterior variance per unit
+    noise variance, by a banded Cholesky and the inverse's recurrence (Takahashi)."""
+    from scipy.linalg import cholesky_banded
+
+    n = len(h)
+    if n < 3:
+        return 1.0 / np.maximum(h, 1e-300)
+    # the three diagonals of λ D2ᵀD2 + diag(h), D2 the (n − 2, n) second-difference matrix
+    dd = np.full(n, 6.0)
+    dd[[0, -1]] = 1.0
+    if n > 3:
+        dd[[1, -2]] = 5.0
+    else:
+        dd[1] = 4.0
+    o1 = np.full(n - 1, -4.0)
+    o1[[0, -1]] = -2.0
+    main = h + lam * dd
+    off1 = lam * o1
+    off2 = lam * np.ones(n - 2)
+    ab = np.zeros((3, n))
+    ab[2] = main
+    ab[1, 1:] = off1
+    ab[0, 2:] = off2
+    c = cholesky_banded(ab + np.array([[0.0], [0.0], [1e-12 * main.mean()]]))  # upper: A = UᵀU
+    diag_u = c[2]
+    u1 = np.concatenate([c[1, 1:], [0.0]])  # U[i, i + 1]
+    u2 = np.concatenate([c[0, 2:], [0.0, 0.0]])  # U[i, i + 2]
+    # Σ = A⁻¹ from the bottom: Σ_ii = 1/U_ii² − Σ_k>i U_ik Σ_ki / U_ii
+    s00 = np.zeros(n)
+    s01 = np.zeros(n)  # Σ[i, i + 1]
+    s02 = np.zeros(n)  # Σ[i, i + 2]
+    for i in range(n - 1, -1, -1):
+        a1 = u1[i] / diag_u[i]
+        a2 = u2[i] / diag_u[i]
+        s_i1_i1 = s00[i + 1] if i + 1 < n else 0.0
+        s_i2_i2 = s00[i + 2] if i + 2 < n else 0.0
+        s_i1_i2 = s01[i + 1] if i + 2 < n else 0.0
+        s02[i] = -(a1 * s_i1_i2 + a2 * s_i2_i2)
+        s01[i] = -(a1 * s_i1_i1 + a2 * s_i1_i2)
+        s00[i] = 1.0 / diag_u[i] ** 2 - (a1 * s01[i] + a2 * s02[i])
+    return s00
+
+
+def residual_cutoff(z: np.ndarray, rate: float, grid=CUTOFF_GRID_HZ) -> float:
+    """Winter's residual analysis with this smoother's gain: the RMS residual R(F) between the
+    series z (F, d) and its smoothed version, against F; a straight line fitted to R over the
+    upper part of the band (where only noise is left) meets the axis at the noise RMS, and F is
+    where R falls to it. The gain is applied by FFT to the detrended, mirrored series."""
+    z = np.asarray(z, dtype=float)
+    n = z.shape[0]
+    t = np.arange(n)
+    a = np.polyfit(t, z, 1)
+    zd = z - (np.outer(t, a[0]) + a[1])
+    zz = np.concatenate([zd, zd[::-1]])
+    spec = np.abs(np.fft.rfft(zz, axis=0)) ** 2
+    m = zz.shape[0]
+    freqs = np.fft.rfftfreq(m, d=1.0 / rate)
+    weight = np.where((freqs == 0) | (freqs == freqs[-1]), 1.0, 2.0)
+    fs = np.array([f for f in grid if f < rate / 2.2])
+    res = np.array([np.sqrt(np.sum(weight[:, None] * (1 - gain(freqs, f, rate))[:, None] ** 2
+                                   * spec) / m**2) for f in fs])
+    hi = fs >= 0.25 * rate / 2.2  # the noise-only part of the band
+    if hi.sum() < 3:
+        return float(fs[-1])
+    slope, icpt = np.polyfit(fs[hi], res[hi], 1)
+    below = np.flatnonzero(res <= icpt)
+    return float(fs[below[0]]) if below.size else float(fs[-1])
+
+
+def discrepancy_cutoff(z: np.ndarray, rate: float, noise_var: float,
+                       grid=CUTOFF_GRID_HZ) -> float:
+    """The discrepancy principle: the lowest cut-off F whose residual |z − S z|² (per sample)
+    does not exceed what white noise of variance ``noise_var`` (per sample and component)
+    would leave, noise_var · tr((I − S)²) / n. The gain is applied by FFT to the detrended,
+    mirrored series z (F, d)."""
+    z = np.asarray(z, dtype=float)
+    n, d = z.shape
+    t = np.arange(n)
+    a = np.polyfit(t, z, 1)
+    zd = z - (np.outer(t, a[0]) + a[1])
+    zz = np.concatenate([zd, zd[::-1]])
+    spec = np.abs(np.fft.rfft(zz, axis=0)) ** 2
+    m = zz.shape[0]
+    freqs = np.fft.rfftfreq(m, d=1.0 / rate)
+    weight = np.where((freqs == 0) | (freqs == freqs[-1]), 1.0, 2.0)
+    fs = [f for f in grid if f < rate / 2.2]
+    for f in fs:
+        one_minus = 1 - gain(freqs, f, rate)
+        res = np.sum(weight[:, None] * one_minus[:, None] ** 2 * spec) / m**2  # per sample
+        expected = noise_var * d * np.sum(weight * one_minus**2) / m
+        if res <= expected:
+            return float(f)
+    return float(fs[-1])
+
+
+def marginal_information(hm: np.ndarray) -> np.ndarray:
+    """(S,) each segment's orientation information in the per-frame fit, m²: 3 / trace of its
+    3 x 3 block of the inverse of the frame's reduced normal matrix (the information of that
+    segment's per-frame estimate once the others are free), the median over frames."""
+    n_f, n = hm.shape[:2]
+    n_s = n // 3
+    scale = np.abs(np.einsum("fii->fi", hm)).mean(axis=1)[:, None, None]
+    reg = hm + 1e-9 * scale * np.eye(n)
+    cov = np.linalg.inv(reg)
+    tr = np.einsum("fii->fi", cov).reshape(n_f, n_s, 3).sum(axis=-1)
+    info = np.median(3.0 / np.where(tr > 0, tr, np.inf), axis=0)
+    good = info[info > 0]
+    return np.where(info > 0, info, good.max() if good.size else 1.0)
+
+
+def parse_smooth(value) -> str | float:
+    """``none``, ``auto`` or a cut-off in Hz (> 0)."""
+    if value is None:
+        return "none"
+    if isinstance(value, str):
+        v = value.strip().lower()
+        if v in ("none", "auto"):
+            return v
+        try:
+            f = float(v)
+        except ValueError:
+            raise InputError("--smooth", f"expected none, auto or a cut-off in Hz, not "
+                                         f"{value!r}") from None
+    else:
+        f = float(value)
+    if not np.isfinite(f) or f <= 0:
+        raise InputError("--smooth", f"a cut-off must be a positive number of Hz, not {value!r}")
+    return f
+
+
+def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
+                  ref_valid: np.ndarray | None, cutoff: str | float = "auto",
+                  max_iter: int = 30, tol: float = 1e-7, backend: str | None = None
+                  ) -> SmoothResult:
+    """The smoothed trajectory (see the module docstring) from the per-frame solution q0.
+
+    Parameters
+    ----------
+    prob : Problem
+    q0 : (F, S, 4) the exact stage 1's orientations (the starting point)
+    ref_com, ref_valid : the CM reference (F, 3) and where it applies (F,); None: nowhere
+    cutoff : ``"auto"`` (per segment, by GCV) or a cut-off in Hz for every segment
+    """
+    from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
+
+    rate = prob.rate
+    n_f, n_s = q0.shape[:2]
+    n = 3 * n_s
+    marker_prob = prob
+    valid_p = (np.zeros(n_f, dtype=bool) if ref_valid is None or ref_com is None
+               else np.asarray(ref_valid, dtype=bool))
+    # stage 1's set-up: the joint centres observed like markers, A and Ã, the roll prior
+    prob, amat, a_tilde, _, roll_rows, roll_w, _ = stage1_setup(prob)
+    mu_m = prob.masses / prob.total_mass
+    ref = np.zeros((n_f, 3)) if ref_com is None else np.nan_to_num(ref_com)
+    if n_f < 3:
+        raise InputError("--smooth", "a trial of fewer than 3 frames cannot be smoothed")
+
+    compiled = jit.backend(backend) == "numba"
+    if compiled:
+        from mocap_fit.fit import kernels
+
+        lay = kernels.tree_layout(prob.parent, prob.child, n_s, prob.roll_ref)
+        ca = np.ascontiguousarray
+        nmk = np.full(n_s, prob.body.shape[1], dtype=np.int64)
+        prior_all = ca(ROLL_PRIOR_WEIGHT * np.maximum((prob.weight > 0).sum(axis=-1), 1)
+                       * roll_rows, dtype=float)
+        fixed = (ca(prob.meas, dtype=float), ca(prob.weight, dtype=float),
+                 ca(prob.body, dtype=float), nmk, ca(ref, dtype=float))
+        tree = (prob.parent.astype(np.int64), prob.child.astype(np.int64),
+                ca(prob.l_parent, dtype=float), ca(prob.l_child, dtype=float), lay["jorder"],
+                lay["root"], lay["pj"], lay["path_seg"], lay["path_len"], mu_m,
+                prob.roll_ref.astype(np.int64), ca(roll_rows), ca(roll_w, dtype=float),
+                prior_all, lay["pos"])
+
+    def markers(q: np.ndarray, with_eq: bool):
+        """Marker cost (F,) and, with_eq, the reduced normal equations (F, n, n), (F, n)."""
+        cost = np.zeros(n_f)
+        hm = np.zeros((n_f, n, n)) if with_eq else None
+        g = np.zeros((n_f, n)) if with_eq else None
+        for with_p in (True, False):
+            rows = np.flatnonzero(valid_p == with_p)
+            if rows.size == 0:
+                continue
+            if compiled:
+                meas, wgt, body, nmk_, ref_ = fixed
+                c, h, gg = kernels.normal_equations(
+                    ca(q[rows], dtype=float), meas, wgt, body, nmk_, ref_, not with_p,
+                    ca(a_tilde if with_p else amat), *tree[:9], tree[9], *tree[10:],
+                    rows.astype(np.int64), with_eq)
+                cost[rows] = c
+                if with_eq:
+                    hm[rows], g[rows] = h, gg
+                continue
+            for start in range(0, len(rows), 512):
+                sl = rows[start:start + 512]
+                c, h, gg = _gauss_newton(prob, q[sl], prob.meas[sl], prob.weight[sl],
+                                         ref[sl] if with_p else None,
+                                         a_tilde if with_p else amat, roll_rows[sl], roll_w[sl],
+                                         1, 0.0, newton=False, assemble_only=True)
+                cost[sl] = c
+                if not with_eq:
+                    continue
+                if not with_p:  # eliminate the free root translation (the last block)
+                    htt = h[:, n:, n:]
+                    hdt = h[:, :n, n:]
+                    sol = np.linalg.solve(htt + 1e-300 * np.eye(3), np.swapaxes(hdt, 1, 2))
+                    h = h[:, :n, :n] - hdt @ sol
+                    gg = gg[:, :n] - np.einsum("fab,fa->fb", sol, gg[:, n:])
+                hm[sl], g[sl] = h, gg
+        return cost, hm, g
+
+    q = canonical_sign(quat_normalize(q0.copy()))
+    cost_m, hm, g_m = markers(q, True)
+    diag_blocks = np.einsum("fii->fi", hm).reshape(n_f, n_s, 3)
+    info = marginal_information(hm)
+    a0 = increments(q)
+    if cutoff == "auto":
+        cum = np.concatenate([np.zeros((1, n_s, 3)), np.cumsum(a0, axis=0)])
+        cut = np.array([gcv_cutoff(cum[:, s], rate) for s in range(n_s)])
+    else:
+        cut = np.full(n_s, float(cutoff))
+    lam = penalty_for_cutoff(cut, rate, info)
+
+    def prior(q: np.ndarray):
+        a = increments(q)
+        e = a[1:] - a[:-1]  # (F − 2, S, 3), centred at frames 1 .. F − 2
+        return a, e, 0.5 * float(np.einsum("s,fsa,fsa->", lam, e, e))
+
+    a, e, cost_p = prior(q)
+    total = float(cost_m.sum()) + cost_p
+    mu_lm = 1e-6
+    its = 0
+    factor, reused, factored, last_size = None, False, 0, np.inf
+    for its in range(1, max_iter + 1):  # noqa: B007
+        jl = jl_inv(a)  # (F − 1, S, 3, 3)
+        jr = np.swapaxes(jl, -1, -2)
+        # the three Jacobian blocks of e(t), t = 1 .. F − 2: frames t − 1, t, t + 1
+        jm = jr[:-1]
+        j0 = -jr[1:] - jl[:-1]
+        jp = jl[1:]
+        lamb = lam[None, :, None, None]
+        g = g_m.copy()
+        p00 = np.zeros((n_f, n_s, 3, 3))
+        p01 = np.zeros((n_f - 1, n_s, 3, 3))
+        p02 = np.zeros((n_f - 2, n_s, 3, 3))
+        jt = {-1: jm, 0: j0, 1: jp}
+        m = n_f - 2  # second differences, centred at frames 1 .. F − 2
+        for da in (-1, 0, 1):
+            ga = lamb[..., 0] * np.einsum("fsba,fsb->fsa", jt[da], e)
+            g[1 + da:1 + da + m] += ga.reshape(m, n)
+            for db in (da, da + 1, da + 2):
+                if db > 1:
+                    continue
+                blk = lamb * (np.swapaxes(jt[da], -1, -2) @ jt[db])
+                target = {0: p00, 1: p01, 2: p02}[db - da]
+                target[1 + da:1 + da + m] += blk
+        while True:
+            if factor is None:
+                try:
+                    factor = cholesky_banded(_banded_normal(hm, p00, p01, p02, mu_lm, compiled),
+                                             check_finite=False)
+                    factored += 1
+                except LinAlgError:
+                    mu_lm *= 10.0
+                    if mu_lm > 1e8:
+                        raise
+                    continue
+            step = cho_solve_banded((factor, False), -g.ravel(), check_finite=False)
+            delta = step.reshape(n_f, n_s, 3)
+            q_new = canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
+            cm_new, _, _ = markers(q_new, False)
+            a_new, e_new, cp_new = prior(q_new)
+            new_total = float(cm_new.sum()) + cp_new
+            if new_total <= total * (1 + 1e-12) + 1e-30:
+                break
+            if reused:  # a step of an older factor failed: factor the current matrix
+                factor, reused = None, False
+                continue
+            mu_lm *= 10.0
+            factor = None
+            if mu_lm > 1e8:
+                delta = np.zeros_like(delta)
+                q_new, a_new, e_new, new_total = q, a, e, total
+                break
+        q, a, e, total = q_new, a_new, e_new, new_total
+        size = np.abs(delta).max()
+        if size <= tol:
+            break
+        # the next step reuses this factor (a chord step: the gradient is exact, so the fixed
+        # point is the same) once the steps are small; it is factored again if they stall
+        shrink = size / last_size if np.isfinite(last_size) else 1.0
+        last_size = size
+        if its < 2 or shrink > 0.5:
+            factor, reused = None, False
+            mu_lm = max(mu_lm / 10.0, 1e-9)
+        else:
+            reused = True
+        cost_m, hm, g_m = markers(q, True)
+    from mocap_fit.fit.exact1 import positions
+
+    r = positions(prob, q, ref_com if ref_com is not None else np.zeros((n_f, 3)), valid_p,
+                  amat, a_tilde)
+    dt = 1.0 / rate
+    a = increments(q)
+    w = np.empty((n_f, n_s, 3))
+    w[1:-1] = (a[:-1] + a[1:]) / (2.0 * dt)
+    w[0], w[-1] = a[0] / dt, a[-1] / dt
+    v = np.gradient(r, dt, axis=0)
+    # marginal posterior SD: each segment's scalar smoother with its own information per frame,
+    # the noise variance from the marker residuals (σ² = 2 cost / (observations − unknowns))
+    n_obs = float((marker_prob.weight > 0).sum() * 3)
+    sigma2 = 2.0 * float(cost_m.sum()) / max(n_obs - 3 * n_s * n_f, 1.0)
+    h_frames = diag_blocks.sum(axis=-1) / 3.0
+    sd = np.empty((n_f, n_s))
+    for s in range(n_s):
+        sd[:, s] = np.sqrt(sigma2 * _penta_inverse_diagonal(h_frames[:, s], lam[s]))
+    return SmoothResult(q=q, r=r, w=w, v=v, cutoff_hz=cut, penalty=lam, iterations=its,
+                        orientation_sd=sd, cost=total)

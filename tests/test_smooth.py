@@ -1,0 +1,209 @@
+"""Issue 17: the trajectory smoother on the exact constraint manifold (mocap_fit.fit.smooth)."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from scipy.signal import butter, filtfilt, freqz
+from scipy.spatial.transform import Rotation
+
+from mocap_fit import jit
+from mocap_fit.fit.smooth import (
+    discrepancy_cutoff,
+    gain,
+    gcv_cutoff,
+    increments,
+    jl_inv,
+    penalty_for_cutoff,
+    smooth_stage1,
+)
+from mocap_fit.geometry.quaternion import quat_to_matrix
+from mocap_fit.io import load_trial
+from mocap_fit.model.body import BodyModel
+from mocap_fit.pipeline import fit_trial
+from mocap_fit.simulate import physics
+
+SAMPLE = ROOT / "sample_trials"
+
+
+def test_cutoff_mapping_matches_butterworth_filtfilt():
+    """λ = h (2 sin(πF/f_s))⁻⁴ gives the gain ½ at F, as a 2nd-order Butterworth run forwards
+    and backwards; below f_s / 4 the two gains agree to 0.015 for F ≤ f_s / 16 and to 0.06 for
+    F ≤ f_s / 8 (sin against the Butterworth's tan: the smoother's stop band falls off a little
+    more slowly)."""
+    rate = 100.0
+    for cutoff, tol in ((3.0, 0.015), (6.0, 0.015), (12.0, 0.06)):
+        b, a = butter(2, cutoff / (rate / 2))
+        f = np.linspace(0.1, rate / 4, 200)
+        _, h = freqz(b, a, worN=f, fs=rate)
+        bw = np.abs(h) ** 2  # filtfilt: the magnitude squared, zero phase
+        ours = gain(f, cutoff, rate)
+        assert gain(cutoff, cutoff, rate) == pytest.approx(0.5)
+        assert np.abs(ours - bw).max() < tol
+    # and the penalty produces that gain: a Whittaker smoother of a sampled sinusoid
+    n, h_info = 2000, 4.0
+    lam = float(penalty_for_cutoff(6.0, rate, h_info))
+    d2 = np.diff(np.eye(n), 2, axis=0)
+    a_mat = h_info * np.eye(n) + lam * d2.T @ d2
+    t = np.arange(n) / rate
+    for f0 in (2.0, 6.0, 10.0):
+        x = np.sin(2 * np.pi * f0 * t)
+        y = np.linalg.solve(a_mat, h_info * x)
+        mid = slice(300, -300)
+        amp = np.sqrt(2 * np.mean(y[mid] ** 2))
+        assert amp == pytest.approx(gain(f0, 6.0, rate), abs=0.01)
+
+
+def test_filtfilt_reference_at_the_cutoff():
+    """The Butterworth reference itself: filtfilt halves a sinusoid at the cut-off."""
+    rate, cutoff = 100.0, 6.0
+    b, a = butter(2, cutoff / (rate / 2))
+    t = np.arange(4000) / rate
+    y = filtfilt(b, a, np.sin(2 * np.pi * cutoff * t))
+    assert np.sqrt(2 * np.mean(y[500:-500] ** 2)) == pytest.approx(0.5, abs=0.01)
+
+
+def test_log_jacobian_against_finite_differences():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = rng.normal(size=3)
+        a *= rng.uniform(0.01, 2.5) / np.linalg.norm(a)  # below π: no wrapping
+        jl = jl_inv(a)
+        A = Rotation.from_rotvec(a)
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = 1e-7
+            left = (Rotation.from_rotvec(d) * A).as_rotvec()
+            right = (A * Rotation.from_rotvec(d)).as_rotvec()
+            assert np.allclose((left - a) / 1e-7, jl[:, k], atol=1e-5)
+            assert np.allclose((right - a) / 1e-7, jl.T[:, k], atol=1e-5)
+
+
+def test_increments_against_scipy():
+    rng = np.random.default_rng(1)
+    q = Rotation.random(50, random_state=2).as_quat()
+    a = increments(q[:, None])[:, 0]
+    ref = (Rotation.from_quat(q[1:]) * Rotation.from_quat(q[:-1]).inv()).as_rotvec()
+    assert np.allclose(a, ref, atol=1e-12)
+    assert rng is not None
+
+
+def test_automatic_cutoffs_on_a_noisy_sinusoid():
+    """GCV and the discrepancy principle pick cut-offs near the best Butterworth one."""
+    rng = np.random.default_rng(0)
+    rate = 100.0
+    t = np.arange(3000) / rate
+    x = np.sin(2 * np.pi * 2.0 * t) + 0.5 * np.sin(2 * np.pi * 3.4 * t + 1)
+    y = x + rng.normal(scale=0.05, size=t.shape)
+    errs = {}
+    for fc in np.geomspace(1, 40, 40):
+        b, a = butter(2, fc / (rate / 2))
+        errs[fc] = np.sqrt(np.mean((filtfilt(b, a, y) - x) ** 2))
+    best = min(errs, key=errs.get)
+    assert 0.6 * best < gcv_cutoff(y[:, None], rate) < 1.6 * best
+    assert 0.5 * best < discrepancy_cutoff(y[:, None], rate, 0.05**2) < 2.0 * best
+
+
+@pytest.fixture(scope="module")
+def flight():
+    truth = physics.Truth14.load(SAMPLE / "flight_truth.npz")
+    model = BodyModel.from_json(SAMPLE / "flight_model.json")
+    trial = load_trial(SAMPLE / "flight.c3d")
+    span = [(0.0, float(truth.time[-1]))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        per_frame = fit_trial(trial, model=model, flight=span)
+        smoothed = fit_trial(trial, model=model, flight=span, smooth="auto")
+    return truth, per_frame, smoothed
+
+
+def _orientation_error_deg(res, truth):
+    rel = Rotation.from_quat(res.after.q.reshape(-1, 4)).inv() * Rotation.from_quat(
+        truth.q.reshape(-1, 4))
+    return np.degrees(rel.magnitude()).mean()
+
+
+def test_smoother_keeps_the_constraints_and_beats_the_per_frame_fit(flight):
+    truth, per_frame, smoothed = flight
+    s = smoothed.summary()["after"]
+    assert s["joint_gap_max_m"] < 1e-12
+    assert s["joint_gap_velocity_max_m_s"] < 1e-12
+    assert s["P_max_m"] < 1e-12
+    assert s["H_max_kg_m2_s"] < 1e-10
+    assert _orientation_error_deg(smoothed, truth) < 0.8 * _orientation_error_deg(per_frame, truth)
+    w_err = np.sqrt(np.mean((smoothed.after.w - truth.w) ** 2))
+    w_err0 = np.sqrt(np.mean((per_frame.after.w - truth.w) ** 2))
+    assert w_err < 0.7 * w_err0
+    cut = smoothed.smoothing["cutoff_hz"]
+    assert all(1.0 < f < 100.0 for f in cut.values())
+    assert smoothed.orientation_sd is not None and np.isfinite(smoothed.orientation_sd).all()
+
+
+def test_prior_carries_a_segment_through_a_gap():
+    """A hand whose marker is missing for 20 frames is carried by the prior: continuous, close
+    to the truth, and its reported SD grows inside the gap."""
+    truth = physics.Truth14.load(SAMPLE / "flight_truth.npz")
+    model = BodyModel.from_json(SAMPLE / "flight_model.json")
+    trial = load_trial(SAMPLE / "flight.c3d")
+    k = trial.labels.index("LFIN")
+    trial.markers[60:80, k] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(trial, model=model, flight=[(0.0, float(truth.time[-1]))], smooth=10.0)
+    s = res.problem.names.index("hand_l")
+    sd = res.orientation_sd[:, s]
+    assert sd[65:75].mean() > 2.0 * np.median(sd)
+    steps = np.degrees(np.linalg.norm(increments(res.after.q)[:, s], axis=-1))
+    assert steps.max() < 10.0
+
+
+@pytest.mark.skipif(jit.backend("numba") != "numba", reason="numba not importable")
+def test_smoother_kernels_equal_reference(flight):
+    _, per_frame, _ = flight
+    prob = per_frame.problem
+    ref = np.where(per_frame.ref_valid[:, None], per_frame.ref_com, np.nan)
+    a = smooth_stage1(prob, per_frame.after.q, ref, per_frame.ref_valid, 8.0, backend="numba")
+    b = smooth_stage1(prob, per_frame.after.q, ref, per_frame.ref_valid, 8.0, backend="numpy")
+    d = 2 * np.linalg.norm(a.q - b.q * np.sign(np.sum(a.q * b.q, -1, keepdims=True)), axis=-1)
+    assert a.iterations == b.iterations
+    assert d.max() < 1e-9
+    assert np.abs(a.r - b.r).max() < 1e-12
+
+
+def test_cli_smooth_option(tmp_path):
+    from click.testing import CliRunner
+
+    from mocap_fit.cli import main
+
+    runner = CliRunner()
+    args = ["fit", str(SAMPLE / "jump.c3d"), "--static", str(SAMPLE / "static.c3d"), "--sex",
+            "male", "--no-rrd", "--no-plots", "--quiet"]
+    bad = runner.invoke(main, args + ["--smooth", "fast", "--out", str(tmp_path / "a")])
+    assert bad.exit_code == 2 and "--smooth" in bad.output
+    assert not (tmp_path / "a").exists()
+    paper = runner.invoke(main, args + ["--smooth", "6", "--method", "paper", "--out",
+                                        str(tmp_path / "b")])
+    assert paper.exit_code == 2 and "--method exact" in paper.output
+    nyq = runner.invoke(main, args + ["--smooth", "500", "--out", str(tmp_path / "c")])
+    assert nyq.exit_code == 2 and "Nyquist" in nyq.output
+    ok = runner.invoke(main, args + ["--smooth", "8", "--out", str(tmp_path / "d")])
+    assert ok.exit_code == 0, ok.output
+    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert set(summary["smoothing"]["cutoff_hz"].values()) == {8.0}
+    head = (tmp_path / "d" / "determination.csv").read_text().splitlines()[0]
+    assert head.endswith("orientation_sd_deg")
+
+
+def test_smoothed_velocities_follow_the_trajectory(flight):
+    """ω is the central mean of the smoothed increments (before stage 2 adjusts it)."""
+    _, per_frame, _ = flight
+    prob = per_frame.problem
+    sm = smooth_stage1(prob, per_frame.after.q, None, None, 10.0)
+    a = increments(sm.q)
+    assert np.allclose(sm.w[5], (a[4] + a[5]) / 2 * prob.rate)
+    R = quat_to_matrix(sm.q)
+    assert np.isfinite(R).all()
