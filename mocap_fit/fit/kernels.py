@@ -763,6 +763,8 @@ def warm_up() -> None:
     mu = np.array([0.5, 0.5])
     amat = np.array([[0.0], [1.0]])
     segment_wahba(body, meas, wgt, 1e-6)
+    banded_normal(np.eye(6)[None].repeat(3, 0), np.zeros((3, 2, 3, 3)), np.zeros((2, 2, 3, 3)),
+                  np.zeros((1, 2, 3, 3)), 1e-6)
     determination(np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy(), np.zeros((1, 2, 3)), body,
                   wgt, np.ones((2, 2), np.bool_), np.array([-1, 0]), parent, lpar)
     jl = joint_layout(parent, child, lay["depth"])
@@ -774,6 +776,11 @@ def warm_up() -> None:
                      kinetic, jl["pos"], jl["col_ptr"], jl["col_idx"])
     q_method(np.eye(3)[None])
     for free_t in (True, False):
+        normal_equations(q0, meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)), free_t, amat,
+                         parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
+                         lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
+                         np.zeros((1, 2, 3)), np.zeros((1, 2)), lay["pos"],
+                         np.zeros(1, np.int64), True)
         gauss_newton(q0, meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)), free_t, amat,
                      parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
                      lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),

@@ -39,6 +39,7 @@ Rules
 
 from __future__ import annotations
 
+import functools
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -129,6 +130,19 @@ def _rules(value, where, path) -> list[dict]:
     return rules
 
 
+def _parse_toml(text: str) -> dict:
+    """The TOML document, parsed once per text (a batch fits many trials with one
+    configuration); a deep copy, so that no caller shares the cached one."""
+    import copy
+
+    return copy.deepcopy(_parse_toml_cached(text))
+
+
+@functools.lru_cache(maxsize=16)
+def _parse_toml_cached(text: str) -> dict:
+    return tomllib.loads(text)
+
+
 def load_config(name_or_path: str | Path | None = None) -> Config:
     """Read a configuration by a shipped name (``configs/NAME.toml``, see
     :func:`shipped_configs`) or by the path of a TOML file."""
@@ -152,7 +166,7 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
         except UnicodeDecodeError as exc:
             raise InputError(path, f"not a valid TOML configuration ({exc})") from None
     try:
-        data = tomllib.loads(text)
+        data = _parse_toml(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(path, "not a valid TOML configuration ("
                          + " ".join(str(exc).split()) + ")") from None
