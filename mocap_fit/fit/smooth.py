@@ -285,7 +285,10 @@ def discrepancy_cutoff(z: np.ndarray, rate: float, noise_var: float,
 def marginal_information(hm: np.ndarray) -> np.ndarray:
     """(S,) each segment's orientation information in the per-frame fit, m²: 3 / trace of its
     3 x 3 block of the inverse of the frame's reduced normal matrix (the information of that
-    segment's per-frame estimate once the others are free), the median over frames."""
+    segment's per-frame estimate once the others are free), the median over frames (over 500
+    of them, evenly spread, in a longer trial)."""
+    step = max(1, hm.shape[0] // 500)  # the median of 500 frames spread over the trial
+    hm = hm[::step]
     n_f, n = hm.shape[:2]
     n_s = n // 3
     scale = np.abs(np.einsum("fii->fi", hm)).mean(axis=1)[:, None, None]
