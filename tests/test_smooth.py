@@ -207,3 +207,22 @@ def test_smoothed_velocities_follow_the_trajectory(flight):
     assert np.allclose(sm.w[5], (a[4] + a[5]) / 2 * prob.rate)
     R = quat_to_matrix(sm.q)
     assert np.isfinite(R).all()
+
+
+@pytest.mark.parametrize("case", ["all_markers_gap", "hand_never_seen"])
+def test_smoother_edge_cases(case):
+    """Frames without any marker, and a segment no frame observes (it keeps stage 1's
+    orientation: the prior alone would leave its constant and linear rotations free)."""
+    model = BodyModel.from_json(SAMPLE / "flight_model.json")
+    trial = load_trial(SAMPLE / "flight.c3d")
+    if case == "all_markers_gap":
+        trial.markers[50:56] = np.nan
+    else:
+        trial.markers[:, trial.labels.index("LFIN")] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(trial, model=model, flight=[(0.0, 0.8)], smooth=10.0)
+    steps = np.degrees(np.linalg.norm(increments(res.after.q), axis=-1))
+    assert np.isfinite(res.after.q).all()
+    assert steps.max() < 10.0
+    assert res.summary()["after"]["joint_gap_max_m"] < 1e-12

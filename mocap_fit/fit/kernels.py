@@ -50,12 +50,13 @@ def _quat_to_mat(q, out):
 
 @njit(cache=True)
 def _inv3(a, out):
-    """Inverse of a 3x3 matrix by cofactors."""
+    """Inverse of a 3x3 matrix by cofactors (zero where the matrix is exactly singular)."""
     c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
     c01 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
     c02 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
     det = a[0, 0] * c00 + a[0, 1] * c01 + a[0, 2] * c02
-    inv = 1.0 / det
+    # an exactly singular block (nothing observes it) gets a zero inverse, not a division error
+    inv = 1.0 / det if det != 0.0 else 0.0
     out[0, 0] = c00 * inv
     out[1, 0] = c01 * inv
     out[2, 0] = c02 * inv
@@ -1277,7 +1278,10 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
                   cvec, evec, cs, vv, blk, rho, ey, js)
         pt = pos[n_s]
         if free_t:
-            _inv3(h[pt, pt], htt_inv)
+            if h[pt, pt, 0, 0] + h[pt, pt, 1, 1] + h[pt, pt, 2, 2] > 0.0:
+                _inv3(h[pt, pt], htt_inv)
+            else:  # no marker in the frame: the translation is not coupled to anything
+                htt_inv[:] = 0.0
             for s in range(n_s):
                 ps = pos[s]
                 for a in range(3):

@@ -289,9 +289,14 @@ def marginal_information(hm: np.ndarray) -> np.ndarray:
     of them, evenly spread, in a longer trial)."""
     step = max(1, hm.shape[0] // 500)  # the median of 500 frames spread over the trial
     hm = hm[::step]
-    n_f, n = hm.shape[:2]
+    n = hm.shape[1]
     n_s = n // 3
     scale = np.abs(np.einsum("fii->fi", hm)).mean(axis=1)[:, None, None]
+    seen = scale[:, 0, 0] > 0  # frames without any observation carry no information
+    if not seen.any():
+        return np.ones(n_s)
+    hm, scale = hm[seen], scale[seen]
+    n_f = hm.shape[0]
     reg = hm + 1e-9 * scale * np.eye(n)
     cov = np.linalg.inv(reg)
     tr = np.einsum("fii->fi", cov).reshape(n_f, n_s, 3).sum(axis=-1)
@@ -342,7 +347,11 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     valid_p = (np.zeros(n_f, dtype=bool) if ref_valid is None or ref_com is None
                else np.asarray(ref_valid, dtype=bool))
     # stage 1's set-up: the joint centres observed like markers, A and Ã, the roll prior
-    prob, amat, a_tilde, _, roll_rows, roll_w, _ = stage1_setup(prob)
+    prob, amat, a_tilde, _, roll_rows, roll_w, frozen = stage1_setup(prob)
+    # a segment nothing observes in any frame keeps stage 1's orientation: the prior alone
+    # would leave its constant and linear rotations free
+    never = np.flatnonzero(frozen.all(axis=0))
+    fixed_cols = (3 * never[:, None] + np.arange(3)).ravel()
     mu_m = prob.masses / prob.total_mass
     ref = np.zeros((n_f, 3)) if ref_com is None else np.nan_to_num(ref_com)
     if n_f < 3:
@@ -447,8 +456,16 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                 blk = lamb * (np.swapaxes(jt[da], -1, -2) @ jt[db])
                 target = {0: p00, 1: p01, 2: p02}[db - da]
                 target[1 + da:1 + da + m] += blk
+        if never.size:
+            g[:, fixed_cols] = 0.0
+            for blocks in (p00, p01, p02):
+                blocks[:, never] = 0.0
         while True:
             if factor is None:
+                if never.size:
+                    hm[:, fixed_cols, :] = 0.0
+                    hm[:, :, fixed_cols] = 0.0
+                    hm[:, fixed_cols, fixed_cols] = 1.0
                 try:
                     factor = cholesky_banded(_banded_normal(hm, p00, p01, p02, mu_lm, compiled),
                                              check_finite=False)
