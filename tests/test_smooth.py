@@ -13,7 +13,6 @@ from scipy.spatial.transform import Rotation
 
 from mocap_fit import jit
 from mocap_fit.fit.smooth import (
-    discrepancy_cutoff,
     gain,
     gcv_cutoff,
     increments,
@@ -93,7 +92,7 @@ def test_increments_against_scipy():
 
 
 def test_automatic_cutoffs_on_a_noisy_sinusoid():
-    """GCV and the discrepancy principle pick cut-offs near the best Butterworth one."""
+    """GCV picks a cut-off near the best Butterworth one."""
     rng = np.random.default_rng(0)
     rate = 100.0
     t = np.arange(3000) / rate
@@ -105,7 +104,6 @@ def test_automatic_cutoffs_on_a_noisy_sinusoid():
         errs[fc] = np.sqrt(np.mean((filtfilt(b, a, y) - x) ** 2))
     best = min(errs, key=errs.get)
     assert 0.6 * best < gcv_cutoff(y[:, None], rate) < 1.6 * best
-    assert 0.5 * best < discrepancy_cutoff(y[:, None], rate, 0.05**2) < 2.0 * best
 
 
 @pytest.fixture(scope="module")

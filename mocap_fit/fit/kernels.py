@@ -781,7 +781,7 @@ def warm_up() -> None:
                          parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
                          lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
                          np.zeros((1, 2, 3)), np.zeros((1, 2)), lay["pos"],
-                         np.zeros(1, np.int64), True)
+                         np.zeros(1, np.int64), 2)
         gauss_newton(q0, meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)), free_t, amat,
                      parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
                      lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
@@ -1230,18 +1230,20 @@ def determination(R, r, body, wgt, member, pivot_joint, parent, lpar):
 def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpar, lchd,
                      jorder, root, pj, path_seg, path_len, mu, roll_ref, roll_rows, roll_w,
                      prior_w, pos, rows, with_eq):
-    """Per frame ``rows[i]`` at orientations q[i]: the marker (and roll-prior) cost, and, with
-    ``with_eq``, stage 1's Gauss-Newton matrix and gradient reduced to the 3S orientation
-    increments, in segment order (n = 3S): under the CM reference through the constraint's null
-    space Z = [I; −M], with the root free by eliminating its translation."""
+    """Per frame ``rows[i]`` at orientations q[i]: the marker (and roll-prior) cost and the
+    CMs (F, S, 3), and stage 1's Gauss-Newton gradient (``with_eq`` ≥ 1) and matrix
+    (``with_eq`` = 2) reduced to the 3S orientation increments, in segment order (n = 3S): under
+    the CM reference through the constraint's null space Z = [I; −M], with the root free by
+    eliminating its translation."""
     n_f, n_s = q.shape[0], q.shape[1]
     n_j = parent.shape[0]
     k_max = body.shape[1]
     nb = n_s + 1
     n = 3 * n_s
     cost = np.zeros(n_f)
-    hred = np.zeros((n_f if with_eq else 0, n, n))
-    gred = np.zeros((n_f if with_eq else 0, n))
+    hred = np.zeros((n_f if with_eq >= 2 else 0, n, n))
+    gred = np.zeros((n_f if with_eq >= 1 else 0, n))
+    r_out = np.empty((n_f, n_s, 3))
     R = np.empty((n_s, 3, 3))
     lp = np.empty((n_j, 3))
     lc = np.empty((n_j, 3))
@@ -1271,7 +1273,10 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
         cost[i] = _evaluate(q[i], meas[f], wgt[f], body, nmk, ref[f], free_t, parent, child, lpar,
                             lchd, jorder, root, mu, roll_ref, roll_rows[f], roll_w[f], prior_w[f],
                             R, lp, lc, r, c, res)
-        if not with_eq:
+        for s in range(n_s):
+            for a in range(3):
+                r_out[i, s, a] = r[s, a]
+        if with_eq == 0:
             continue
         _assemble(f, 1, False, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj, path_seg,
                   path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt, cmat, cxr,
@@ -1292,6 +1297,15 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
             _constraint_vectors(lp, lc, mu, pj, path_seg, path_len, mvec)
             for s in range(n_s):
                 _skew_set(mvec[s], mt[s], -1.0)
+        for s in range(n_s):
+            ps = pos[s]
+            for a in range(3):
+                v = g[ps, a]
+                for k in range(3):
+                    v += mt[s, k, a] * g[pt, k]
+                gred[i, 3 * s + a] = v
+        if with_eq < 2:
+            continue
         # reduced blocks (s, s2): h_ss2 + h_st T_s2 + T_sᵀ (h_ts2 + h_tt T_s2), T = mt
         for s2 in range(n_s):
             p2 = pos[s2]
@@ -1312,12 +1326,7 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
                              + mt[s, 2, a] * wq[s2, 2, b])
                         hred[i, 3 * s + a, 3 * s2 + b] = v
                         hred[i, 3 * s2 + b, 3 * s + a] = v
-            for a in range(3):
-                v = g[ps, a]
-                for k in range(3):
-                    v += mt[s, k, a] * g[pt, k]
-                gred[i, 3 * s + a] = v
-    return cost, hred, gred
+    return cost, hred, gred, r_out
 
 
 @njit(cache=True)

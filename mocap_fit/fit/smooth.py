@@ -230,58 +230,6 @@ def _penta_inverse_diagonal(h: np.ndarray, lam: float) -> np.ndarray:
     return s00
 
 
-def residual_cutoff(z: np.ndarray, rate: float, grid=CUTOFF_GRID_HZ) -> float:
-    """Winter's residual analysis with this smoother's gain: the RMS residual R(F) between the
-    series z (F, d) and its smoothed version, against F; a straight line fitted to R over the
-    upper part of the band (where only noise is left) meets the axis at the noise RMS, and F is
-    where R falls to it. The gain is applied by FFT to the detrended, mirrored series."""
-    z = np.asarray(z, dtype=float)
-    n = z.shape[0]
-    t = np.arange(n)
-    a = np.polyfit(t, z, 1)
-    zd = z - (np.outer(t, a[0]) + a[1])
-    zz = np.concatenate([zd, zd[::-1]])
-    spec = np.abs(np.fft.rfft(zz, axis=0)) ** 2
-    m = zz.shape[0]
-    freqs = np.fft.rfftfreq(m, d=1.0 / rate)
-    weight = np.where((freqs == 0) | (freqs == freqs[-1]), 1.0, 2.0)
-    fs = np.array([f for f in grid if f < rate / 2.2])
-    res = np.array([np.sqrt(np.sum(weight[:, None] * (1 - gain(freqs, f, rate))[:, None] ** 2
-                                   * spec) / m**2) for f in fs])
-    hi = fs >= 0.25 * rate / 2.2  # the noise-only part of the band
-    if hi.sum() < 3:
-        return float(fs[-1])
-    slope, icpt = np.polyfit(fs[hi], res[hi], 1)
-    below = np.flatnonzero(res <= icpt)
-    return float(fs[below[0]]) if below.size else float(fs[-1])
-
-
-def discrepancy_cutoff(z: np.ndarray, rate: float, noise_var: float,
-                       grid=CUTOFF_GRID_HZ) -> float:
-    """The discrepancy principle: the lowest cut-off F whose residual |z − S z|² (per sample)
-    does not exceed what white noise of variance ``noise_var`` (per sample and component)
-    would leave, noise_var · tr((I − S)²) / n. The gain is applied by FFT to the detrended,
-    mirrored series z (F, d)."""
-    z = np.asarray(z, dtype=float)
-    n, d = z.shape
-    t = np.arange(n)
-    a = np.polyfit(t, z, 1)
-    zd = z - (np.outer(t, a[0]) + a[1])
-    zz = np.concatenate([zd, zd[::-1]])
-    spec = np.abs(np.fft.rfft(zz, axis=0)) ** 2
-    m = zz.shape[0]
-    freqs = np.fft.rfftfreq(m, d=1.0 / rate)
-    weight = np.where((freqs == 0) | (freqs == freqs[-1]), 1.0, 2.0)
-    fs = [f for f in grid if f < rate / 2.2]
-    for f in fs:
-        one_minus = 1 - gain(freqs, f, rate)
-        res = np.sum(weight[:, None] * one_minus[:, None] ** 2 * spec) / m**2  # per sample
-        expected = noise_var * d * np.sum(weight * one_minus**2) / m
-        if res <= expected:
-            return float(f)
-    return float(fs[-1])
-
-
 def marginal_information(hm: np.ndarray) -> np.ndarray:
     """(S,) each segment's orientation information in the per-frame fit, m²: 3 / trace of its
     3 x 3 block of the inverse of the frame's reduced normal matrix (the information of that
@@ -323,6 +271,26 @@ def parse_smooth(value) -> str | float:
     if not np.isfinite(f) or f <= 0:
         raise InputError("--smooth", f"a cut-off must be a positive number of Hz, not {value!r}")
     return f
+
+
+def _prior_blocks(jt: dict, lamb: np.ndarray, never: np.ndarray):
+    """The roughness term's normal-matrix blocks (·, S, 3, 3): on the diagonal (F), one frame
+    apart (F − 1) and two apart (F − 2), from the Jacobians ``jt`` of the second differences
+    with respect to the frames before (−1), at (0) and after (+1) their centres; none for the
+    segments ``never`` (held fixed)."""
+    m, n_s = jt[0].shape[:2]
+    n_f = m + 2
+    p00 = np.zeros((n_f, n_s, 3, 3))
+    p01 = np.zeros((n_f - 1, n_s, 3, 3))
+    p02 = np.zeros((n_f - 2, n_s, 3, 3))
+    for da in (-1, 0, 1):
+        for db in range(da, 2):
+            blk = lamb * (np.swapaxes(jt[da], -1, -2) @ jt[db])
+            target = {0: p00, 1: p01, 2: p02}[db - da]
+            target[1 + da:1 + da + m] += blk
+    for blocks in (p00, p01, p02):
+        blocks[:, never] = 0.0
+    return p00, p01, p02
 
 
 def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
@@ -374,24 +342,28 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                 prob.roll_ref.astype(np.int64), ca(roll_rows), ca(roll_w, dtype=float),
                 prior_all, lay["pos"])
 
-    def markers(q: np.ndarray, with_eq: bool):
-        """Marker cost (F,) and, with_eq, the reduced normal equations (F, n, n), (F, n)."""
+    def markers(q: np.ndarray, level: int):
+        """Marker cost (F,), and the reduced gradient (F, n) (level ≥ 1) and normal matrix
+        (F, n, n) (level 2); with the compiled kernel also the CMs (F, S, 3), else None."""
         cost = np.zeros(n_f)
-        hm = np.zeros((n_f, n, n)) if with_eq else None
-        g = np.zeros((n_f, n)) if with_eq else None
+        hm = np.zeros((n_f, n, n)) if level >= 2 else None
+        g = np.zeros((n_f, n)) if level >= 1 else None
+        r = np.empty((n_f, n_s, 3)) if compiled else None
         for with_p in (True, False):
             rows = np.flatnonzero(valid_p == with_p)
             if rows.size == 0:
                 continue
             if compiled:
                 meas, wgt, body, nmk_, ref_ = fixed
-                c, h, gg = kernels.normal_equations(
+                c, h, gg, rr = kernels.normal_equations(
                     ca(q[rows], dtype=float), meas, wgt, body, nmk_, ref_, not with_p,
                     ca(a_tilde if with_p else amat), *tree[:9], tree[9], *tree[10:],
-                    rows.astype(np.int64), with_eq)
-                cost[rows] = c
-                if with_eq:
-                    hm[rows], g[rows] = h, gg
+                    rows.astype(np.int64), level)
+                cost[rows], r[rows] = c, rr
+                if level >= 1:
+                    g[rows] = gg
+                if level >= 2:
+                    hm[rows] = h
                 continue
             for start in range(0, len(rows), 512):
                 sl = rows[start:start + 512]
@@ -400,7 +372,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                                          a_tilde if with_p else amat, roll_rows[sl], roll_w[sl],
                                          1, 0.0, newton=False, assemble_only=True)
                 cost[sl] = c
-                if not with_eq:
+                if level == 0:
                     continue
                 if not with_p:  # eliminate the free root translation (the last block)
                     htt = h[:, n:, n:]
@@ -408,11 +380,13 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                     sol = np.linalg.solve(htt + 1e-300 * np.eye(3), np.swapaxes(hdt, 1, 2))
                     h = h[:, :n, :n] - hdt @ sol
                     gg = gg[:, :n] - np.einsum("fab,fa->fb", sol, gg[:, n:])
-                hm[sl], g[sl] = h, gg
-        return cost, hm, g
+                g[sl] = gg
+                if level >= 2:
+                    hm[sl] = h
+        return cost, hm, g, r
 
     q = canonical_sign(quat_normalize(q0.copy()))
-    cost_m, hm, g_m = markers(q, True)
+    cost_m, hm, g_m, _ = markers(q, 2)
     diag_blocks = np.einsum("fii->fi", hm).reshape(n_f, n_s, 3)
     info = marginal_information(hm)
     a0 = increments(q)
@@ -442,33 +416,26 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         jp = jl[1:]
         lamb = lam[None, :, None, None]
         g = g_m.copy()
-        p00 = np.zeros((n_f, n_s, 3, 3))
-        p01 = np.zeros((n_f - 1, n_s, 3, 3))
-        p02 = np.zeros((n_f - 2, n_s, 3, 3))
         jt = {-1: jm, 0: j0, 1: jp}
         m = n_f - 2  # second differences, centred at frames 1 .. F − 2
         for da in (-1, 0, 1):
             ga = lamb[..., 0] * np.einsum("fsba,fsb->fsa", jt[da], e)
             g[1 + da:1 + da + m] += ga.reshape(m, n)
-            for db in (da, da + 1, da + 2):
-                if db > 1:
-                    continue
-                blk = lamb * (np.swapaxes(jt[da], -1, -2) @ jt[db])
-                target = {0: p00, 1: p01, 2: p02}[db - da]
-                target[1 + da:1 + da + m] += blk
         if never.size:
             g[:, fixed_cols] = 0.0
-            for blocks in (p00, p01, p02):
-                blocks[:, never] = 0.0
+
         while True:
             if factor is None:
+                if hm is None:  # after chord steps: the matrix at the current point
+                    _, hm, _, _ = markers(q, 2)
                 if never.size:
                     hm[:, fixed_cols, :] = 0.0
                     hm[:, :, fixed_cols] = 0.0
                     hm[:, fixed_cols, fixed_cols] = 1.0
                 try:
-                    factor = cholesky_banded(_banded_normal(hm, p00, p01, p02, mu_lm, compiled),
-                                             check_finite=False)
+                    banded = _banded_normal(hm, *_prior_blocks(jt, lamb, never), mu_lm,
+                                            compiled)
+                    factor = cholesky_banded(banded, check_finite=False)
                     factored += 1
                 except LinAlgError:
                     mu_lm *= 10.0
@@ -478,7 +445,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             step = cho_solve_banded((factor, False), -g.ravel(), check_finite=False)
             delta = step.reshape(n_f, n_s, 3)
             q_new = canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
-            cm_new, _, _ = markers(q_new, False)
+            cm_new, _, _, _ = markers(q_new, 0)
             a_new, e_new, cp_new = prior(q_new)
             new_total = float(cm_new.sum()) + cp_new
             if new_total <= total * (1 + 1e-12) + 1e-30:
@@ -505,11 +472,13 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             mu_lm = max(mu_lm / 10.0, 1e-9)
         else:
             reused = True
-        cost_m, hm, g_m = markers(q, True)
-    from mocap_fit.fit.exact1 import positions
+        cost_m, hm, g_m, _ = markers(q, 2 if factor is None else 1)
+    _, _, _, r = markers(q, 0)
+    if r is None:
+        from mocap_fit.fit.exact1 import positions
 
-    r = positions(prob, q, ref_com if ref_com is not None else np.zeros((n_f, 3)), valid_p,
-                  amat, a_tilde)
+        r = positions(prob, q, ref_com if ref_com is not None else np.zeros((n_f, 3)), valid_p,
+                      amat, a_tilde)
     dt = 1.0 / rate
     a = increments(q)
     w = np.empty((n_f, n_s, 3))
