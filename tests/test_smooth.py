@@ -224,3 +224,21 @@ def test_smoother_edge_cases(case):
     assert np.isfinite(res.after.q).all()
     assert steps.max() < 10.0
     assert res.summary()["after"]["joint_gap_max_m"] < 1e-12
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_posterior_variance_recurrence_against_dense_inverse(compiled):
+    if compiled and jit.backend("numba") != "numba":
+        pytest.skip("numba not importable")
+    from mocap_fit.fit.smooth import _penta_inverse_diagonal
+
+    rng = np.random.default_rng(4)
+    n, lam = 60, 30.0
+    h = rng.uniform(0.5, 2.0, n)
+    h[20:30] = 0.0  # a gap: only the prior
+    d2 = np.diff(np.eye(n), 2, axis=0)
+    a = np.diag(h) + lam * d2.T @ d2
+    dense = np.diag(np.linalg.inv(a + 1e-12 * np.diag(a).mean() * np.eye(n)))
+    ours = _penta_inverse_diagonal(h, lam, compiled)
+    assert np.allclose(ours, dense, rtol=1e-8)
+    assert ours[25] > 3 * np.median(ours)  # the variance grows inside the gap

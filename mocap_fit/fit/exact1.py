@@ -391,14 +391,17 @@ def follow_motion(q: np.ndarray, cost: np.ndarray, solve) -> tuple[np.ndarray, i
         # one candidate per frame: the cheaper where both sides offer one; costs equal to
         # rounding (a segment the cost does not see, such as a hand without markers) are a tie,
         # given to the previous frame, so that rounding noise never decides
-        take = np.flatnonzero(ok)
-        best: dict[int, int] = {}
-        for i in take[np.argsort(side[take], kind="stable")]:
-            f = int(rows[i])
-            j = best.get(f)
-            if j is None or cc[i] < cc[j] - 1e-9 * max(abs(cc[j]), 1e-300):
-                best[f] = int(i)
-        take = np.array(sorted(best.values()), dtype=int)
+        idx = np.flatnonzero(ok)
+        order = idx[np.lexsort((side[idx], rows[idx]))]  # by frame, the previous side first
+        first = np.r_[True, rows[order][1:] != rows[order][:-1]] if order.size else order > 0
+        take = order[first]
+        second = np.flatnonzero(~first)  # a frame's candidate from the next frame, after the other
+        if second.size:
+            a, b = order[second - 1], order[second]
+            better = cc[b] < cc[a] - 1e-9 * np.maximum(np.abs(cc[a]), 1e-300)
+            slot = (np.cumsum(first) - 1)[second]
+            take[slot[better]] = b[better]
+        take = np.sort(take)
         if take.size == 0:
             break
         q[rows[take]] = qc[take]

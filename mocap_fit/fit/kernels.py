@@ -764,6 +764,7 @@ def warm_up() -> None:
     mu = np.array([0.5, 0.5])
     amat = np.array([[0.0], [1.0]])
     segment_wahba(body, meas, wgt, 1e-6)
+    takahashi_diagonal(np.ones(3), np.zeros(3), np.zeros(3))
     banded_normal(np.eye(6)[None].repeat(3, 0), np.zeros((3, 2, 3, 3)), np.zeros((2, 2, 3, 3)),
                   np.zeros((1, 2, 3, 3)), 1e-6)
     determination(np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy(), np.zeros((1, 2, 3)), body,
@@ -1368,3 +1369,24 @@ def banded_normal(hred, p00, p01, p02, mu_lm):
                     c_ = (t + 2) * n + 3 * s + b
                     ab[u + r_ - c_, c_] += p02[t, s, a, b]
     return ab
+
+
+@njit(cache=True)
+def takahashi_diagonal(diag_u, u1, u2):
+    """diag(A⁻¹) of a pentadiagonal A = UᵀU from its upper Cholesky factor (diagonal diag_u,
+    U[i, i + 1] = u1[i], U[i, i + 2] = u2[i]) by the recurrence from the last row up:
+    Σ_ij = δ_ij / U_ii² − Σ_k>i U_ik Σ_kj / U_ii (fit.smooth._penta_inverse_diagonal)."""
+    n = diag_u.shape[0]
+    s00 = np.zeros(n)
+    s01 = np.zeros(n)
+    s02 = np.zeros(n)
+    for i in range(n - 1, -1, -1):
+        a1 = u1[i] / diag_u[i]
+        a2 = u2[i] / diag_u[i]
+        s11 = s00[i + 1] if i + 1 < n else 0.0
+        s22 = s00[i + 2] if i + 2 < n else 0.0
+        s12 = s01[i + 1] if i + 2 < n else 0.0
+        s02[i] = -(a1 * s12 + a2 * s22)
+        s01[i] = -(a1 * s11 + a2 * s12)
+        s00[i] = 1.0 / diag_u[i] ** 2 - (a1 * s01[i] + a2 * s02[i])
+    return s00

@@ -171,24 +171,26 @@ def _banded_normal(hred, p00, p01, p02, mu_lm: float, compiled: bool) -> np.ndar
     for s in range(n_s):
         d0[:, 3 * s:3 * s + 3, 3 * s:3 * s + 3] += p00[:, s]
     ab = np.zeros((u + 1, n_f * n))
+    t = np.arange(n_f)[:, None]
     i, j = np.triu_indices(n)
-    for t in range(n_f):
-        ab[u + i - j, t * n + j] = d0[t, i, j]
+    ab[(u + i - j)[None, :], t * n + j[None, :]] = d0[:, i, j]
     dg = ab[u]
     ab[u] = dg + mu_lm * np.abs(dg) + 1e-12 * np.abs(dg).mean() + 1e-30
-    a, b = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+    a, b = (x.ravel() for x in np.meshgrid(np.arange(3), np.arange(3), indexing="ij"))
+    seg = np.arange(n_s)
     for k, blocks in ((1, p01), (2, p02)):
-        for t in range(blocks.shape[0]):
-            for s in range(n_s):
-                rr = t * n + 3 * s + a
-                cc = (t + k) * n + 3 * s + b
-                ab[u + rr - cc, cc] += blocks[t, s]
+        tt = np.arange(blocks.shape[0])[:, None, None]
+        rr = tt * n + 3 * seg[None, :, None] + a[None, None, :]
+        cc = (tt + k) * n + 3 * seg[None, :, None] + b[None, None, :]
+        ab[u + rr - cc, cc] += blocks.reshape(len(blocks), n_s, 9)
     return ab
 
 
-def _penta_inverse_diagonal(h: np.ndarray, lam: float) -> np.ndarray:
+def _penta_inverse_diagonal(h: np.ndarray, lam: float, compiled: bool = False) -> np.ndarray:
     """diag((diag(h) + λ D2ᵀD2)⁻¹) (F,) of one scalar smoother: the posterior variance per unit
-    noise variance, by a banded Cholesky and the inverse's recurrence (Takahashi)."""
+    noise variance, by a banded Cholesky and the inverse's recurrence (Takahashi), which runs
+    frame by frame: compiled (:func:`mocap_fit.fit.kernels.takahashi_diagonal`) or in Python
+    (the reference)."""
     from scipy.linalg import cholesky_banded
 
     n = len(h)
@@ -214,6 +216,10 @@ def _penta_inverse_diagonal(h: np.ndarray, lam: float) -> np.ndarray:
     diag_u = c[2]
     u1 = np.concatenate([c[1, 1:], [0.0]])  # U[i, i + 1]
     u2 = np.concatenate([c[0, 2:], [0.0, 0.0]])  # U[i, i + 2]
+    if compiled:
+        from mocap_fit.fit import kernels
+
+        return kernels.takahashi_diagonal(np.ascontiguousarray(diag_u), u1, u2)
     # Σ = A⁻¹ from the bottom: Σ_ii = 1/U_ii² − Σ_k>i U_ik Σ_ki / U_ii
     s00 = np.zeros(n)
     s01 = np.zeros(n)  # Σ[i, i + 1]
@@ -492,6 +498,6 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     h_frames = diag_blocks.sum(axis=-1) / 3.0
     sd = np.empty((n_f, n_s))
     for s in range(n_s):
-        sd[:, s] = np.sqrt(sigma2 * _penta_inverse_diagonal(h_frames[:, s], lam[s]))
+        sd[:, s] = np.sqrt(sigma2 * _penta_inverse_diagonal(h_frames[:, s], lam[s], compiled))
     return SmoothResult(q=q, r=r, w=w, v=v, cutoff_hz=cut, penalty=lam, iterations=its,
                         orientation_sd=sd, cost=total)
