@@ -334,6 +334,7 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
     from pathlib import Path
 
     from mocap_fit import validate
+    from mocap_fit.fit.smooth import check_smooth
     from mocap_fit.pipeline import fit_trial
 
     if mass is not None:
@@ -342,7 +343,7 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
         validate.number(height, "--height", "height", "height_m")
     if model_path and static:
         raise InputError("--model", "give --model or --static, not both")
-    smooth = _smooth_value(smooth, method)
+    smooth = check_smooth(smooth, method)
     out = Path(out_dir) if out_dir else default_out_dir(trial)
     if out.exists() and not force:
         raise InputError(out, "already exists (use --force to replace it)")
@@ -409,12 +410,13 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
 
     Exit code 1 when any trial failed."""
     from mocap_fit.batch import format_table, run_batch
+    from mocap_fit.fit.smooth import check_smooth
 
     if model_path and static:
         raise InputError("--model", "give --model or --static, not both")
     options = {"config": config, "mass": mass, "height": height, "sex": sex,
                "subject": parse_subject(subject), "method": method, "phases": phases,
-               "gravity": gravity, "smooth": _smooth_value(smooth, method),
+               "gravity": gravity, "smooth": check_smooth(smooth, method),
                "rrd": not no_rrd, "plots": not no_plots, "fmt": table_format,
                "trc_up": trc_up}
     rows = run_batch(list(inputs), out=out_dir, jobs=jobs, static=static, model=model_path,
@@ -426,17 +428,6 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
             click.echo(f"mocap-fit: {r['error']}", err=True)
     if any(r["status"] == "error" for r in rows):
         sys.exit(1)
-
-
-def _smooth_value(smooth, method):
-    """--smooth checked before any work: none, auto or a cut-off in Hz, with --method exact."""
-    from mocap_fit.fit.smooth import parse_smooth
-
-    value = parse_smooth(smooth)
-    if value != "none" and method != "exact":
-        raise InputError("--smooth", f"the smoother is a method of --method exact, not of "
-                                     f"--method {method}")
-    return value
 
 
 @main.command()

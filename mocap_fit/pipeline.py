@@ -347,13 +347,10 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     >>> result = fit_trial("jump.c3d", static="static.c3d")  # doctest: +SKIP
     >>> result.summary()["after"]["joint_gap_max_m"]  # doctest: +SKIP
     """
-    from mocap_fit.fit.smooth import parse_smooth
+    from mocap_fit.fit.smooth import check_smooth
     from mocap_fit.io import load_trial
 
-    smooth = parse_smooth(smooth)
-    if smooth != "none" and method != "exact":
-        raise InputError("--smooth", "the smoother is a method of --method exact, not of "
-                                     f"--method {method}")
+    smooth = check_smooth(smooth, method)
 
     if method not in METHODS:
         raise InputError("--method", f"must be one of {', '.join(METHODS)}, not {method!r}")
@@ -456,7 +453,6 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         parts = [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
         warns.append("orientation not determined even through the joints (kept from the nearest "
                      f"frame): {', '.join(parts)}")
-    say("stage 2", "velocities")
     smoothing, orientation_sd = None, None
     if smooth != "none":
         say("smoothing", f"cut-off {smooth}")
@@ -474,6 +470,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         orientation_sd = sm.orientation_sd
     else:
         w0, v0 = differentiate(q1, r1, tr.rate)
+    say("stage 2", "velocities")
     mref = momentum_reference(prob, ref, R1, r1, w0, v0, tr.rate)
     if method == "paper":
         w2, v2, its = algo_v(prob, R1, r1, w0, v0, mref, velocity_schedule)

@@ -259,6 +259,16 @@ def marginal_information(hm: np.ndarray) -> np.ndarray:
     return np.where(info > 0, info, good.max() if good.size else 1.0)
 
 
+def check_smooth(value, method: str) -> str | float:
+    """``--smooth`` checked before any work: ``none``, ``auto`` or a cut-off in Hz, and only with
+    the exact method."""
+    smooth = parse_smooth(value)
+    if smooth != "none" and method != "exact":
+        raise InputError("--smooth", "the smoother is a method of --method exact, not of "
+                                     f"--method {method}")
+    return smooth
+
+
 def parse_smooth(value) -> str | float:
     """``none``, ``auto`` or a cut-off in Hz (> 0)."""
     if value is None:
@@ -412,7 +422,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     total = float(cost_m.sum()) + cost_p
     mu_lm = 1e-6
     its = 0
-    factor, reused, factored, last_size = None, False, 0, np.inf
+    factor, reused, last_size = None, False, np.inf
     for its in range(1, max_iter + 1):  # noqa: B007
         jl = jl_inv(a)  # (F − 1, S, 3, 3)
         jr = np.swapaxes(jl, -1, -2)
@@ -442,7 +452,6 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                     banded = _banded_normal(hm, *_prior_blocks(jt, lamb, never), mu_lm,
                                             compiled)
                     factor = cholesky_banded(banded, check_finite=False)
-                    factored += 1
                 except LinAlgError:
                     mu_lm *= 10.0
                     if mu_lm > 1e8:

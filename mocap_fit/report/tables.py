@@ -57,12 +57,6 @@ class Names:
     def __init__(self, names: list[str], codes: np.ndarray):
         self.names, self.codes = list(names), np.asarray(codes, dtype=np.int32)
 
-    def __len__(self) -> int:
-        return len(self.codes)
-
-    def to_numpy(self) -> np.ndarray:
-        return np.array(self.names, dtype=object)[self.codes]
-
 
 def _long(frames, time, names, name_col, arrays: dict, order: list[str]) -> Columns:
     n_f, n_s = len(frames), len(names)
