@@ -34,8 +34,14 @@ lateral axis. Any orientation of the line can zero it by a roll alone, so at the
 biases nothing the markers determine; its weight (``ROLL_PRIOR_WEIGHT`` per valid marker, m²) is
 that of a marker 10 cm off the line, so it outweighs a short joint lever. Where the joints hold the
 roll with a lever of ``ROLL_LEVER_M`` or more (a thigh's hip centre, 13 cm off THI-KNE), the
-joints decide and no prior applies. A direction no residual fixes (a leaf segment without a valid
-marker) keeps its starting value thanks to the damping and is reported as undetermined.
+joints decide and no prior applies. A segment that nothing observes in a frame (no marker or
+joint centre on it or distal to it, and no roll prior: a hand without its marker) keeps its
+starting orientation exactly: its increments are held at zero (``frozen_segments``), and it is
+reported as undetermined.
+
+Kernels. ``exact_stage1`` runs the compiled kernel :func:`mocap_fit.fit.kernels.gauss_newton`
+(the same iteration, one frame at a time, on a tree-sparse factorisation) where
+:mod:`mocap_fit.jit` selects it; :func:`_gauss_newton` below is the numpy reference.
 """
 
 from __future__ import annotations
@@ -104,6 +110,12 @@ def roll_axes(prob: Problem) -> tuple[np.ndarray, np.ndarray]:
             use[rows, s] = True
             wvec[rows, s] = w / np.linalg.norm(w)
     return use, wvec
+
+
+def roll_prior_weights(weight: np.ndarray, roll_rows: np.ndarray) -> np.ndarray:
+    """(F, S) the roll prior's weight: ``ROLL_PRIOR_WEIGHT`` per valid marker (at least one)
+    where it applies, else 0."""
+    return ROLL_PRIOR_WEIGHT * np.maximum((weight > 0).sum(axis=-1), 1) * roll_rows
 
 
 def _line(pts: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -305,8 +317,7 @@ def _compiled_solver(prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, 
     body = np.ascontiguousarray(prob.body, dtype=float)
     mu = prob.masses / prob.total_mass
     c = np.ascontiguousarray
-    prior_all = c(ROLL_PRIOR_WEIGHT * np.maximum((prob.weight > 0).sum(axis=-1), 1) * roll_rows,
-                  dtype=float)
+    prior_all = c(roll_prior_weights(prob.weight, roll_rows), dtype=float)
     ref_all = np.zeros((prob.n_frames, 3)) if ref_com is None else np.nan_to_num(ref_com)
     # the whole trial's arrays, read in place by the kernel (a missing marker has weight 0 and
     # its NaN position is never read)
@@ -426,7 +437,7 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max
     # (S·nb, J): the derivative of r_k w.r.t. δ_i collects joint j's lever-arm term
     sel_p2 = np.einsum("kj,ji->kij", amat, ip).reshape(n_s * nb, n_j)
     sel_c2 = np.einsum("kj,ji->kij", amat, ic).reshape(n_s * nb, n_j)
-    prior_w = ROLL_PRIOR_WEIGHT * np.maximum((wgt > 0).sum(axis=-1), 1) * roll_rows
+    prior_w = roll_prior_weights(wgt, roll_rows)
     roll_segs = np.flatnonzero(roll_rows.any(axis=0))
     q = q.copy()
     active = np.arange(q.shape[0])

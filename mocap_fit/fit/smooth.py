@@ -60,8 +60,8 @@ import numpy as np
 from mocap_fit import jit
 from mocap_fit.errors import InputError
 from mocap_fit.fit.exact1 import (
-    ROLL_PRIOR_WEIGHT,
     _gauss_newton,
+    roll_prior_weights,
     rotvec_quat,
     stage1_setup,
 )
@@ -348,8 +348,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         lay = kernels.tree_layout(prob.parent, prob.child, n_s, prob.roll_ref)
         ca = np.ascontiguousarray
         nmk = np.full(n_s, prob.body.shape[1], dtype=np.int64)
-        prior_all = ca(ROLL_PRIOR_WEIGHT * np.maximum((prob.weight > 0).sum(axis=-1), 1)
-                       * roll_rows, dtype=float)
+        prior_all = ca(roll_prior_weights(prob.weight, roll_rows), dtype=float)
         fixed = (ca(prob.meas, dtype=float), ca(prob.weight, dtype=float),
                  ca(prob.body, dtype=float), nmk, ca(ref, dtype=float))
         tree = (prob.parent.astype(np.int64), prob.child.astype(np.int64),
