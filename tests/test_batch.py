@@ -79,3 +79,22 @@ def test_dask_local_cluster_matches_local_run(study, tmp_path):
         for key, value in a.items():
             if key.startswith(("before_", "after_")) and value is not None:
                 assert b[key] == pytest.approx(value, rel=1e-9, abs=1e-15), key
+
+
+def test_parallel_batch_loads_the_kernels_once_before_its_workers(study, tmp_path, monkeypatch):
+    """Issue 15: the parent compiles or loads the kernels before the pool starts, so that no
+    worker pays the compilation; a serial batch needs no separate warm-up."""
+    from mocap_fit import jit
+
+    calls = []
+    real = jit.warm_up
+    monkeypatch.setattr(jit, "warm_up", lambda: calls.append(1) or real())
+    d, trials = study
+    files = [str(trials / f"good{k}.c3d") for k in range(2)]
+    rows = run_batch(files, out=tmp_path / "par", jobs=2, model=d / "base_model.json",
+                     options={"rrd": False, "plots": False}, progress=False)
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    assert calls == [1]
+    run_batch(files[:1], out=tmp_path / "ser", jobs=1, model=d / "base_model.json",
+              options={"rrd": False, "plots": False}, progress=False)
+    assert calls == [1]
