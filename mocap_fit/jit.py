@@ -4,6 +4,12 @@ The compiled kernels (``mocap_fit.fit.kernels``) and the numpy code they replace
 thing; the numpy code stays the reference, and the tests hold the two equal. numba is imported
 only when a kernel is first called, never at start-up.
 
+Signals. A compiled kernel must not be interrupted by a Python signal handler: numba's own C code
+would then return with the handler's exception set (SystemError, or a crash at exit). Every kernel
+entry point therefore runs with SIGTERM and SIGINT blocked in its thread
+(:func:`signals_deferred`); a signal that arrives meanwhile is delivered as soon as the kernel
+returns, and the CLI's handler then unwinds as usual.
+
 ``MOCAP_FIT_KERNELS`` chooses: ``numba`` (the default where numba imports), or ``numpy`` (the
 reference, always available). A compiled kernel is cached on disk after its first compilation
 (numba's ``cache=True``), so a later process, or a batch worker, loads it instead of compiling.
@@ -11,8 +17,10 @@ reference, always available). A compiled kernel is cached on disk after its firs
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import signal
 
 ENV = "MOCAP_FIT_KERNELS"
 
@@ -20,7 +28,8 @@ ENV = "MOCAP_FIT_KERNELS"
 @functools.cache
 def _numba_importable() -> bool:
     try:
-        import numba  # noqa: F401
+        with signals_deferred():
+            import numba  # noqa: F401
     except Exception:  # noqa: BLE001 - any failure to import means: use the reference
         return False
     return True
@@ -45,7 +54,45 @@ def warm_up() -> float:
     import time
 
     t0 = time.perf_counter()
-    from mocap_fit.fit import kernels
-
-    kernels.warm_up()
+    with signals_deferred():
+        kernels().warm_up()
     return time.perf_counter() - t0
+
+
+def kernels():
+    """The compiled kernels' module (``mocap_fit.fit.kernels``), imported on first use with
+    SIGTERM and SIGINT deferred: numba's start-up must not be interrupted either."""
+    import importlib
+    import sys
+
+    mod = sys.modules.get("mocap_fit.fit.kernels")
+    if mod is None:
+        with signals_deferred():
+            mod = importlib.import_module("mocap_fit.fit.kernels")
+    return mod
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """Block SIGTERM and SIGINT in this thread for the block; one that arrives is delivered when
+    it ends (where ``pthread_sigmask`` exists: not on Windows)."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def deferring_signals(fn):
+    """``fn`` called inside :func:`signals_deferred` (for the kernels' entry points)."""
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        with signals_deferred():
+            return fn(*args, **kwargs)
+
+    call.kernel = fn
+    return call

@@ -45,12 +45,48 @@ def test_stale_temporary_folders_are_removed_by_the_next_run(tmp_path):
     assert not stale.exists() and live.exists()
 
 
-def test_sigterm_leaves_nothing_behind(tmp_path):
-    proc = subprocess.Popen(_fit_cmd(tmp_path / "out"), stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+@pytest.fixture(scope="module")
+def long_trial(tmp_path_factory):
+    """A 20,000-frame synthetic trial: its fit runs for seconds, so that a signal sent 1.5 s
+    after the start lands inside the run (the sample jump now fits in about a second, and a
+    signal during the interpreter's shutdown kills it with the default action)."""
+    import numpy as np
+
+    from mocap_fit.io.c3d_writer import write_c3d
+    from mocap_fit.simulate.body14 import (
+        make_body,
+        markers_from_poses,
+        random_motion,
+        trial_from_markers,
+    )
+
+    d = tmp_path_factory.mktemp("long")
+    body = make_body()
+    R, r = random_motion(body, 20_000, rate=100.0, seed=5)
+    labels, x = markers_from_poses(body.model, R, r)
+    x = x + np.random.default_rng(5).normal(scale=0.0015, size=x.shape)
+    trial = trial_from_markers({lab: x[:, i] for i, lab in enumerate(labels)}, 100.0,
+                               body.subject)
+    trial.units_stored = "mm"
+    write_c3d(d / "long.c3d", trial)
+    body.model.to_json(d / "long_model.json")
+    return d
+
+
+@pytest.mark.parametrize("delay", [0.8, 1.5, 2.5])
+def test_sigterm_leaves_nothing_behind(tmp_path, long_trial, delay):
+    """At any moment (numba's start-up and the compiled kernels included: they run with the
+    signal deferred, mocap_fit.jit) SIGTERM gives exit 143 or a finished run, never a traceback
+    or a crash, and no partial output."""
+    cmd = [sys.executable, "-m", "mocap_fit", str(long_trial / "long.c3d"), "--model",
+           str(long_trial / "long_model.json"), "--out", str(tmp_path / "out"), "--no-rrd",
+           "--no-plots", "--quiet"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    time.sleep(delay)
     proc.send_signal(signal.SIGTERM)
-    proc.wait(timeout=60)
+    _, err = proc.communicate(timeout=60)
     assert proc.returncode in (0, 128 + signal.SIGTERM)
+    assert "Traceback" not in err and "Error" not in err
     out = tmp_path / "out"
     if out.exists():  # the signal came after the output was renamed into place: it is whole
         assert {"summary.json", "kinematics.csv", "model.json"} <= {p.name for p in out.iterdir()}

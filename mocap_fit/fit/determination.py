@@ -53,7 +53,7 @@ def determination(prob: Problem, R: np.ndarray, r: np.ndarray, backend: str | No
     root's CM so that no large coordinates cancel), summed over its subtree:
     H = (Σ w |x − p|²) I − Σ w (x − p)(x − p)ᵀ expanded about the pivot p."""
     if jit.backend(backend) == "numba":
-        from mocap_fit.fit import kernels
+        kernels = jit.kernels()
 
         member = np.zeros((prob.n_segments, prob.n_segments), dtype=bool)
         for k, sub in enumerate(subtrees(prob)):

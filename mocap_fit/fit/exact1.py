@@ -305,7 +305,7 @@ def _compiled_solver(prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, 
                      max_iter, tol, its_max, frozen):
     """The ``solve`` of :func:`exact_stage1` on the compiled kernel (same arguments, same
     results as the numpy reference's, to rounding)."""
-    from mocap_fit.fit import kernels
+    kernels = jit.kernels()
 
     n_s = prob.n_segments
     lay = kernels.tree_layout(prob.parent, prob.child, n_s, prob.roll_ref)

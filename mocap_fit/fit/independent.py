@@ -111,7 +111,7 @@ def segment_wahba(body: np.ndarray, meas: np.ndarray, w: np.ndarray, backend: st
     ``backend``: the compiled kernel (:func:`mocap_fit.fit.kernels.segment_wahba`, Jacobi
     eigenvectors) or this numpy reference (LAPACK's ``eigh`` and ``svd``); see mocap_fit.jit."""
     if jit.backend(backend) == "numba":
-        from mocap_fit.fit import kernels
+        kernels = jit.kernels()
 
         return kernels.segment_wahba(np.ascontiguousarray(body, dtype=float),
                                      np.ascontiguousarray(meas, dtype=float),
@@ -134,7 +134,7 @@ def segment_wahba(body: np.ndarray, meas: np.ndarray, w: np.ndarray, backend: st
 def _q_method(bmat: np.ndarray, backend: str | None = None) -> np.ndarray:
     """The q-method's quaternions (..., 4) of attitude profiles (..., 3, 3), on the backend."""
     if jit.backend(backend) == "numba":
-        from mocap_fit.fit import kernels
+        kernels = jit.kernels()
 
         flat = np.ascontiguousarray(bmat.reshape(-1, 3, 3), dtype=float)
         return kernels.q_method(flat)[0].reshape(bmat.shape[:-2] + (4,))

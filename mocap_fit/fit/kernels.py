@@ -27,6 +27,8 @@ import functools
 import numpy as np
 from numba import njit
 
+from mocap_fit.jit import deferring_signals
+
 # ------------------------------------------------------------------------------------------------
 # small dense helpers (3-vectors and 3x3 matrices)
 
@@ -1390,3 +1392,12 @@ def takahashi_diagonal(diag_u, u1, u2):
         s01[i] = -(a1 * s11 + a2 * s12)
         s00[i] = 1.0 / diag_u[i] ** 2 - (a1 * s01[i] + a2 * s02[i])
     return s00
+
+
+# The entry points run with SIGTERM and SIGINT deferred (mocap_fit.jit.signals_deferred): a Python
+# signal handler must not run inside numba's own C code. (No kernel calls another entry point.)
+ENTRY_POINTS = ("gauss_newton", "q_method", "segment_wahba", "stage2_exact", "determination",
+                "normal_equations", "banded_normal", "takahashi_diagonal")
+for _name in ENTRY_POINTS:
+    globals()[_name] = deferring_signals(globals()[_name])
+del _name

@@ -159,7 +159,7 @@ def _banded_normal(hred, p00, p01, p02, mu_lm: float, compiled: bool) -> np.ndar
     """The smoother's normal matrix in upper banded storage (see
     :func:`mocap_fit.fit.kernels.banded_normal`, which this is the numpy reference of)."""
     if compiled:
-        from mocap_fit.fit import kernels
+        kernels = jit.kernels()
 
         return kernels.banded_normal(np.ascontiguousarray(hred), np.ascontiguousarray(p00),
                                      np.ascontiguousarray(p01), np.ascontiguousarray(p02),
@@ -217,7 +217,7 @@ def _penta_inverse_diagonal(h: np.ndarray, lam: float, compiled: bool = False) -
     u1 = np.concatenate([c[1, 1:], [0.0]])  # U[i, i + 1]
     u2 = np.concatenate([c[0, 2:], [0.0, 0.0]])  # U[i, i + 2]
     if compiled:
-        from mocap_fit.fit import kernels
+        kernels = jit.kernels()
 
         return kernels.takahashi_diagonal(np.ascontiguousarray(diag_u), u1, u2)
     # Σ = A⁻¹ from the bottom: Σ_ii = 1/U_ii² − Σ_k>i U_ik Σ_ki / U_ii
@@ -343,7 +343,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
 
     compiled = jit.backend(backend) == "numba"
     if compiled:
-        from mocap_fit.fit import kernels
+        kernels = jit.kernels()
 
         lay = kernels.tree_layout(prob.parent, prob.child, n_s, prob.roll_ref)
         ca = np.ascontiguousarray

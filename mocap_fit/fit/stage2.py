@@ -240,7 +240,7 @@ def exact_stage2(prob: Problem, R, r, w0, v0, mref: MomentumReference | None,
     if metric not in (None, "identity", "kinetic"):
         raise ValueError(f"unknown metric {metric!r}")
     if jit.backend(backend) == "numba":
-        from mocap_fit.fit import kernels
+        kernels = jit.kernels()
 
         n_f = r.shape[0]
         lay = kernels.joint_layout(prob.parent, prob.child,
