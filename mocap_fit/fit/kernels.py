@@ -423,6 +423,18 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
 
 
 @njit(cache=True)
+def _evaluation_buffers(n_s, n_j, k_max, width):
+    """The work arrays of one frame's :func:`_evaluate` and :func:`_assemble`: R, lp, lc, r, c,
+    res, h, g, sr, crt, vv, mvec, rho, ey, cmat, cxr, cvec, evec, cs, blk, js."""
+    nb = n_s + 1
+    return (np.empty((n_s, 3, 3)), np.empty((n_j, 3)), np.empty((n_j, 3)), np.empty((n_s, 3)),
+            np.zeros((n_s, k_max, 3)), np.zeros((n_s, k_max, 3)), np.zeros((nb, nb, 3, 3)),
+            np.zeros((nb, 3)), np.zeros((n_s, 3)), np.zeros((n_s, 3, 3)), np.zeros((width, 3)),
+            np.zeros((n_s, 3)), np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.zeros(3),
+            np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.zeros(3))
+
+
+@njit(cache=True)
 def gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpar, lchd, jorder,
                  root, pj, path_seg, path_len, mu, roll_ref, roll_rows, roll_w, prior_w, pos,
                  col_ptr, col_idx, max_iter, tol, newton, damping, frozen, rows):
@@ -444,35 +456,16 @@ def gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpa
     iters = np.zeros(n_f, dtype=np.int64)
     final = np.zeros(n_f)
     r_out = np.empty((n_f, n_s, 3))
-    R = np.empty((n_s, 3, 3))
-    lp = np.empty((n_j, 3))
-    lc = np.empty((n_j, 3))
-    r = np.empty((n_s, 3))
-    c = np.zeros((n_s, k_max, 3))
-    res = np.zeros((n_s, k_max, 3))
-    h = np.zeros((nb, nb, 3, 3))
+    (R, lp, lc, r, c, res, h, g, sr, crt, vv, mvec, rho, ey, cmat, cxr, cvec, evec, cs, blk,
+     js) = _evaluation_buffers(n_s, n_j, k_max, path_seg.shape[1])
     lmat = np.zeros((nb, nb, 3, 3))
     dinv = np.zeros((nb, 3, 3))
-    g = np.zeros((nb, 3))
     b = np.zeros((nb, 3))
     x = np.zeros((nb, 3))
     xc = np.zeros((3, nb, 3))
-    sr = np.zeros((n_s, 3))
-    crt = np.zeros((n_s, 3, 3))
-    vv = np.zeros((path_seg.shape[1], 3))
-    mvec = np.zeros((n_s, 3))
-    rho = np.zeros(3)
     diag = np.zeros(n)
     q = np.empty((n_s, 4))
     qn = np.empty((n_s, 4))
-    ey = np.zeros(3)
-    cmat = np.zeros((3, 3))
-    cxr = np.zeros(3)
-    cvec = np.zeros(3)
-    evec = np.zeros(3)
-    cs = np.zeros(3)
-    blk = np.zeros((3, 3))
-    js = np.zeros(3)
     schur = np.zeros((3, 3))
     sinv = np.zeros((3, 3))
     cy = np.zeros(3)
@@ -1241,33 +1234,13 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
     n_f, n_s = q.shape[0], q.shape[1]
     n_j = parent.shape[0]
     k_max = body.shape[1]
-    nb = n_s + 1
     n = 3 * n_s
     cost = np.zeros(n_f)
     hred = np.zeros((n_f if with_eq >= 2 else 0, n, n))
     gred = np.zeros((n_f if with_eq >= 1 else 0, n))
     r_out = np.empty((n_f, n_s, 3))
-    R = np.empty((n_s, 3, 3))
-    lp = np.empty((n_j, 3))
-    lc = np.empty((n_j, 3))
-    r = np.empty((n_s, 3))
-    c = np.zeros((n_s, k_max, 3))
-    res = np.zeros((n_s, k_max, 3))
-    h = np.zeros((nb, nb, 3, 3))
-    g = np.zeros((nb, 3))
-    sr = np.zeros((n_s, 3))
-    crt = np.zeros((n_s, 3, 3))
-    vv = np.zeros((path_seg.shape[1], 3))
-    mvec = np.zeros((n_s, 3))
-    rho = np.zeros(3)
-    ey = np.zeros(3)
-    cmat = np.zeros((3, 3))
-    cxr = np.zeros(3)
-    cvec = np.zeros(3)
-    evec = np.zeros(3)
-    cs = np.zeros(3)
-    blk = np.zeros((3, 3))
-    js = np.zeros(3)
+    (R, lp, lc, r, c, res, h, g, sr, crt, vv, mvec, rho, ey, cmat, cxr, cvec, evec, cs, blk,
+     js) = _evaluation_buffers(n_s, n_j, k_max, path_seg.shape[1])
     mt = np.zeros((n_s, 3, 3))  # Z's lower blocks: −M_s for the CM reference, −H_tt⁻¹ H_ts free
     htt_inv = np.zeros((3, 3))
     wq = np.zeros((n_s, 3, 3))
