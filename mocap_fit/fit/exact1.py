@@ -301,12 +301,14 @@ def frozen_segments(prob: Problem, deg: np.ndarray, roll_rows: np.ndarray) -> np
     return out
 
 
-def _compiled_solver(prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, roll_w,
-                     max_iter, tol, its_max, frozen):
-    """The ``solve`` of :func:`exact_stage1` on the compiled kernel (same arguments, same
-    results as the numpy reference's, to rounding)."""
+def kernel_arrays(prob: Problem, roll_rows: np.ndarray, roll_w: np.ndarray,
+                  ref_com: np.ndarray | None) -> tuple[dict, tuple, tuple]:
+    """What the compiled stage-1 kernels (``gauss_newton``, ``normal_equations``) read, in
+    their argument order: the tree layout, the data (meas, wgt, body, markers per segment, CM
+    reference) and the tree and prior arrays (parent .. pos). The whole trial's arrays are read
+    in place (a missing marker has weight 0 and its NaN position is never read)."""
     kernels = jit.kernels()
-
+    c = np.ascontiguousarray
     n_s = prob.n_segments
     lay = kernels.tree_layout(prob.parent, prob.child, n_s, prob.roll_ref)
     nmk = np.full(n_s, prob.body.shape[1], dtype=np.int64)
@@ -314,18 +316,27 @@ def _compiled_solver(prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, 
     for s in range(n_s):
         cols = np.flatnonzero(has[s])
         nmk[s] = cols[-1] + 1 if cols.size else 0
-    body = np.ascontiguousarray(prob.body, dtype=float)
-    mu = prob.masses / prob.total_mass
-    c = np.ascontiguousarray
-    prior_all = c(roll_prior_weights(prob.weight, roll_rows), dtype=float)
     ref_all = np.zeros((prob.n_frames, 3)) if ref_com is None else np.nan_to_num(ref_com)
-    # the whole trial's arrays, read in place by the kernel (a missing marker has weight 0 and
-    # its NaN position is never read)
-    meas, wgt = c(prob.meas, dtype=float), c(prob.weight, dtype=float)
-    roll_rows_c, roll_w_c, frozen_c = c(roll_rows), c(roll_w, dtype=float), c(frozen)
-    parent, child = prob.parent.astype(np.int64), prob.child.astype(np.int64)
-    lpar, lchd = c(prob.l_parent, dtype=float), c(prob.l_child, dtype=float)
-    roll_ref = prob.roll_ref.astype(np.int64)
+    data = (c(prob.meas, dtype=float), c(prob.weight, dtype=float), c(prob.body, dtype=float),
+            nmk, c(ref_all, dtype=float))
+    tree = (prob.parent.astype(np.int64), prob.child.astype(np.int64),
+            c(prob.l_parent, dtype=float), c(prob.l_child, dtype=float), lay["jorder"],
+            lay["root"], lay["pj"], lay["path_seg"], lay["path_len"],
+            prob.masses / prob.total_mass, prob.roll_ref.astype(np.int64), c(roll_rows),
+            c(roll_w, dtype=float), c(roll_prior_weights(prob.weight, roll_rows), dtype=float),
+            lay["pos"])
+    return lay, data, tree
+
+
+def _compiled_solver(prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, roll_w,
+                     max_iter, tol, its_max, frozen):
+    """The ``solve`` of :func:`exact_stage1` on the compiled kernel (same arguments, same
+    results as the numpy reference's, to rounding)."""
+    kernels = jit.kernels()
+    c = np.ascontiguousarray
+    n_s = prob.n_segments
+    lay, data, tree = kernel_arrays(prob, roll_rows, roll_w, ref_com)
+    frozen_c = c(frozen)
 
     def solve(rows: np.ndarray, seed: np.ndarray, iterations: int = max_iter
               ) -> tuple[np.ndarray, np.ndarray]:
@@ -336,11 +347,9 @@ def _compiled_solver(prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, 
                 continue
             sl = rows[pp].astype(np.int64)
             qs, its, cs, rs = kernels.gauss_newton(
-                c(seed[pp], dtype=float), meas, wgt, body, nmk, ref_all, not with_p,
-                c(a_tilde if with_p else amat), parent, child, lpar, lchd, lay["jorder"],
-                lay["root"], lay["pj"], lay["path_seg"], lay["path_len"], mu, roll_ref,
-                roll_rows_c, roll_w_c, prior_all, lay["pos"], lay["col_ptr"], lay["col_idx"],
-                int(iterations), float(tol), True, DAMPING, frozen_c, sl)
+                c(seed[pp], dtype=float), *data, not with_p, c(a_tilde if with_p else amat),
+                *tree, lay["col_ptr"], lay["col_idx"], int(iterations), float(tol), True,
+                DAMPING, frozen_c, sl)
             q_out[pp], c_out[pp] = qs, cs
             its_max[0] = max(its_max[0], int(its.max()))
             r_out[sl] = rs

@@ -61,7 +61,7 @@ from mocap_fit import jit
 from mocap_fit.errors import InputError
 from mocap_fit.fit.exact1 import (
     _gauss_newton,
-    roll_prior_weights,
+    kernel_arrays,
     rotvec_quat,
     stage1_setup,
 )
@@ -336,7 +336,6 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # would leave its constant and linear rotations free
     never = np.flatnonzero(frozen.all(axis=0))
     fixed_cols = (3 * never[:, None] + np.arange(3)).ravel()
-    mu_m = prob.masses / prob.total_mass
     ref = np.zeros((n_f, 3)) if ref_com is None else np.nan_to_num(ref_com)
     if n_f < 3:
         raise InputError("--smooth", "a trial of fewer than 3 frames cannot be smoothed")
@@ -344,18 +343,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     compiled = jit.backend(backend) == "numba"
     if compiled:
         kernels = jit.kernels()
-
-        lay = kernels.tree_layout(prob.parent, prob.child, n_s, prob.roll_ref)
         ca = np.ascontiguousarray
-        nmk = np.full(n_s, prob.body.shape[1], dtype=np.int64)
-        prior_all = ca(roll_prior_weights(prob.weight, roll_rows), dtype=float)
-        fixed = (ca(prob.meas, dtype=float), ca(prob.weight, dtype=float),
-                 ca(prob.body, dtype=float), nmk, ca(ref, dtype=float))
-        tree = (prob.parent.astype(np.int64), prob.child.astype(np.int64),
-                ca(prob.l_parent, dtype=float), ca(prob.l_child, dtype=float), lay["jorder"],
-                lay["root"], lay["pj"], lay["path_seg"], lay["path_len"], mu_m,
-                prob.roll_ref.astype(np.int64), ca(roll_rows), ca(roll_w, dtype=float),
-                prior_all, lay["pos"])
+        _, data, tree = kernel_arrays(prob, roll_rows, roll_w, ref_com)
 
     def markers(q: np.ndarray, level: int):
         """Marker cost (F,), and the reduced gradient (F, n) (level ≥ 1) and normal matrix
@@ -369,11 +358,9 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             if rows.size == 0:
                 continue
             if compiled:
-                meas, wgt, body, nmk_, ref_ = fixed
                 c, h, gg, rr = kernels.normal_equations(
-                    ca(q[rows], dtype=float), meas, wgt, body, nmk_, ref_, not with_p,
-                    ca(a_tilde if with_p else amat), *tree[:9], tree[9], *tree[10:],
-                    rows.astype(np.int64), level)
+                    ca(q[rows], dtype=float), *data, not with_p,
+                    ca(a_tilde if with_p else amat), *tree, rows.astype(np.int64), level)
                 cost[rows], r[rows] = c, rr
                 if level >= 1:
                     g[rows] = gg
