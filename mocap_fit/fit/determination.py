@@ -52,15 +52,13 @@ def determination(prob: Problem, R: np.ndarray, r: np.ndarray, backend: str | No
     Computed from each segment's weighted marker moments (W, Σ w x, Σ w x xᵀ, taken about the
     root's CM so that no large coordinates cancel), summed over its subtree:
     H = (Σ w |x − p|²) I − Σ w (x − p)(x − p)ᵀ expanded about the pivot p."""
+    member = np.zeros((prob.n_segments, prob.n_segments), dtype=bool)  # k's subtree holds s
+    for k, sub in enumerate(subtrees(prob)):
+        member[k, sub] = True
     if jit.backend(backend) == "numba":
         kernels = jit.kernels()
-
-        member = np.zeros((prob.n_segments, prob.n_segments), dtype=bool)
-        for k, sub in enumerate(subtrees(prob)):
-            member[k, sub] = True
-        pivot = np.full(prob.n_segments, -1, dtype=np.int64)
-        for j, c in enumerate(prob.child):
-            pivot[int(c)] = j
+        pivot = kernels.tree_layout(prob.parent, prob.child, prob.n_segments,
+                                    prob.roll_ref)["pj"]  # each segment's proximal joint
         ca = np.ascontiguousarray
         return kernels.determination(ca(R, dtype=float), ca(r, dtype=float),
                                      ca(prob.body, dtype=float), ca(prob.weight, dtype=float),
@@ -76,9 +74,7 @@ def determination(prob: Problem, R: np.ndarray, r: np.ndarray, backend: str | No
     xw = x * w[..., None]
     m1 = xw.sum(axis=2)
     m2 = np.matmul(np.swapaxes(xw, -1, -2), x)
-    member = np.zeros((n_s, n_s))
-    for k, sub in enumerate(subtrees(prob)):
-        member[k, sub] = 1.0
+    member = member.astype(float)
     s0 = m0 @ member.T  # subtree sums (F, S)
     s1 = np.einsum("ks,fsa->fka", member, m1)
     s2 = np.einsum("ks,fsab->fkab", member, m2)

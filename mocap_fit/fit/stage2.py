@@ -179,11 +179,10 @@ def constraint_blocks(prob: Problem, R: np.ndarray, r: np.ndarray):
 
 
 def _metric(prob: Problem, R: np.ndarray, kind: str) -> np.ndarray:
-    """Inverse metric W⁻¹ (F, 6S, 6S) or None for the identity."""
+    """Inverse metric W⁻¹ (F, 6S, 6S) or None for the identity (``kind`` checked by
+    :func:`exact_stage2`)."""
     if kind in (None, "identity"):
         return None
-    if kind != "kinetic":
-        raise ValueError(f"unknown metric {kind!r}")
     n_f, n_s = R.shape[:2]
     jw = world_inertia(prob, R)
     jinv = np.linalg.inv(jw)
