@@ -32,6 +32,7 @@ bench: $(STAMP)
 	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(BIN)/python bench/pipeline.py
 	$(BIN)/python bench/process.py
 	$(BIN)/python bench/scaling.py
+	$(BIN)/python bench/smoother.py
 
 $(VENV)/.bench-installed: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'

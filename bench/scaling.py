@@ -10,14 +10,12 @@ every later process, and every batch worker, pays).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import machine  # noqa: E402
+from common import machine, run_json  # noqa: E402
 
 CHILD = r"""
 import json, resource, sys, time
@@ -53,26 +51,19 @@ print(json.dumps({"import_s": t1 - t0, "warm_s": w}))
 """
 
 
-def _run(code: str, env: dict) -> dict:
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
-                         text=True, env=env).stdout
-    return json.loads(out.strip().splitlines()[-1])
-
-
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sizes", default="1000,10000,30000,100000")
     args = ap.parse_args(argv)
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
     print(f"machine: {machine()}")
     print("frames    stage 1 exact (frames/s)   whole fit_trial (frames/s)   peak memory (MB)")
     for n in (int(s) for s in args.sizes.split(",")):
-        row = _run(CHILD.format(bench=os.path.dirname(os.path.abspath(__file__)), frames=n), env)
+        row = run_json(CHILD.format(bench=os.path.dirname(os.path.abspath(__file__)), frames=n))
         print(f"{n:7d}   {n / row['stage1_s']:12,.0f} ({row['stage1_s']:6.2f} s)   "
               f"{n / row['fit_s']:12,.0f} ({row['fit_s']:6.2f} s)   {row['peak_mb']:10.0f}")
     with tempfile.TemporaryDirectory() as cache:
-        cold = _run(JIT, {**env, "NUMBA_CACHE_DIR": cache})
-        warm = _run(JIT, {**env, "NUMBA_CACHE_DIR": cache})
+        cold = run_json(JIT, {"NUMBA_CACHE_DIR": cache})
+        warm = run_json(JIT, {"NUMBA_CACHE_DIR": cache})
     print(f"compiled kernels: compiled into an empty cache {cold['warm_s']:.2f} s; loaded from "
           f"the cache by a new process {warm['warm_s']:.2f} s (numba imported on first use)")
 

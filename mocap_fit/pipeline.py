@@ -88,6 +88,7 @@ class FitResult:
     reference_intervals: list = field(default_factory=list)  # [(start, stop, kind)]
     smoothing: dict | None = None  # --smooth: cut-offs (Hz) per segment, iterations; None: off
     orientation_sd: np.ndarray | None = None  # (F, S) smoother's posterior SD, rad
+    step_s: dict = field(default_factory=dict)  # wall time of the main steps, s
     _cache: dict = field(default_factory=dict, repr=False, compare=False)  # derived arrays
 
     def determined(self) -> np.ndarray:
@@ -198,7 +199,7 @@ class FitResult:
             "gravity_m_s2": self.gravity,
             "determination": self.determination_summary(),
             "smoothing": self.smoothing,
-            "iterations": self.iterations, "runtime_s": self.runtime_s,
+            "iterations": self.iterations, "runtime_s": self.runtime_s, "step_s": self.step_s,
             "frames_per_s": self.trial.n_frames / self.runtime_s if self.runtime_s else None,
             "warnings": self.warnings,
         }
@@ -358,6 +359,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         raise InputError("--phases", f"must be auto or none, not {phases!r}")
     say = progress or (lambda *_: None)
     t0 = _time.perf_counter()
+    step_s: dict = {}
     tr = trial if isinstance(trial, Trial) else load_trial(trial)
     if isinstance(smooth, float) and smooth >= tr.rate / 2:
         raise InputError(tr.source or "--smooth", f"--smooth {smooth:g} Hz is at or above the "
@@ -405,7 +407,9 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         # jointed fit without the CM constraint, which is far less noisy than the independent
         # fit's (a segment flipped by an occlusion no longer biases the whole trajectory)
         say("reference", "jointed fit for the CM reference")
+        t_pre = _time.perf_counter()
         pre = exact_stage1(prob, None, None, init=ind)
+        step_s["reference_prefit"] = _time.perf_counter() - t_pre
         ref = com_reference(tr, com(prob, pre.r), prob.total_mass, flight, phases, feet, g)
     warns += ref.notes
     und = ~ind.determined
@@ -416,6 +420,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                      f" for: {', '.join(parts)}; stage 1 fixes them through their joints")
     ref_com = np.where(ref.valid[:, None], ref.com, np.nan)
     iterations: dict = {}
+    t_stage1 = _time.perf_counter()
     if method == "paper":
         say("stage 1", "Algo_p")
         s1 = algo_p(prob, ref.com, ref.valid, schedule=schedule, init=ind,
@@ -434,6 +439,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
             s1 = exact_stage1(prob, target, on, init=ind, q0=None if pre is None else pre.q)
         q1, r1 = s1.q, s1.r
         iterations["stage1_newton"] = s1.iterations
+    step_s["stage1"] = _time.perf_counter() - t_stage1
     R1 = quat_to_matrix(q1)
     det = determination(prob, R1, r1)
     roll_prior = getattr(s1, "roll_prior", None)
@@ -458,8 +464,10 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         say("smoothing", f"cut-off {smooth}")
         from mocap_fit.fit.smooth import smooth_stage1
 
+        t_smooth = _time.perf_counter()
         sm = smooth_stage1(prob, q1, np.where(on[:, None], target, np.nan) if on.any()
                            else None, on if on.any() else None, cutoff=smooth)
+        step_s["smoother"] = _time.perf_counter() - t_smooth
         q1, r1, R1 = sm.q, sm.r, quat_to_matrix(sm.q)
         det = determination(prob, R1, r1)
         w0, v0 = sm.w, sm.v
@@ -471,12 +479,14 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     else:
         w0, v0 = differentiate(q1, r1, tr.rate)
     say("stage 2", "velocities")
+    t_stage2 = _time.perf_counter()
     mref = momentum_reference(prob, ref, R1, r1, w0, v0, tr.rate)
     if method == "paper":
         w2, v2, its = algo_v(prob, R1, r1, w0, v0, mref, velocity_schedule)
         iterations["stage2_self_per_weighting"] = its
     else:
         w2, v2 = exact_stage2(prob, R1, r1, w0, v0, mref, metric)
+    step_s["stage2"] = _time.perf_counter() - t_stage2
     # before: the independent fit, differentiated the same way. A segment with one valid marker
     # (a Plug-in Gait hand) keeps its reference's orientation and its marker-given CM there.
     has_marker = (prob.weight.sum(axis=-1) > 0)[..., None]
@@ -496,4 +506,4 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                      iterations=iterations, runtime_s=runtime, warnings=warns,
                      before_valid=ind.determined, determination=det, roll_prior=roll_prior,
                      gravity=g, reference_intervals=list(ref.intervals), smoothing=smoothing,
-                     orientation_sd=orientation_sd)
+                     orientation_sd=orientation_sd, step_s=step_s)

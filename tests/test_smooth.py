@@ -242,3 +242,107 @@ def test_posterior_variance_recurrence_against_dense_inverse(compiled):
     ours = _penta_inverse_diagonal(h, lam, compiled)
     assert np.allclose(ours, dense, rtol=1e-8)
     assert ours[25] > 3 * np.median(ours)  # the variance grows inside the gap
+
+
+def test_gcv_of_several_series_equals_one_at_a_time():
+    rng = np.random.default_rng(5)
+    t = np.arange(800) / 100.0
+    z = np.stack([np.sin(2 * np.pi * f * t)[:, None] + rng.normal(scale=s, size=(800, 3))
+                  for f, s in ((1.0, 0.01), (3.0, 0.2), (0.5, 0.05))], axis=1)
+    together = gcv_cutoff(z, 100.0)
+    assert together.shape == (3,)
+    assert [gcv_cutoff(z[:, i], 100.0) for i in range(3)] == list(together)
+
+
+def _random_smoother_system(n_f=40, n_s=4, seed=0):
+    rng = np.random.default_rng(seed)
+    n = 3 * n_s
+    x = rng.normal(size=(n_f, n, n)) * 0.3
+    hred = x @ np.swapaxes(x, 1, 2)
+    hred[10:14] *= 1e-3  # a stretch of frames the markers hardly decide
+    jac = tuple(rng.normal(size=(n_f - 2, n_s, 3, 3)) * 0.2 + sign * np.eye(3)
+                for sign in (1.0, -2.0, 1.0))
+    lam = rng.uniform(0.5, 5.0, n_s)
+    return hred, jac, lam
+
+
+@pytest.mark.skipif(jit.backend("numba") != "numba", reason="numba not importable")
+@pytest.mark.parametrize("never", [[], [2]])
+def test_block_factor_solves_as_the_banded_reference(never):
+    """The compiled block Cholesky of the smoother's normal matrix against LAPACK's banded
+    one (the reference), with a segment held fixed, and its check of positive definiteness."""
+    from mocap_fit.fit.smooth import _banded_normal, _factor
+
+    hred, jac, lam = _random_smoother_system()
+    never = np.array(never, dtype=int)
+    cols = (3 * never[:, None] + np.arange(3)).ravel()
+    hred[:, cols, :] = 0.0
+    hred[:, :, cols] = 0.0
+    hred[:, cols, cols] = 1.0
+    b = np.random.default_rng(1).normal(size=hred.shape[:2])
+    ours = _factor(hred, jac, lam, never, 1e-6, compiled=True)(b)
+    ref = _factor(hred, jac, lam, never, 1e-6, compiled=False)(b)
+    assert np.abs(ours - ref).max() < 1e-10 * np.abs(ref).max()
+    # the matrix itself: H x = b
+    ab = _banded_normal(hred, jac, lam, never, 1e-6)
+    u = ab.shape[0] - 1
+    dense = np.zeros((b.size, b.size))
+    for k in range(u + 1):
+        off = u - k
+        idx = np.arange(off, b.size)
+        dense[idx - off, idx] = ab[k, off:]
+        dense[idx, idx - off] = ab[k, off:]
+    assert np.allclose(dense @ ours.ravel(), b.ravel(), atol=1e-9 * np.abs(b).max())
+    bad = hred.copy()
+    bad[5] -= 1e3 * np.eye(hred.shape[1])
+    assert _factor(bad, jac, lam, never, 1e-6, compiled=True) is None
+    assert _factor(bad, jac, lam, never, 1e-6, compiled=False) is None
+
+
+@pytest.mark.skipif(jit.backend("numba") != "numba", reason="numba not importable")
+def test_roughness_kernel_equals_reference():
+    from mocap_fit.fit.exact1 import rotvec_quat
+    from mocap_fit.fit.smooth import _roughness
+    from mocap_fit.geometry.quaternion import canonical_sign, quat_mul, quat_normalize
+
+    kernels = jit.kernels()
+    rng = np.random.default_rng(3)
+    rv = np.cumsum(rng.normal(scale=0.2, size=(30, 5, 3)), axis=0)
+    rv[4, 1] = rv[3, 1]  # a zero increment
+    q = Rotation.from_rotvec(rv.reshape(-1, 3)).as_quat().reshape(30, 5, 4)
+    q[7] *= -1.0  # either sign of a quaternion
+    lam = rng.uniform(0.1, 10.0, 5)
+    a, e, cost, *jac, grad = kernels.roughness(q, lam)
+    e_ref, cost_ref, jac_ref, grad_ref = _roughness(q, lam)
+    assert np.allclose(a, increments(q), atol=1e-14)
+    assert np.allclose(e, e_ref, atol=1e-14)
+    assert cost == pytest.approx(cost_ref, rel=1e-13)
+    for j, jr in zip(jac, jac_ref, strict=True):
+        assert np.allclose(j, jr, atol=1e-14)
+    assert np.allclose(grad, grad_ref, atol=1e-13)
+    delta = rng.normal(scale=0.3, size=(30, 5, 3))
+    delta[0, 0] = 0.0
+    ref = canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
+    assert np.allclose(kernels.left_rotate(q, delta), ref, atol=1e-15)
+
+
+@pytest.mark.skipif(jit.backend("numba") != "numba", reason="numba not importable")
+def test_gradient_only_pass_equals_the_full_one(flight):
+    """The smoother's gradient pass (the normal matrix skipped) gives the gradient of the
+    full pass, with the root free and under the CM reference."""
+    from mocap_fit.fit.exact1 import kernel_arrays, stage1_setup
+
+    _, per_frame, _ = flight
+    prob, amat, a_tilde, _, roll_rows, roll_w, _ = stage1_setup(per_frame.problem)
+    ref = np.where(per_frame.ref_valid[:, None], per_frame.ref_com, np.nan)
+    _, data, tree = kernel_arrays(prob, roll_rows, roll_w, ref)
+    kernels = jit.kernels()
+    q = np.ascontiguousarray(per_frame.after.q)
+    rows = np.arange(len(q), dtype=np.int64)
+    for free, mat in ((True, amat), (False, a_tilde)):
+        c1, _, g1, r1 = kernels.normal_equations(q, *data, free, mat, *tree, rows, 1,
+                                                 np.empty((0, 42, 42)))
+        c2, _, g2, r2 = kernels.normal_equations(q, *data, free, mat, *tree, rows, 2,
+                                                 np.empty((len(q), 42, 42)))
+        assert np.array_equal(c1, c2) and np.array_equal(r1, r2)
+        assert np.array_equal(g1, g2)

@@ -332,6 +332,7 @@ def run_all(long_frames: int, methods: list[str]) -> str:
             results["mocap-fit exact"] = (metrics(model, trial, truth, res.after.R, res.after.r,
                                                   res.after.w, res.after.v),
                                           trial.n_frames / res.runtime_s, trial.n_frames / t_all)
+            steps = {"per frame": res.step_s}
             t0 = time.perf_counter()
             res = fit_trial(trial, model=model, method="exact", flight=flight,
                             phases="auto" if flight else "none", smooth="auto")
@@ -339,6 +340,7 @@ def run_all(long_frames: int, methods: list[str]) -> str:
             results["mocap-fit exact --smooth auto"] = (
                 metrics(model, trial, truth, res.after.R, res.after.r, res.after.w, res.after.v),
                 trial.n_frames / res.runtime_s, trial.n_frames / t_all)
+            steps["smoothed"] = res.step_s
             peers = (("OpenSim IK", run_opensim, ()), ("biorbd IK (LM)", run_biorbd, (False,)),
                      ("biorbd Kalman", run_biorbd, (True,)))
             for label, fn, extra in peers:
@@ -350,7 +352,7 @@ def run_all(long_frames: int, methods: list[str]) -> str:
                                       trial.n_frames / t_solve, trial.n_frames / t_run)
                 except Exception as exc:  # a peer that fails is reported, not hidden
                     results[label] = (None, f"{type(exc).__name__}: {exc}"[:120], None)
-        rows.append((name, results))
+        rows.append((name, results, steps))
     return format_results(rows)
 
 
@@ -360,7 +362,7 @@ def format_results(rows) -> str:
     head = ("| method | orientation mean / max (deg) | CM (mm) | marker RMS vs true (mm) | "
             "ω RMSE (deg/s) | max \\|H − H_true\\| (kg m²/s) | max joint gap (mm) | "
             "solve (frames/s) | whole run (frames/s) |")
-    for name, results in rows:
+    for name, results, steps in rows:
         out += [f"### {name}", "", head, "|" + "---|" * 9]
         ours = results.get("mocap-fit exact")
         for label, (m, solve, run) in results.items():
@@ -390,7 +392,16 @@ def format_results(rows) -> str:
                         f"{a['marker_rms_mm']:.2f} vs {k['marker_rms_mm']:.2f} mm, ω RMSE "
                         f"{a['omega_rmse_deg_s'] / k['omega_rmse_deg_s']:.2f}x its (target "
                         f"≤ 0.5x), H error {a['H_err_max'] / k['H_err_max']:.2f}x its (target "
-                        f"≤ 0.33x); cost {ours[1] / sm[1]:.1f}x the per-frame exact fit's."]
+                        f"≤ 0.33x); whole fit {ours[1] / sm[1]:.1f}x the per-frame exact "
+                        "fit's time."]
+                one, smo = steps["per frame"], steps["smoothed"]
+                if "smoother" in smo:
+                    t1 = one["stage1"]
+                    out += ["", f"Steps (s): exact stage 1 {t1:.3f} (per-frame run); in the "
+                            f"smoothed run stage 1 {smo['stage1']:.3f} + smoother "
+                            f"{smo['smoother']:.3f}, {smo['smoother'] / t1:.1f}x stage 1 alone "
+                            f"and {(smo['stage1'] + smo['smoother']) / t1:.1f}x with its start "
+                            "(target ≤ 2x)."]
         out.append("")
     return "\n".join(out)
 

@@ -33,6 +33,36 @@ from mocap_fit.jit import deferring_signals
 # small dense helpers (3-vectors and 3x3 matrices)
 
 
+
+# fastmath flags that let LLVM vectorise reductions (sums reassociated), without assuming that
+# no NaN or infinity occurs
+REASSOCIATE = {"reassoc", "contract"}
+
+
+@njit(cache=True, inline="always")
+def _left_rotate(d0, d1, d2, q, out):
+    """out = exp(d) ⊗ q, normalised with w ≥ 0: the lab-frame increment d (rad) of the unit
+    quaternion q (4,) (exact1.rotvec_quat, quat_mul, quat_normalize, canonical_sign)."""
+    th = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    if th > 1e-12:
+        kk = np.sin(0.5 * th) / th
+    else:
+        kk = 0.5
+    px, py, pz, pw = d0 * kk, d1 * kk, d2 * kk, np.cos(0.5 * th)
+    qx, qy, qz, qw = q[0], q[1], q[2], q[3]
+    nx = pw * qx + px * qw + py * qz - pz * qy
+    ny = pw * qy - px * qz + py * qw + pz * qx
+    nz = pw * qz + px * qy - py * qx + pz * qw
+    nw = pw * qw - px * qx - py * qy - pz * qz
+    nrm = np.sqrt(nx * nx + ny * ny + nz * nz + nw * nw)
+    if nw / nrm < 0:
+        nrm = -nrm
+    out[0] = nx / nrm
+    out[1] = ny / nrm
+    out[2] = nz / nrm
+    out[3] = nw / nrm
+
+
 @njit(cache=True, inline="always")
 def _quat_to_mat(q, out):
     x, y, z, w = q[0], q[1], q[2], q[3]
@@ -270,10 +300,11 @@ def _constraint_vectors(lp, lc, mu, pj, path_seg, path_len, mvec):
 @njit(cache=True)
 def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj, path_seg,
               path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt, cmat, cxr, cvec,
-              evec, cs, vv, blk, rho, ey, js):
+              evec, cs, vv, blk, rho, ey, js, grad_only=False):
     """Stage 1's Gauss-Newton matrix h (tree blocks, the root translation last) and gradient g
     of frame f from its evaluation (c, res, R, lp, lc), with Newton's second-order terms where
-    ``newton`` and it > 2 (see :func:`gauss_newton`)."""
+    ``newton`` and it > 2 (see :func:`gauss_newton`). With ``grad_only`` only g and the blocks
+    of h in the root translation's row and column (which eliminating it needs)."""
     n_s = nmk.shape[0]
     n_j = parent.shape[0]
     h[:] = 0.0
@@ -301,12 +332,13 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
                 sr[k, 0] += w * e0
                 sr[k, 1] += w * e1
                 sr[k, 2] += w * e2
-                cvec[0], cvec[1], cvec[2] = c0, c1, c2
-                evec[0], evec[1], evec[2] = e0, e1, e2
-                for a in range(3):
-                    for bb in range(3):
-                        cmat[a, bb] += w * cvec[a] * cvec[bb]
-                        crt[k, a, bb] += w * cvec[a] * evec[bb]
+                if not grad_only:
+                    cvec[0], cvec[1], cvec[2] = c0, c1, c2
+                    evec[0], evec[1], evec[2] = e0, e1, e2
+                    for a in range(3):
+                        for bb in range(3):
+                            cmat[a, bb] += w * cvec[a] * cvec[bb]
+                            crt[k, a, bb] += w * cvec[a] * evec[bb]
                 cxr[0] += w * (c1 * e2 - c2 * e1)
                 cxr[1] += w * (c2 * e0 - c0 * e2)
                 cxr[2] += w * (c0 * e1 - c1 * e0)
@@ -345,6 +377,8 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
             if d1 == 0:
                 _skew_add(blk, cs, 1.0)
             _add_sym_block(h, p1, pt, blk)
+            if grad_only:
+                continue
             for d2 in range(d1 + 1):
                 s2 = path_seg[k, d2]
                 p2 = pos[s2]
@@ -376,7 +410,7 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
         for a in range(3):
             h[pt, pt, a, a] += wk
             g[pt, a] += sr[k, a]
-    if newton and it > 2:
+    if newton and it > 2 and not grad_only:
         for k in range(n_s):
             if not roll_rows[f, k]:
                 pk = pos[k]
@@ -412,14 +446,17 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
             js[2] = cvec[0] * ey[1] - cvec[1] * ey[0]
             ps, pr = pos[s], pos[rf]
             for a in range(3):
+                g[ps, a] += wr * e * js[a]
+                g[pr, a] -= wr * e * js[a]
+            if grad_only:
+                continue
+            for a in range(3):
                 for bb in range(3):
                     jj = wr * js[a] * js[bb]
                     h[ps, ps, a, bb] += jj
                     h[pr, pr, a, bb] += jj
                     h[ps, pr, a, bb] -= jj
                     h[pr, ps, a, bb] -= jj
-                g[ps, a] += wr * e * js[a]
-                g[pr, a] -= wr * e * js[a]
 
 
 @njit(cache=True)
@@ -602,24 +639,7 @@ def gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpa
                 for dd in (d0, d1, d2):
                     if abs(dd) > size:
                         size = abs(dd)
-                th = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-                if th > 1e-12:
-                    kk = np.sin(0.5 * th) / th
-                else:
-                    kk = 0.5
-                px, py, pz, pw = d0 * kk, d1 * kk, d2 * kk, np.cos(0.5 * th)
-                qx, qy, qz, qw = q[s, 0], q[s, 1], q[s, 2], q[s, 3]
-                nx = pw * qx + px * qw + py * qz - pz * qy
-                ny = pw * qy - px * qz + py * qw + pz * qx
-                nz = pw * qz + px * qy - py * qx + pz * qw
-                nw = pw * qw - px * qx - py * qy - pz * qz
-                nrm = np.sqrt(nx * nx + ny * ny + nz * nz + nw * nw)
-                if nw / nrm < 0:
-                    nrm = -nrm
-                qn[s, 0] = nx / nrm
-                qn[s, 1] = ny / nrm
-                qn[s, 2] = nz / nrm
-                qn[s, 3] = nw / nrm
+                _left_rotate(d0, d1, d2, q[s], qn[s])
             ok = True
             have = False
             if size > 1e-3 or it <= 3:
@@ -760,8 +780,13 @@ def warm_up() -> None:
     amat = np.array([[0.0], [1.0]])
     segment_wahba(body, meas, wgt, 1e-6)
     takahashi_diagonal(np.ones(3), np.zeros(3), np.zeros(3))
-    banded_normal(np.eye(6)[None].repeat(3, 0), np.zeros((3, 2, 3, 3)), np.zeros((2, 2, 3, 3)),
-                  np.zeros((1, 2, 3, 3)), 1e-6)
+    jac = np.zeros((1, 2, 3, 3))
+    _, *factor = penta_factor(np.eye(6)[None].repeat(3, 0), jac, jac, jac, np.ones(2),
+                              np.zeros(2, np.bool_), 1e-6, np.empty((3, 6, 6)),
+                              np.empty((3, 6, 6)))
+    penta_solve(*factor, np.ones((3, 6)))
+    left_rotate(q0, np.zeros((1, 2, 3)))
+    roughness(np.repeat(q0, 3, axis=0), np.ones(2))
     determination(np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy(), np.zeros((1, 2, 3)), body,
                   wgt, np.ones((2, 2), np.bool_), np.array([-1, 0]), parent, lpar)
     jl = joint_layout(parent, child, lay["depth"])
@@ -777,7 +802,7 @@ def warm_up() -> None:
                          parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
                          lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
                          np.zeros((1, 2, 3)), np.zeros((1, 2)), lay["pos"],
-                         np.zeros(1, np.int64), 2)
+                         np.zeros(1, np.int64), 2, np.empty((1, 6, 6)))
         gauss_newton(q0, meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)), free_t, amat,
                      parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
                      lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
@@ -1225,18 +1250,17 @@ def determination(R, r, body, wgt, member, pivot_joint, parent, lpar):
 @njit(cache=True)
 def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpar, lchd,
                      jorder, root, pj, path_seg, path_len, mu, roll_ref, roll_rows, roll_w,
-                     prior_w, pos, rows, with_eq):
+                     prior_w, pos, rows, with_eq, hred):
     """Per frame ``rows[i]`` at orientations q[i]: the marker (and roll-prior) cost and the
     CMs (F, S, 3), and stage 1's Gauss-Newton gradient (``with_eq`` ≥ 1) and matrix
-    (``with_eq`` = 2) reduced to the 3S orientation increments, in segment order (n = 3S): under
-    the CM reference through the constraint's null space Z = [I; −M], with the root free by
-    eliminating its translation."""
+    (``with_eq`` = 2, written to hred (F, n, n), which the caller allocates once) reduced to the
+    3S orientation increments, in segment order (n = 3S): under the CM reference through the
+    constraint's null space Z = [I; −M], with the root free by eliminating its translation."""
     n_f, n_s = q.shape[0], q.shape[1]
     n_j = parent.shape[0]
     k_max = body.shape[1]
     n = 3 * n_s
     cost = np.zeros(n_f)
-    hred = np.zeros((n_f if with_eq >= 2 else 0, n, n))
     gred = np.zeros((n_f if with_eq >= 1 else 0, n))
     r_out = np.empty((n_f, n_s, 3))
     (R, lp, lc, r, c, res, h, g, sr, crt, vv, mvec, rho, ey, cmat, cxr, cvec, evec, cs, blk,
@@ -1256,7 +1280,7 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
             continue
         _assemble(f, 1, False, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj, path_seg,
                   path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt, cmat, cxr,
-                  cvec, evec, cs, vv, blk, rho, ey, js)
+                  cvec, evec, cs, vv, blk, rho, ey, js, with_eq < 2)
         pt = pos[n_s]
         if free_t:
             if h[pt, pt, 0, 0] + h[pt, pt, 1, 1] + h[pt, pt, 2, 2] > 0.0:
@@ -1305,45 +1329,280 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
     return cost, hred, gred, r_out
 
 
+@njit(cache=True, fastmath=REASSOCIATE)
+def _chol_inverse(a, lo, inv):
+    """The lower Cholesky factor lo of the symmetric a (n, n) (lower triangle read) and its
+    inverse inv (lower triangular); False if a is not positive definite."""
+    n = a.shape[0]
+    for j in range(n):
+        d = a[j, j]
+        for k in range(j):
+            d -= lo[j, k] * lo[j, k]
+        if not d > 0.0:
+            return False
+        d = np.sqrt(d)
+        lo[j, j] = d
+        for i in range(j + 1, n):
+            v = a[i, j]
+            for k in range(j):
+                v -= lo[i, k] * lo[j, k]
+            lo[i, j] = v / d
+    inv[:] = 0.0
+    for i in range(n):
+        di = 1.0 / lo[i, i]
+        for k in range(i):
+            lik = lo[i, k] * di
+            for j in range(k + 1):
+                inv[i, j] -= lik * inv[k, j]
+        inv[i, i] = di
+    return True
+
+
 @njit(cache=True)
-def banded_normal(hred, p00, p01, p02, mu_lm):
-    """The smoother's normal matrix in LAPACK's upper banded storage (u + 1, F·n), u = 2n + 2:
-    the frames' reduced marker blocks hred (F, n, n) plus the roughness blocks of each segment on
-    the diagonal (p00), one frame apart (p01) and two apart (p02), (·, S, 3, 3); Marquardt
-    damping mu_lm |diag| (+ 1e-12 of its mean) on the diagonal."""
+def _roughness_blocks(jm, j0, jp, lam, never, n_f):
+    """The roughness term's normal-matrix blocks per segment, (F, S, 3, 3) each: on the diagonal
+    (frame t), H_{t+1,t} and H_{t+2,t} (the reference's fit.smooth._prior_blocks, transposed
+    below the diagonal), λ_s J_aᵀ J_b from the Jacobians of e(t') with respect to frames t'
+    (jm), t' + 1 (j0) and t' + 2 (jp); none for the segments ``never``."""
+    m, n_s = jm.shape[0], jm.shape[1]
+    dpr = np.zeros((n_f, n_s, 3, 3))
+    bpr = np.zeros((n_f, n_s, 3, 3))
+    cpr = np.zeros((n_f, n_s, 3, 3))
+    for tp in range(m):
+        for s in range(n_s):
+            if never[s]:
+                continue
+            ls = lam[s]
+            for y in range(3):
+                for x in range(3):
+                    d0 = 0.0
+                    d1 = 0.0
+                    d2 = 0.0
+                    b0 = 0.0
+                    b1 = 0.0
+                    c0 = 0.0
+                    for k in range(3):
+                        d0 += jm[tp, s, k, y] * jm[tp, s, k, x]
+                        d1 += j0[tp, s, k, y] * j0[tp, s, k, x]
+                        d2 += jp[tp, s, k, y] * jp[tp, s, k, x]
+                        b0 += j0[tp, s, k, y] * jm[tp, s, k, x]
+                        b1 += jp[tp, s, k, y] * j0[tp, s, k, x]
+                        c0 += jp[tp, s, k, y] * jm[tp, s, k, x]
+                    dpr[tp, s, y, x] += ls * d0
+                    dpr[tp + 1, s, y, x] += ls * d1
+                    dpr[tp + 2, s, y, x] += ls * d2
+                    bpr[tp, s, y, x] += ls * b0
+                    bpr[tp + 1, s, y, x] += ls * b1
+                    cpr[tp, s, y, x] = ls * c0
+    return dpr, bpr, cpr
+
+
+@njit(cache=True)
+def _transpose(src, dst):
+    n = src.shape[0]
+    for i in range(n):
+        for j in range(n):
+            dst[j, i] = src[i, j]
+
+
+@njit(cache=True)
+def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, mtr, pp):
+    """Block Cholesky factorisation H = L Lᵀ of the smoother's normal matrix, block-pentadiagonal
+    over frames with blocks of n = 3S: the frames' reduced marker blocks hred (F, n, n) plus each
+    segment's roughness blocks λ_s J_aᵀ J_b from the Jacobians of the second differences e(t'),
+    t' = 0 .. F − 3 (centred at t' + 1), with respect to frames t' (jm), t' + 1 (j0) and t' + 2
+    (jp), (F − 2, S, 3, 3); none for the segments ``never`` (S,) (held fixed); Marquardt damping
+    mu_lm |diag| (+ 1e-12 of its mean) on the diagonal. The same matrix as the reference's
+    banded storage (fit.smooth._banded_normal), factored frame by frame with BLAS products:
+
+        S_t = H_tt − P_{t−1} P_{t−1}ᵀ − Q_{t−2} Q_{t−2}ᵀ = L_tt L_ttᵀ,   M_t = L_tt⁻¹
+        P_t = L_{t+1,t} = (H_{t+1,t} − Q_{t−1} P_{t−1}ᵀ) M_tᵀ,   Q_t = L_{t+2,t} = H_{t+2,t} M_tᵀ
+
+    H_{t+1,t} and H_{t+2,t} come from the roughness term alone, one 3 x 3 block per segment, so Q
+    is kept for three frames only. The factor is written to mtr = Mᵀ and pp = P, (F, n, n)
+    each (a caller factoring repeatedly reuses them). Returns (ok, Mᵀ, P, H_{t+2,t} blocks
+    (F, S, 3, 3)); ok is False if H is not positive definite."""
     n_f, n = hred.shape[0], hred.shape[1]
     n_s = n // 3
-    u = 2 * n + 2
-    ab = np.zeros((u + 1, n_f * n))
+    dpr, bpr, cpr = _roughness_blocks(jm, j0, jp, lam, never, n_f)
     tot = 0.0
     for t in range(n_f):
         for i in range(n):
-            for j in range(i, n):
-                ab[u + i - j, t * n + j] = hred[t, i, j]
-        for s in range(n_s):
-            for a in range(3):
-                for b in range(a, 3):
-                    ab[u + a - b, t * n + 3 * s + b] += p00[t, s, a, b]
-        for i in range(n):
-            tot += abs(ab[u, t * n + i])
+            tot += abs(hred[t, i, i] + dpr[t, i // 3, i % 3, i % 3])
     floor = 1e-12 * tot / (n_f * n) + 1e-30
-    for k in range(n_f * n):
-        ab[u, k] += mu_lm * abs(ab[u, k]) + floor
+    ptr = np.zeros((2, n, n))  # P_tᵀ of the last two frames
+    qr = np.zeros((3, n, n))  # Q_t and Q_tᵀ of the last three
+    qtr = np.zeros((3, n, n))
+    a = np.empty((n, n))
+    lo = np.empty((n, n))
+    inv = np.empty((n, n))
+    tmp = np.empty((n, n))
+    bt = np.empty((n, n))
+    for t in range(n_f):
+        a[:] = hred[t]
+        for s in range(n_s):
+            for x in range(3):
+                for y in range(3):
+                    a[3 * s + x, 3 * s + y] += dpr[t, s, x, y]
+        for i in range(n):
+            a[i, i] += mu_lm * abs(a[i, i]) + floor
+        if t >= 1:
+            np.dot(pp[t - 1], ptr[(t - 1) % 2], tmp)
+            a -= tmp
+        if t >= 2:
+            np.dot(qr[(t - 2) % 3], qtr[(t - 2) % 3], tmp)
+            a -= tmp
+        if not _chol_inverse(a, lo, inv):
+            return False, mtr, pp, cpr
+        mt = mtr[t]
+        _transpose(inv, mt)
+        if t + 1 < n_f:
+            bt[:] = 0.0
+            for s in range(n_s):
+                for x in range(3):
+                    for y in range(3):
+                        bt[3 * s + x, 3 * s + y] = bpr[t, s, x, y]
+            if t >= 1:
+                np.dot(qr[(t - 1) % 3], ptr[(t - 1) % 2], tmp)
+                bt -= tmp
+            np.dot(bt, mt, pp[t])
+            _transpose(pp[t], ptr[t % 2])
+        if t + 2 < n_f:
+            q = qr[t % 3]
+            for s in range(n_s):
+                for y in range(3):
+                    c0, c1, c2 = cpr[t, s, y, 0], cpr[t, s, y, 1], cpr[t, s, y, 2]
+                    for j in range(n):
+                        q[3 * s + y, j] = (c0 * mt[3 * s, j] + c1 * mt[3 * s + 1, j]
+                                           + c2 * mt[3 * s + 2, j])
+            _transpose(q, qtr[t % 3])
+    return True, mtr, pp, cpr
+
+
+@njit(cache=True, fastmath=REASSOCIATE)
+def penta_solve(mtr, pp, cpr, b):
+    """x (F, n) solving L Lᵀ x = b (F, n) with the factor of :func:`penta_factor`:
+    y_t = M_t (b_t − P_{t−1} y_{t−1} − Q_{t−2} y_{t−2}), then
+    x_t = M_tᵀ (y_t − P_tᵀ x_{t+1} − Q_tᵀ x_{t+2}), with Q_t = H_{t+2,t} M_tᵀ."""
+    n_f, n = b.shape[0], b.shape[1]
+    n_s = n // 3
+    y = np.empty((n_f, n))
+    x = np.empty((n_f, n))
+    w = np.empty(n)
+    u = np.empty(n)
+    for t in range(n_f):
+        w[:] = b[t]
+        if t >= 1:
+            w -= np.dot(pp[t - 1], y[t - 1])
+        if t >= 2:
+            v = np.dot(mtr[t - 2], y[t - 2])  # M_{t−2}ᵀ y_{t−2}
+            for s in range(n_s):
+                for k in range(3):
+                    w[3 * s + k] -= (cpr[t - 2, s, k, 0] * v[3 * s] + cpr[t - 2, s, k, 1]
+                                     * v[3 * s + 1] + cpr[t - 2, s, k, 2] * v[3 * s + 2])
+        y[t] = np.dot(w, mtr[t])  # M_t w
+    for t in range(n_f - 1, -1, -1):
+        w[:] = y[t]
+        if t + 1 < n_f:
+            w -= np.dot(x[t + 1], pp[t])  # P_tᵀ x_{t+1}
+        if t + 2 < n_f:
+            for s in range(n_s):  # C_tᵀ x_{t+2}
+                for k in range(3):
+                    u[3 * s + k] = (cpr[t, s, 0, k] * x[t + 2, 3 * s] + cpr[t, s, 1, k]
+                                    * x[t + 2, 3 * s + 1] + cpr[t, s, 2, k] * x[t + 2, 3 * s + 2])
+            w -= np.dot(u, mtr[t])  # M_t u
+        x[t] = np.dot(mtr[t], w)  # M_tᵀ w
+    return x
+
+
+@njit(cache=True)
+def left_rotate(q, delta):
+    """exp(δ) ⊗ q, normalised with w ≥ 0, for q (F, S, 4) and lab-frame increments δ (F, S, 3)
+    (the numpy form: canonical_sign(quat_normalize(quat_mul(rotvec_quat(δ), q))))."""
+    out = np.empty_like(q)
+    for t in range(q.shape[0]):
+        for s in range(q.shape[1]):
+            _left_rotate(delta[t, s, 0], delta[t, s, 1], delta[t, s, 2], q[t, s], out[t, s])
+    return out
+
+
+@njit(cache=True)
+def roughness(q, lam):
+    """The smoother's roughness term at the orientations q (F, S, 4), F ≥ 3: the increments
+    a(t) = log(q(t + 1) ⊗ q(t)*) (F − 1, S, 3), their differences e(t') = a(t' + 1) − a(t')
+    (F − 2, S, 3), the cost ½ Σ_s λ_s Σ |e|², the Jacobians of e(t') with respect to the
+    increments of frames t', t' + 1 and t' + 2 (F − 2, S, 3, 3 each):
+
+        J(t') = J_r⁻¹(a(t')),   J(t' + 1) = −J_r⁻¹(a(t' + 1)) − J_l⁻¹(a(t')),
+        J(t' + 2) = J_l⁻¹(a(t' + 1)),   J_l⁻¹(a) = I − ½[a]× + c(θ)[a]×²,  J_r⁻¹ = J_l⁻ᵀ
+
+    with c(θ) = 1/θ² − (1 + cos θ)/(2θ sin θ) (1/12 below θ = 1e-5), and the gradient
+    Σ λ_s Jᵀ e (F, S, 3) (fit.smooth.increments, jl_inv and smooth_stage1's numpy loop)."""
+    n_f, n_s = q.shape[0], q.shape[1]
+    a = np.empty((n_f - 1, n_s, 3))
+    jl = np.empty((n_f - 1, n_s, 3, 3))
     for t in range(n_f - 1):
         for s in range(n_s):
-            for a in range(3):
-                for b in range(3):
-                    r_ = t * n + 3 * s + a
-                    c_ = (t + 1) * n + 3 * s + b
-                    ab[u + r_ - c_, c_] += p01[t, s, a, b]
-    for t in range(n_f - 2):
+            px, py, pz, pw = q[t + 1, s, 0], q[t + 1, s, 1], q[t + 1, s, 2], q[t + 1, s, 3]
+            qx, qy, qz, qw = -q[t, s, 0], -q[t, s, 1], -q[t, s, 2], q[t, s, 3]
+            x = pw * qx + px * qw + py * qz - pz * qy
+            y = pw * qy - px * qz + py * qw + pz * qx
+            z = pw * qz + px * qy - py * qx + pz * qw
+            w = pw * qw - px * qx - py * qy - pz * qz
+            if w < 0:
+                x, y, z, w = -x, -y, -z, -w
+            sn = np.sqrt(x * x + y * y + z * z)
+            if sn > 1e-12:
+                k = 2.0 * np.arctan2(sn, w) / sn
+            else:
+                k = 2.0
+            a0, a1, a2 = x * k, y * k, z * k
+            a[t, s, 0], a[t, s, 1], a[t, s, 2] = a0, a1, a2
+            th = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+            if th < 1e-5:
+                c = 1.0 / 12.0
+            else:
+                c = 1.0 / th ** 2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))
+            # I − ½[a]× + c [a]×², with [a]×² = a aᵀ − |a|² I
+            sq = a0 * a0 + a1 * a1 + a2 * a2
+            m = jl[t, s]
+            m[0, 0] = 1.0 + c * (a0 * a0 - sq)
+            m[1, 1] = 1.0 + c * (a1 * a1 - sq)
+            m[2, 2] = 1.0 + c * (a2 * a2 - sq)
+            m[0, 1] = 0.5 * a2 + c * a0 * a1
+            m[1, 0] = -0.5 * a2 + c * a0 * a1
+            m[0, 2] = -0.5 * a1 + c * a0 * a2
+            m[2, 0] = 0.5 * a1 + c * a0 * a2
+            m[1, 2] = 0.5 * a0 + c * a1 * a2
+            m[2, 1] = -0.5 * a0 + c * a1 * a2
+    n_e = n_f - 2
+    e = np.empty((n_e, n_s, 3))
+    jm = np.empty((n_e, n_s, 3, 3))
+    j0 = np.empty((n_e, n_s, 3, 3))
+    jp = np.empty((n_e, n_s, 3, 3))
+    grad = np.zeros((n_f, n_s, 3))
+    cost = 0.0
+    for t in range(n_e):
         for s in range(n_s):
-            for a in range(3):
-                for b in range(3):
-                    r_ = t * n + 3 * s + a
-                    c_ = (t + 2) * n + 3 * s + b
-                    ab[u + r_ - c_, c_] += p02[t, s, a, b]
-    return ab
+            ls = lam[s]
+            for i in range(3):
+                e[t, s, i] = a[t + 1, s, i] - a[t, s, i]
+                cost += 0.5 * ls * e[t, s, i] * e[t, s, i]
+            for i in range(3):
+                for j in range(3):
+                    jm[t, s, i, j] = jl[t, s, j, i]
+                    j0[t, s, i, j] = -jl[t + 1, s, j, i] - jl[t, s, i, j]
+                    jp[t, s, i, j] = jl[t + 1, s, i, j]
+            for j in range(3):
+                grad[t, s, j] += ls * (jm[t, s, 0, j] * e[t, s, 0] + jm[t, s, 1, j] * e[t, s, 1]
+                                       + jm[t, s, 2, j] * e[t, s, 2])
+                grad[t + 1, s, j] += ls * (j0[t, s, 0, j] * e[t, s, 0]
+                                           + j0[t, s, 1, j] * e[t, s, 1]
+                                           + j0[t, s, 2, j] * e[t, s, 2])
+                grad[t + 2, s, j] += ls * (jp[t, s, 0, j] * e[t, s, 0]
+                                           + jp[t, s, 1, j] * e[t, s, 1]
+                                           + jp[t, s, 2, j] * e[t, s, 2])
+    return a, e, cost, jm, j0, jp, grad
 
 
 @njit(cache=True)
@@ -1370,7 +1629,8 @@ def takahashi_diagonal(diag_u, u1, u2):
 # The entry points run with SIGTERM and SIGINT deferred (mocap_fit.jit.signals_deferred): a Python
 # signal handler must not run inside numba's own C code. (No kernel calls another entry point.)
 ENTRY_POINTS = ("gauss_newton", "q_method", "segment_wahba", "stage2_exact", "determination",
-                "normal_equations", "banded_normal", "takahashi_diagonal")
+                "normal_equations", "penta_factor", "penta_solve", "takahashi_diagonal",
+                "left_rotate", "roughness")
 for _name in ENTRY_POINTS:
     globals()[_name] = deferring_signals(globals()[_name])
 del _name

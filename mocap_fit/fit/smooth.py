@@ -20,9 +20,13 @@ t + 1 through the exact Jacobians of the logarithm:
 
     ∂a/∂δ(t + 1) = J_l⁻¹(a),   ∂a/∂δ(t) = −J_r⁻¹(a)
 
-The normal equations are therefore block-banded over frames, with a bandwidth of two frames. They
-are solved by a banded Cholesky factorisation (LAPACK's, through scipy) in O(frames), with
-Levenberg-Marquardt damping. The per-frame solution of stage 1 is the starting point.
+The normal equations are therefore block-pentadiagonal over frames (a bandwidth of two frames),
+and the blocks between frames are the roughness term's alone, one 3 x 3 block per segment. They
+are solved in O(frames) by a block Cholesky factorisation, frame by frame with BLAS products on
+the 3S x 3S blocks (:func:`mocap_fit.fit.kernels.penta_factor`; its reference is LAPACK's banded
+Cholesky, through scipy), with Levenberg-Marquardt damping. The per-frame solution of stage 1 is
+the starting point; the matrix is factored there and after the first step, and the later steps
+reuse that factor (chord steps: the gradient is exact, so the solution is the same).
 
 The cut-off F. For one scalar series observed with information h, the penalty λ gives the
 zero-phase gain
@@ -128,49 +132,89 @@ def jl_inv(a: np.ndarray) -> np.ndarray:
     return np.eye(3) - 0.5 * ax + coef * (ax @ ax)
 
 
-def gcv_cutoff(z: np.ndarray, rate: float, grid=CUTOFF_GRID_HZ) -> float:
+def gcv_cutoff(z: np.ndarray, rate: float, grid=CUTOFF_GRID_HZ):
     """The cut-off minimising generalised cross-validation of the scalar smoother on the series
     z (F, d), with the circulant (FFT) approximation of its smoother matrix; z is detrended and
-    mirrored first, so that its ends do not wrap."""
+    mirrored first, so that its ends do not wrap. With z (F, S, d), the cut-off of each of the S
+    series (S,), in one pass."""
     z = np.asarray(z, dtype=float)
-    n = z.shape[0]
+    single = z.ndim == 2
+    if single:
+        z = z[:, None]
+    n, n_series = z.shape[:2]
+    flat = z.reshape(n, -1)
     t = np.arange(n)
-    a = np.polyfit(t, z, 1)
-    zd = z - (np.outer(t, a[0]) + a[1])
+    a = np.polyfit(t, flat, 1)
+    zd = flat - (np.outer(t, a[0]) + a[1])
     zz = np.concatenate([zd, zd[::-1]])
-    spec = np.abs(np.fft.rfft(zz, axis=0)) ** 2
+    spec = (np.abs(np.fft.rfft(zz, axis=0)) ** 2).reshape(-1, n_series, z.shape[2]).sum(axis=2)
     m = zz.shape[0]
     freqs = np.fft.rfftfreq(m, d=1.0 / rate)
     weight = np.where((freqs == 0) | (freqs == freqs[-1]), 1.0, 2.0)  # rfft's one-sided bins
-    best, best_v = None, np.inf
-    for f in grid:
-        if f >= rate / 2.2:
-            break
-        g = gain(freqs, f, rate)
-        rss = np.sum(weight[:, None] * ((1 - g)[:, None] ** 2) * spec) / m
-        tr = np.sum(weight * g)
-        v = (rss / m) / (1.0 - tr / m) ** 2
-        if v < best_v:
-            best, best_v = float(f), v
-    return best if best is not None else float(grid[0])
+    cand = np.asarray(grid, dtype=float)
+    above = np.flatnonzero(cand >= rate / 2.2)
+    cand = cand[:above[0]] if above.size else cand  # the grid up to its first f ≥ f_s / 2.2
+    best = np.full(n_series, float(grid[0]))
+    if cand.size:
+        g = gain(freqs[None, :], cand[:, None], rate)  # (K, frequencies)
+        rss = (weight * (1.0 - g) ** 2) @ spec / m  # (K, S)
+        tr = g @ weight
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v = (rss / m) / ((1.0 - tr / m) ** 2)[:, None]
+        v = np.where(np.isnan(v), np.inf, v)
+        k = np.argmin(v, axis=0)
+        found = np.isfinite(v[k, np.arange(n_series)])
+        best = np.where(found, cand[k], best)
+    return float(best[0]) if single else best
 
 
-def _banded_normal(hred, p00, p01, p02, mu_lm: float, compiled: bool) -> np.ndarray:
-    """The smoother's normal matrix in upper banded storage (see
-    :func:`mocap_fit.fit.kernels.banded_normal`, which this is the numpy reference of)."""
+def _factor(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float,
+            compiled: bool, work: dict | None = None):
+    """A solver of the smoother's damped normal equations H x = b (b, x: (F, n)), or None if H
+    is not positive definite: the compiled block Cholesky
+    (:func:`mocap_fit.fit.kernels.penta_factor`, its factor in the arrays kept in ``work`` from
+    one call to the next, so that a long trial's memory is allocated once) or, as its
+    reference, LAPACK's banded Cholesky of :func:`_banded_normal`."""
+    n_f, n, _ = hred.shape
     if compiled:
         kernels = jit.kernels()
+        ca = np.ascontiguousarray
+        mask = np.zeros(n // 3, dtype=np.bool_)
+        mask[never] = True
+        work = {} if work is None else work
+        if "factor" not in work:
+            work["factor"] = (np.empty((n_f, n, n)), np.empty((n_f, n, n)))
+        ok, *blocks = kernels.penta_factor(ca(hred), *(ca(j) for j in jac),
+                                           ca(lam, dtype=float), mask, float(mu_lm),
+                                           *work["factor"])
+        if not ok:
+            return None
+        return lambda b: kernels.penta_solve(*blocks, ca(b, dtype=float))
+    from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
 
-        return kernels.banded_normal(np.ascontiguousarray(hred), np.ascontiguousarray(p00),
-                                     np.ascontiguousarray(p01), np.ascontiguousarray(p02),
-                                     float(mu_lm))
+    try:
+        factor = cholesky_banded(_banded_normal(hred, jac, lam, never, mu_lm), overwrite_ab=True,
+                                 check_finite=False)
+    except LinAlgError:
+        return None
+    return lambda b: cho_solve_banded((factor, False), b.ravel(),
+                                      check_finite=False).reshape(n_f, n)
+
+
+def _banded_normal(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float
+                   ) -> np.ndarray:
+    """The smoother's normal matrix in upper banded storage (u + 1, F·n), u = 2n + 2, Fortran-
+    ordered so that LAPACK factors it in place: the frames' reduced marker blocks hred (F, n, n),
+    the roughness blocks of :func:`_prior_blocks` and Marquardt damping mu_lm |diag| (+ 1e-12
+    of its mean) on the diagonal."""
     n_f, n, _ = hred.shape
     n_s = n // 3
+    p00, p01, p02 = _prior_blocks(jac, lam[None, :, None, None], never)
     u = 2 * n + 2
     d0 = hred.copy()
     for s in range(n_s):
         d0[:, 3 * s:3 * s + 3, 3 * s:3 * s + 3] += p00[:, s]
-    ab = np.zeros((u + 1, n_f * n))
+    ab = np.zeros((u + 1, n_f * n), order="F")
     t = np.arange(n_f)[:, None]
     i, j = np.triu_indices(n)
     ab[(u + i - j)[None, :], t * n + j[None, :]] = d0[:, i, j]
@@ -289,24 +333,47 @@ def parse_smooth(value) -> str | float:
     return f
 
 
-def _prior_blocks(jt: dict, lamb: np.ndarray, never: np.ndarray):
+def _prior_blocks(jac: tuple, lamb: np.ndarray, never: np.ndarray):
     """The roughness term's normal-matrix blocks (·, S, 3, 3): on the diagonal (F), one frame
-    apart (F − 1) and two apart (F − 2), from the Jacobians ``jt`` of the second differences
-    with respect to the frames before (−1), at (0) and after (+1) their centres; none for the
+    apart (F − 1) and two apart (F − 2), from the Jacobians ``jac`` of the second differences
+    e(t') with respect to frames t', t' + 1 and t' + 2 (see :func:`_roughness`); none for the
     segments ``never`` (held fixed)."""
-    m, n_s = jt[0].shape[:2]
+    m, n_s = jac[0].shape[:2]
     n_f = m + 2
     p00 = np.zeros((n_f, n_s, 3, 3))
     p01 = np.zeros((n_f - 1, n_s, 3, 3))
     p02 = np.zeros((n_f - 2, n_s, 3, 3))
-    for da in (-1, 0, 1):
-        for db in range(da, 2):
-            blk = lamb * (np.swapaxes(jt[da], -1, -2) @ jt[db])
-            target = {0: p00, 1: p01, 2: p02}[db - da]
-            target[1 + da:1 + da + m] += blk
+    for ka in range(3):
+        for kb in range(ka, 3):
+            blk = lamb * (np.swapaxes(jac[ka], -1, -2) @ jac[kb])
+            target = (p00, p01, p02)[kb - ka]
+            target[ka:ka + m] += blk
     for blocks in (p00, p01, p02):
         blocks[:, never] = 0.0
     return p00, p01, p02
+
+
+def _roughness(q: np.ndarray, lam: np.ndarray):
+    """The roughness term at q (F, S, 4): the second differences e(t') = a(t' + 1) − a(t') of
+    the increments (F − 2, S, 3), the cost ½ Σ λ_s |e|², the Jacobians of e(t') with respect to
+    the increments of frames t', t' + 1 and t' + 2 (three (F − 2, S, 3, 3)),
+
+        ∂e(t')/∂δ(t') = J_r⁻¹(a(t')),   ∂e(t')/∂δ(t' + 1) = −J_r⁻¹(a(t' + 1)) − J_l⁻¹(a(t')),
+        ∂e(t')/∂δ(t' + 2) = J_l⁻¹(a(t' + 1)),
+
+    and the gradient Σ λ Jᵀ e (F, S, 3). The numpy reference of
+    :func:`mocap_fit.fit.kernels.roughness`."""
+    a = increments(q)
+    e = a[1:] - a[:-1]
+    cost = 0.5 * float(np.einsum("s,fsa,fsa->", lam, e, e))
+    jl = jl_inv(a)  # (F − 1, S, 3, 3)
+    jr = np.swapaxes(jl, -1, -2)
+    jac = (jr[:-1], -jr[1:] - jl[:-1], jl[1:])
+    m = len(e)
+    grad = np.zeros(q.shape[:2] + (3,))
+    for k in range(3):
+        grad[k:k + m] += lam[None, :, None] * np.einsum("fsba,fsb->fsa", jac[k], e)
+    return e, cost, jac, grad
 
 
 def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
@@ -322,7 +389,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     ref_com, ref_valid : the CM reference (F, 3) and where it applies (F,); None: nowhere
     cutoff : ``"auto"`` (per segment, by GCV) or a cut-off in Hz for every segment
     """
-    from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
+    from scipy.linalg import LinAlgError
 
     rate = prob.rate
     n_f, n_s = q0.shape[:2]
@@ -341,6 +408,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         raise InputError("--smooth", "a trial of fewer than 3 frames cannot be smoothed")
 
     compiled = jit.backend(backend) == "numba"
+    work: dict = {}  # arrays reused from one pass or factorisation to the next
+    empty = np.empty((0, n, n))
     if compiled:
         kernels = jit.kernels()
         ca = np.ascontiguousarray
@@ -350,7 +419,9 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         """Marker cost (F,), and the reduced gradient (F, n) (level ≥ 1) and normal matrix
         (F, n, n) (level 2); with the compiled kernel also the CMs (F, S, 3), else None."""
         cost = np.zeros(n_f)
-        hm = np.zeros((n_f, n, n)) if level >= 2 else None
+        hm = None
+        if level >= 2:  # one array for every pass: a long trial's memory is allocated once
+            hm = work.setdefault("hm", np.empty((n_f, n, n)))
         g = np.zeros((n_f, n)) if level >= 1 else None
         r = np.empty((n_f, n_s, 3)) if compiled else None
         for with_p in (True, False):
@@ -358,9 +429,13 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             if rows.size == 0:
                 continue
             if compiled:
+                whole = rows.size == n_f  # one kind of frame: the kernel's arrays are the result
+                hk = (hm if whole else np.empty((rows.size, n, n))) if level >= 2 else empty
                 c, h, gg, rr = kernels.normal_equations(
-                    ca(q[rows], dtype=float), *data, not with_p,
-                    ca(a_tilde if with_p else amat), *tree, rows.astype(np.int64), level)
+                    ca(q if whole else q[rows], dtype=float), *data, not with_p,
+                    ca(a_tilde if with_p else amat), *tree, rows.astype(np.int64), level, hk)
+                if whole:
+                    return c, hm, gg if level >= 1 else None, rr
                 cost[rows], r[rows] = c, rr
                 if level >= 1:
                     g[rows] = gg
@@ -389,92 +464,86 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
 
     q = canonical_sign(quat_normalize(q0.copy()))
     cost_m, hm, g_m, _ = markers(q, 2)
-    diag_blocks = np.einsum("fii->fi", hm).reshape(n_f, n_s, 3)
+    diag_blocks = np.einsum("fii->fi", hm).reshape(n_f, n_s, 3).copy()  # hm is reused
     info = marginal_information(hm)
-    a0 = increments(q)
     if cutoff == "auto":
+        a0 = kernels.roughness(ca(q), np.zeros(n_s))[0] if compiled else increments(q)
         cum = np.concatenate([np.zeros((1, n_s, 3)), np.cumsum(a0, axis=0)])
-        cut = np.array([gcv_cutoff(cum[:, s], rate) for s in range(n_s)])
+        cut = gcv_cutoff(cum, rate)
     else:
         cut = np.full(n_s, float(cutoff))
     lam = penalty_for_cutoff(cut, rate, info)
 
     def prior(q: np.ndarray):
-        a = increments(q)
-        e = a[1:] - a[:-1]  # (F − 2, S, 3), centred at frames 1 .. F − 2
-        return a, e, 0.5 * float(np.einsum("s,fsa,fsa->", lam, e, e))
+        """e, the cost, the Jacobians and the gradient of the roughness term (_roughness)."""
+        if compiled:
+            _, e, cost, *jac, grad = kernels.roughness(ca(q), lam)
+            return e, cost, tuple(jac), grad
+        return _roughness(q, lam)
 
-    a, e, cost_p = prior(q)
+    def rotate(q: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        if compiled:
+            return kernels.left_rotate(ca(q), ca(delta))
+        return canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
+
+    e, cost_p, jac, g_p = prior(q)
     total = float(cost_m.sum()) + cost_p
+    r = None
     mu_lm = 1e-6
     its = 0
-    factor, reused, last_size = None, False, np.inf
+    # the matrix is factored at the start and after the first step (which moves the per-frame
+    # solution by up to a few degrees); the later steps are chord steps with that factor (the
+    # gradient is exact, so the fixed point is the same). It is factored again at the current
+    # point if a chord step fails or the steps shrink by less than half
+    factor, last_size = None, np.inf
     for its in range(1, max_iter + 1):  # noqa: B007
-        jl = jl_inv(a)  # (F − 1, S, 3, 3)
-        jr = np.swapaxes(jl, -1, -2)
-        # the three Jacobian blocks of e(t), t = 1 .. F − 2: frames t − 1, t, t + 1
-        jm = jr[:-1]
-        j0 = -jr[1:] - jl[:-1]
-        jp = jl[1:]
-        lamb = lam[None, :, None, None]
-        g = g_m.copy()
-        jt = {-1: jm, 0: j0, 1: jp}
-        m = n_f - 2  # second differences, centred at frames 1 .. F − 2
-        for da in (-1, 0, 1):
-            ga = lamb[..., 0] * np.einsum("fsba,fsb->fsa", jt[da], e)
-            g[1 + da:1 + da + m] += ga.reshape(m, n)
+        g = g_m + g_p.reshape(n_f, n)
         if never.size:
             g[:, fixed_cols] = 0.0
-
+        fresh = factor is None  # a factor of the matrix at this very point
         while True:
             if factor is None:
-                if hm is None:  # after chord steps: the matrix at the current point
+                if hm is None:
                     _, hm, _, _ = markers(q, 2)
                 if never.size:
                     hm[:, fixed_cols, :] = 0.0
                     hm[:, :, fixed_cols] = 0.0
                     hm[:, fixed_cols, fixed_cols] = 1.0
-                try:
-                    banded = _banded_normal(hm, *_prior_blocks(jt, lamb, never), mu_lm,
-                                            compiled)
-                    factor = cholesky_banded(banded, check_finite=False)
-                except LinAlgError:
+                factor = _factor(hm, jac, lam, never, mu_lm, compiled, work)
+                if factor is None:
                     mu_lm *= 10.0
                     if mu_lm > 1e8:
-                        raise
+                        raise LinAlgError("the smoother's normal matrix is not positive "
+                                          "definite")
                     continue
-            step = cho_solve_banded((factor, False), -g.ravel(), check_finite=False)
-            delta = step.reshape(n_f, n_s, 3)
-            q_new = canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
-            cm_new, _, _, _ = markers(q_new, 0)
-            a_new, e_new, cp_new = prior(q_new)
+                fresh = True
+            delta = factor(-g).reshape(n_f, n_s, 3)
+            q_new = rotate(q, delta)
+            cm_new, _, gm_new, r_new = markers(q_new, 1)
+            e_new, cp_new, jac_new, gp_new = prior(q_new)
             new_total = float(cm_new.sum()) + cp_new
             if new_total <= total * (1 + 1e-12) + 1e-30:
                 break
-            if reused:  # a step of an older factor failed: factor the current matrix
-                factor, reused = None, False
+            factor = None
+            if not fresh:  # a chord step failed: factor the matrix at the current point
                 continue
             mu_lm *= 10.0
-            factor = None
             if mu_lm > 1e8:
                 delta = np.zeros_like(delta)
-                q_new, a_new, e_new, new_total = q, a, e, total
+                q_new, e_new, jac_new, gp_new, new_total = q, e, jac, g_p, total
+                cm_new, gm_new, r_new = cost_m, g_m, r
                 break
-        q, a, e, total = q_new, a_new, e_new, new_total
+        q, e, jac, g_p, total = q_new, e_new, jac_new, gp_new, new_total
+        cost_m, g_m, r = cm_new, gm_new, r_new
+        hm = None  # the marker blocks of the new point are assembled only if it is factored
         size = np.abs(delta).max()
         if size <= tol:
             break
-        # the next step reuses this factor (a chord step: the gradient is exact, so the fixed
-        # point is the same) once the steps are small; it is factored again if they stall
         shrink = size / last_size if np.isfinite(last_size) else 1.0
         last_size = size
-        if its < 2 or shrink > 0.5:
-            factor, reused = None, False
+        if its < 2 or shrink > 0.5:  # the first step, or the steps stall: a Newton step again
+            factor = None
             mu_lm = max(mu_lm / 10.0, 1e-9)
-        else:
-            reused = True
-        cost_m, hm, g_m, _ = markers(q, 2 if factor is None else 1)
-    _, _, _, r = markers(q, 0)
     if r is None:
         from mocap_fit.fit.exact1 import positions
 
