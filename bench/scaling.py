@@ -2,9 +2,10 @@
 
 Run by ``make bench``. Each size runs in its own process (one BLAS thread), so that its peak
 memory is its own: the exact stage 1 alone and the whole ``fit_trial`` (a given model, no files),
-frames per second and peak resident memory. Then the first-call cost of the compiled kernels:
-compiling them into an empty numba cache, and loading them from that cache in a new process (what
-every later process, and every batch worker, pays).
+frames per second, the whole fit's CPU time in user space and in the system (the kernel
+providing fresh memory) per frame, and peak resident memory. Then the first-call cost of the
+compiled kernels: compiling them into an empty numba cache, and loading them from that cache in
+a new process (what every later process, and every batch worker, pays).
 """
 
 from __future__ import annotations
@@ -36,9 +37,12 @@ ref = com(prob, r)
 valid = np.ones(n, dtype=bool)
 ind = independent_fit(prob)
 t0 = time.perf_counter(); exact_stage1(prob, ref, valid, init=ind); t1 = time.perf_counter()
+u0 = resource.getrusage(resource.RUSAGE_SELF)
 fit_trial(trial, model=body.model, method="exact", phases="none"); t2 = time.perf_counter()
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-print(json.dumps({{"frames": n, "stage1_s": t1 - t0, "fit_s": t2 - t1, "peak_mb": peak}}))
+u1 = resource.getrusage(resource.RUSAGE_SELF)
+peak = u1.ru_maxrss / 1024.0
+print(json.dumps({{"frames": n, "stage1_s": t1 - t0, "fit_s": t2 - t1, "peak_mb": peak,
+                  "user_s": u1.ru_utime - u0.ru_utime, "sys_s": u1.ru_stime - u0.ru_stime}}))
 """
 
 JIT = r"""
@@ -56,11 +60,14 @@ def main(argv=None) -> None:
     ap.add_argument("--sizes", default="1000,10000,30000,100000")
     args = ap.parse_args(argv)
     print(f"machine: {machine()}")
-    print("frames    stage 1 exact (frames/s)   whole fit_trial (frames/s)   peak memory (MB)")
+    print("frames    stage 1 exact (frames/s)   whole fit_trial (frames/s)   its CPU time per "
+          "frame, user + system (µs)   peak memory (MB)")
     for n in (int(s) for s in args.sizes.split(",")):
         row = run_json(CHILD.format(bench=os.path.dirname(os.path.abspath(__file__)), frames=n))
         print(f"{n:7d}   {n / row['stage1_s']:12,.0f} ({row['stage1_s']:6.2f} s)   "
-              f"{n / row['fit_s']:12,.0f} ({row['fit_s']:6.2f} s)   {row['peak_mb']:10.0f}")
+              f"{n / row['fit_s']:12,.0f} ({row['fit_s']:6.2f} s)   "
+              f"{1e6 * row['user_s'] / n:8.0f} + {1e6 * row['sys_s'] / n:4.0f}"
+              f"                        {row['peak_mb']:10.0f}")
     with tempfile.TemporaryDirectory() as cache:
         cold = run_json(JIT, {"NUMBA_CACHE_DIR": cache})
         warm = run_json(JIT, {"NUMBA_CACHE_DIR": cache})
