@@ -346,3 +346,34 @@ def test_gradient_only_pass_equals_the_full_one(flight):
                                                  np.empty((len(q), 42, 42)))
         assert np.array_equal(c1, c2) and np.array_equal(r1, r2)
         assert np.array_equal(g1, g2)
+
+
+def test_smoothed_velocities_are_second_order_at_the_ends():
+    """On a noise-free whole-body motion, ω at the first and last frames (second-order one-sided
+    differences of the smoothed increments) is within 0.1 rad/s of the truth; the first-order
+    ends this replaced were off by 0.19-0.23 rad/s, 40 times the interior's error."""
+    from mocap_fit.simulate.body14 import (
+        make_body,
+        markers_from_poses,
+        random_motion,
+        trial_from_markers,
+    )
+
+    body = make_body(extra=True)
+    R, r = random_motion(body, 200, rate=100.0, seed=3)
+    fine, _ = random_motion(body, 1991, rate=1000.0, seed=3)  # the same motion, 1 ms apart
+    rdot = np.gradient(fine, 1e-3, axis=0, edge_order=2) @ np.swapaxes(fine, -1, -2)
+    w_true = np.stack([rdot[..., 2, 1], rdot[..., 0, 2], rdot[..., 1, 0]], axis=-1)[::10]
+    labels, x = markers_from_poses(body.model, R, r)
+    trial = trial_from_markers({lab: x[:, i] for i, lab in enumerate(labels)}, 100.0,
+                               body.subject)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(trial, model=body.model, phases="none", smooth="auto")
+    err = np.linalg.norm(res.after.w - w_true, axis=-1)
+    assert err[3:-3].max() < 0.01
+    assert err[0].max() < 0.1 and err[-1].max() < 0.1
+    sm = smooth_stage1(res.problem, res.after.q, None, None, 10.0)
+    a = increments(sm.q)
+    assert np.allclose(sm.w[0], (3 * a[0] - a[1]) / 2 * 100.0)
+    assert np.allclose(sm.w[-1], (3 * a[-1] - a[-2]) / 2 * 100.0)

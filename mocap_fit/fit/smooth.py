@@ -44,8 +44,10 @@ cross-validation of that scalar smoother on the per-frame solution's orientation
 using the circulant approximation of the smoother matrix.
 
 Velocities. ω follows from the smoothed trajectory without a differentiating filter: the central
-mean of the increments on either side of a frame, ω(t) = (a(t − 1) + a(t)) / (2 Δt), and
-one-sided at the ends. The CM velocities are the central differences of the chained CMs.
+mean of the increments on either side of a frame, ω(t) = (a(t − 1) + a(t)) / (2 Δt), and at the
+ends the second-order one-sided form ω(0) = (3 a(0) − a(1)) / (2 Δt) (likewise at the last
+frame). The CM velocities are the central differences of the chained CMs, second-order
+one-sided at the ends.
 Stage 2 then enforces the momentum constraints exactly, as after the per-frame fit.
 
 Missing markers are simply absent terms: a segment without markers in some frames is carried
@@ -553,8 +555,10 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     a = increments(q)
     w = np.empty((n_f, n_s, 3))
     w[1:-1] = (a[:-1] + a[1:]) / (2.0 * dt)
-    w[0], w[-1] = a[0] / dt, a[-1] / dt
-    v = np.gradient(r, dt, axis=0)
+    # second-order one-sided at the ends (a first-order end gave a tenfold H error there)
+    w[0] = (3.0 * a[0] - a[1]) / (2.0 * dt)
+    w[-1] = (3.0 * a[-1] - a[-2]) / (2.0 * dt)
+    v = np.gradient(r, dt, axis=0, edge_order=2)
     # marginal posterior SD: each segment's scalar smoother with its own information per frame,
     # the noise variance from the marker residuals (σ² = 2 cost / (observations − unknowns))
     n_obs = float((marker_prob.weight > 0).sum() * 3)
