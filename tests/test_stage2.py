@@ -197,3 +197,38 @@ def test_numpy_savitzky_golay_equals_scipy():
         ours = savgol(x, w, order, deriv, 0.01)
         ref = savgol_filter(x, w, order, deriv=deriv, delta=0.01, axis=0, mode="interp")
         assert np.allclose(ours, ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())
+
+
+def test_chunks_of_a_long_trial_change_no_value(monkeypatch):
+    """The independent fit (in chunks of frames) and the differentiation (in chunks of
+    segments) give the same values whatever the chunk size (mocap_fit.fit.memory)."""
+    from mocap_fit.fit import memory
+    from mocap_fit.fit.independent import independent_fit
+    from mocap_fit.fit.problem import build_problem
+    from mocap_fit.fit.stage2 import differentiate
+    from mocap_fit.simulate.body14 import (
+        make_body,
+        markers_from_poses,
+        random_motion,
+        trial_from_markers,
+    )
+
+    body = make_body()
+    R, r = random_motion(body, 700, rate=100.0, seed=5)
+    labels, x = markers_from_poses(body.model, R, r)
+    x[100:140, 3] = np.nan  # a gap: segments with different missing stretches
+    x[300:302] = np.nan
+    trial = trial_from_markers({lab: x[:, i] for i, lab in enumerate(labels)}, 100.0,
+                               body.subject)
+    prob = build_problem(body.model, trial)
+    results = []
+    for budget in (1 << 40, 1):  # one chunk; chunks of 256 frames and of one segment
+        monkeypatch.setattr(memory, "CHUNK_BYTES", budget)
+        ind = independent_fit(prob)
+        results.append((ind, differentiate(ind.q_init, ind.r_init, 100.0)))
+    (a, (wa, va)), (b, (wb, vb)) = results
+    for name in ("q", "r", "determined", "roll_from_reference", "q_init", "r_init"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+    assert np.array_equal(np.isnan(wa), np.isnan(wb))
+    assert np.allclose(wa, wb, rtol=0, atol=1e-12, equal_nan=True)
+    assert np.allclose(va, vb, rtol=0, atol=1e-12, equal_nan=True)

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocap_fit import jit
+from mocap_fit.fit.memory import chunk_length
 from mocap_fit.fit.problem import Problem
 from mocap_fit.geometry.quaternion import (
     attitude_profile,
@@ -74,15 +75,16 @@ def reference_prior(q_ref: np.ndarray, scale: np.ndarray) -> np.ndarray:
     return ROLL_WEIGHT * scale[..., None, None] * np.swapaxes(quat_to_matrix(q_ref), -1, -2)
 
 
-def segment_points(prob: Problem, both_sides: bool = True
+def segment_points(prob: Problem, both_sides: bool = True, rows: slice = slice(None)
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each segment's fitting points: its markers, then its rule-based joint centres where the
     problem has them (on both segments of a joint, or on the parent only: one observation per
-    joint). Returns body (S, K', 3), meas (F, S, K', 3) and weight (F, S, K')."""
+    joint). Returns body (S, K', 3), meas (F, S, K', 3) and weight (F, S, K'), for the frames
+    ``rows`` (the layout K' is the whole trial's, whichever frames are asked for)."""
     jm = prob.joint_meas
     if jm is None or not np.isfinite(jm).any():
-        return prob.body, prob.meas, prob.weight
-    n_f, n_s, k = prob.weight.shape
+        return prob.body, prob.meas[rows], prob.weight[rows]
+    n_s, k = prob.weight.shape[1:]
     ends = [[] for _ in range(n_s)]  # (joint, body coordinates) per segment
     for j in range(len(prob.parent)):
         if np.isfinite(jm[:, j, 0]).any():
@@ -90,14 +92,16 @@ def segment_points(prob: Problem, both_sides: bool = True
             if both_sides:
                 ends[int(prob.child[j])].append((j, prob.l_child[j]))
     extra = max(len(e) for e in ends)
+    weight0, jm = prob.weight[rows], jm[rows]
+    n_f = weight0.shape[0]
     body = np.concatenate([prob.body, np.zeros((n_s, extra, 3))], axis=1)
-    meas = np.concatenate([prob.meas, np.full((n_f, n_s, extra, 3), np.nan)], axis=2)
+    meas = np.concatenate([prob.meas[rows], np.full((n_f, n_s, extra, 3), np.nan)], axis=2)
     for s, lst in enumerate(ends):
         for m, (j, a) in enumerate(lst):
             body[s, k + m] = a
             meas[:, s, k + m] = jm[:, j]
     weight = np.isfinite(meas).all(axis=-1).astype(float)
-    weight[:, :, :k] = prob.weight
+    weight[:, :, :k] = weight0
     return body, meas, weight
 
 
@@ -147,8 +151,15 @@ def independent_fit(prob: Problem, backend: str | None = None) -> IndependentFit
     A segment the fit leaves undetermined starts stage 1 from its roll reference's starting
     orientation (itself the reference's fit, or its own reference's, and so on), else from the
     nearest frame where it is determined: never from an arbitrary eigenvector."""
-    body, meas, w = segment_points(prob)
-    abar, bbar, bmat, degen, n_valid, scale, q = segment_wahba(body, meas, w, backend)
+    n_f, n_s, k = prob.weight.shape
+    # in chunks of frames (mocap_fit.fit.memory): meas with its joint slots, and its copies
+    step = chunk_length(n_s * (k + 4) * 3 * 8 * 4, minimum=256)
+    parts = []
+    for start in range(0, n_f, step):
+        body, meas, w = segment_points(prob, rows=slice(start, start + step))
+        parts.append(segment_wahba(body, meas, w, backend))
+    abar, bbar, bmat, degen, n_valid, scale, q = (
+        np.concatenate(p) if len(parts) > 1 else p[0] for p in zip(*parts, strict=True))
     roll = np.zeros(degen.shape, dtype=bool)
     for s in reference_order(prob):
         ref = int(prob.roll_ref[s])

@@ -35,6 +35,7 @@ import numpy as np
 
 from mocap_fit import jit
 from mocap_fit.fit.kinematics import angular_momentum, com, world_inertia
+from mocap_fit.fit.memory import chunk_length
 from mocap_fit.fit.problem import Problem
 from mocap_fit.fit.reference import Reference, cumtrapz
 from mocap_fit.fit.savgol import savgol
@@ -66,34 +67,44 @@ def differentiate(q: np.ndarray, r: np.ndarray, rate: float, window: int | None 
     """Angular velocities ω (F, S, 3, lab frame) and CM velocities v (F, S, 3)."""
     window = window or sg_window(rate)
     dt = 1.0 / rate
+    n_f, n_s = q.shape[:2]
+    w = np.full((n_f, n_s, 3), np.nan)
+    v = np.full(r.shape, np.nan)
+    # per segment, each with its own missing stretches; segments with the same stretches (most
+    # often: none) are filtered together, a few at a time in a long trial (mocap_fit.fit.memory)
+    okq = np.isfinite(q).all(axis=-1)  # (F, S)
+    okr = np.isfinite(r).all(axis=-1)
+    groups: dict[tuple[bytes, bytes], list[int]] = {}
+    for s in range(n_s):
+        groups.setdefault((okq[:, s].tobytes(), okr[:, s].tobytes()), []).append(s)
+    per = chunk_length(n_f * 7 * 8 * 6)  # segments a chunk: (F, 7) arrays and their copies
+    for (kq, kr), segs in groups.items():
+        for i in range(0, len(segs), per):
+            sub = segs[i:i + per]
+            w[:, sub], v[:, sub] = _differentiate_group(q[:, sub], r[:, sub], kq == kr, window,
+                                                        dt)
+    return w, v
+
+
+def _differentiate_group(q: np.ndarray, r: np.ndarray, same_gaps: bool, window: int, dt: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`differentiate` of segments that share their missing stretches (of q, and of r if
+    ``same_gaps``)."""
     qc = q.copy()
     # sign continuity along time (q and −q are the same rotation)
     dots = np.einsum("fsi,fsi->fs", qc[1:], qc[:-1])
     flips = np.cumsum(np.concatenate([np.zeros((1, q.shape[1])), np.where(dots < 0, 1, 0)]),
                       axis=0) % 2
     qc = np.where(flips[..., None] == 1, -qc, qc)
-    qd = np.full(q.shape, np.nan)
-    qs = np.full(q.shape, np.nan)
-    v = np.full(r.shape, np.nan)
-    # per segment, each with its own missing stretches; segments with the same stretches (most
-    # often: none) are filtered together
-    okq = np.isfinite(qc).all(axis=-1)  # (F, S)
-    okr = np.isfinite(r).all(axis=-1)
-    groups: dict[tuple[bytes, bytes], list[int]] = {}
-    for s in range(q.shape[1]):
-        groups.setdefault((okq[:, s].tobytes(), okr[:, s].tobytes()), []).append(s)
-    for (kq, kr), segs in groups.items():
-        if kq == kr:
-            both = np.concatenate([qc[:, segs], r[:, segs]], axis=-1)  # (F, n, 7)
-            d1 = _savgol_runs(both, window, dt, 1)
-            qd[:, segs], v[:, segs] = d1[..., :4], d1[..., 4:]
-        else:
-            qd[:, segs] = _savgol_runs(qc[:, segs], window, dt, 1)
-            v[:, segs] = _savgol_runs(r[:, segs], window, dt, 1)
-        qs[:, segs] = _savgol_runs(qc[:, segs], window, dt, 0)
+    if same_gaps:
+        d1 = _savgol_runs(np.concatenate([qc, r], axis=-1), window, dt, 1)  # (F, n, 7)
+        qd, v = d1[..., :4], d1[..., 4:]
+    else:
+        qd = _savgol_runs(qc, window, dt, 1)
+        v = _savgol_runs(r, window, dt, 1)
+    qs = _savgol_runs(qc, window, dt, 0)
     qs = qs / np.linalg.norm(qs, axis=-1, keepdims=True)
-    w = 2.0 * quat_mul(qd, quat_conj(qs))[..., :3]
-    return w, v
+    return 2.0 * quat_mul(qd, quat_conj(qs))[..., :3], v
 
 
 @dataclass
