@@ -377,3 +377,20 @@ def test_smoothed_velocities_are_second_order_at_the_ends():
     a = increments(sm.q)
     assert np.allclose(sm.w[0], (3 * a[0] - a[1]) / 2 * 100.0)
     assert np.allclose(sm.w[-1], (3 * a[-1] - a[-2]) / 2 * 100.0)
+
+
+@pytest.mark.skipif(jit.backend("numba") != "numba", reason="numba not importable")
+def test_smoother_kernels_equal_reference_with_and_without_the_cm_reference():
+    """The sample jump: the CM reference applies in all frames but one, so the compiled marker
+    passes run on the two kinds of frame separately (and the block factor on their blocks)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(SAMPLE / "jump.c3d", model=SAMPLE / "jump_model.json")
+    assert 0 < (~res.ref_valid).sum() < len(res.ref_valid)
+    ref = np.where(res.ref_valid[:, None], res.ref_com, np.nan)
+    a = smooth_stage1(res.problem, res.after.q, ref, res.ref_valid, 8.0, backend="numba")
+    b = smooth_stage1(res.problem, res.after.q, ref, res.ref_valid, 8.0, backend="numpy")
+    d = 2 * np.linalg.norm(a.q - b.q * np.sign(np.sum(a.q * b.q, -1, keepdims=True)), axis=-1)
+    assert a.iterations == b.iterations
+    assert d.max() < 1e-9
+    assert np.abs(a.r - b.r).max() < 1e-12
