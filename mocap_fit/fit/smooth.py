@@ -423,7 +423,9 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         cost = np.zeros(n_f)
         hm = None
         if level >= 2:  # one array for every pass: a long trial's memory is allocated once
-            hm = work.setdefault("hm", np.empty((n_f, n, n)))
+            if "hm" not in work:
+                work["hm"] = np.empty((n_f, n, n))
+            hm = work["hm"]
         g = np.zeros((n_f, n)) if level >= 1 else None
         r = np.empty((n_f, n_s, 3)) if compiled else None
         for with_p in (True, False):
