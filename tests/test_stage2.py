@@ -200,12 +200,13 @@ def test_numpy_savitzky_golay_equals_scipy():
 
 
 def test_chunks_of_a_long_trial_change_no_value(monkeypatch):
-    """The independent fit (in chunks of frames) and the differentiation (in chunks of
+    """The independent fit and H (in chunks of frames) and the differentiation (in chunks of
     segments) give the same values whatever the chunk size (mocap_fit.fit.memory)."""
     from mocap_fit.fit import memory
     from mocap_fit.fit.independent import independent_fit
     from mocap_fit.fit.problem import build_problem
     from mocap_fit.fit.stage2 import differentiate
+    from mocap_fit.geometry.quaternion import quat_to_matrix
     from mocap_fit.simulate.body14 import (
         make_body,
         markers_from_poses,
@@ -227,6 +228,11 @@ def test_chunks_of_a_long_trial_change_no_value(monkeypatch):
         ind = independent_fit(prob)
         results.append((ind, differentiate(ind.q_init, ind.r_init, 100.0)))
     (a, (wa, va)), (b, (wb, vb)) = results
+    h = []
+    for budget in (1 << 40, 1):
+        monkeypatch.setattr(memory, "CHUNK_BYTES", budget)
+        h.append(angular_momentum(prob, quat_to_matrix(a.q_init), a.r_init, wa, va))
+    assert np.array_equal(h[0], h[1], equal_nan=True)
     for name in ("q", "r", "determined", "roll_from_reference", "q_init", "r_init"):
         assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
     assert np.array_equal(np.isnan(wa), np.isnan(wb))

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mocap_fit.fit.memory import chunk_length
 from mocap_fit.fit.problem import Problem
 from mocap_fit.geometry.quaternion import quat_to_matrix
 
@@ -67,7 +68,17 @@ def world_inertia(prob: Problem, R: np.ndarray) -> np.ndarray:
 
 
 def angular_momentum(prob: Problem, R, r, w, v) -> np.ndarray:
-    """H about the whole-body CM: Σ (m_i ρ_i × ρ̇_i + R_i J_i R_iᵀ ω_i), (F, 3), kg m²/s."""
+    """H about the whole-body CM: Σ (m_i ρ_i × ρ̇_i + R_i J_i R_iᵀ ω_i), (F, 3), kg m²/s; a long
+    trial in chunks of frames (mocap_fit.fit.memory)."""
+    n_f, n_s = R.shape[:2]
+    step = chunk_length(n_s * 9 * 8 * 4, minimum=256)  # R J Rᵀ and its temporaries, per frame
+    if n_f <= step:
+        return _angular_momentum(prob, R, r, w, v)
+    return np.concatenate([_angular_momentum(prob, R[a:a + step], r[a:a + step], w[a:a + step],
+                                             v[a:a + step]) for a in range(0, n_f, step)])
+
+
+def _angular_momentum(prob: Problem, R, r, w, v) -> np.ndarray:
     rc = com(prob, r)
     vc = np.einsum("s,fsi->fi", prob.masses, v) / prob.total_mass
     rho = r - rc[:, None]
