@@ -59,3 +59,12 @@ def run_json(code: str, env: dict | None = None) -> dict:
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                          text=True, env=env).stdout
     return json.loads(out.strip().splitlines()[-1])
+
+
+def each_size(child: str, sizes: str):
+    """(frames, JSON object) for each comma-separated size: the ``child`` code, formatted with
+    this folder (``bench``) and the size (``frames``), run in its own process (:func:`run_json`),
+    so that each size's peak memory is its own."""
+    bench = os.path.dirname(os.path.abspath(__file__))
+    for n in (int(x) for x in sizes.split(",")):
+        yield n, run_json(child.format(bench=bench, frames=n))

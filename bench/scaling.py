@@ -16,7 +16,7 @@ import sys
 import tempfile
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import machine, run_json  # noqa: E402
+from common import each_size, machine, run_json  # noqa: E402
 
 CHILD = r"""
 import json, resource, sys, time
@@ -62,8 +62,7 @@ def main(argv=None) -> None:
     print(f"machine: {machine()}")
     print("frames    stage 1 exact (frames/s)   whole fit_trial (frames/s)   its CPU time per "
           "frame, user + system (µs)   peak memory (MB)")
-    for n in (int(s) for s in args.sizes.split(",")):
-        row = run_json(CHILD.format(bench=os.path.dirname(os.path.abspath(__file__)), frames=n))
+    for n, row in each_size(CHILD, args.sizes):
         print(f"{n:7d}   {n / row['stage1_s']:12,.0f} ({row['stage1_s']:6.2f} s)   "
               f"{n / row['fit_s']:12,.0f} ({row['fit_s']:6.2f} s)   "
               f"{1e6 * row['user_s'] / n:8.0f} + {1e6 * row['sys_s'] / n:4.0f}"

@@ -15,7 +15,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
-from common import machine, run_json  # noqa: E402
+from common import each_size, machine  # noqa: E402
 
 CHILD = r"""
 import json, resource, sys, time
@@ -48,8 +48,7 @@ def main(argv=None) -> None:
     print("| frames | exact stage 1 (s) | smoother (s) | smoother / stage 1 | (stage 1 + smoother)"
           " / stage 1 | iterations | peak memory (MB) |")
     print("|---|---|---|---|---|---|---|")
-    for n in (int(x) for x in args.frames.split(",")):
-        m = run_json(CHILD.format(bench=os.path.dirname(os.path.abspath(__file__)), frames=n))
+    for n, m in each_size(CHILD, args.frames):
         t1, ts = m["stage1"], m["smoother"]
         print(f"| {n:,} | {t1:.3f} | {ts:.3f} | {ts / t1:.1f} | {(t1 + ts) / t1:.1f} | "
               f"{m['iterations']} | {m['peak_mb']:,.0f} |")
