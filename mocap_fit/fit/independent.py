@@ -75,24 +75,35 @@ def reference_prior(q_ref: np.ndarray, scale: np.ndarray) -> np.ndarray:
     return ROLL_WEIGHT * scale[..., None, None] * np.swapaxes(quat_to_matrix(q_ref), -1, -2)
 
 
-def segment_points(prob: Problem, both_sides: bool = True, rows: slice = slice(None)
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each segment's fitting points: its markers, then its rule-based joint centres where the
-    problem has them (on both segments of a joint, or on the parent only: one observation per
-    joint). Returns body (S, K', 3), meas (F, S, K', 3) and weight (F, S, K'), for the frames
-    ``rows`` (the layout K' is the whole trial's, whichever frames are asked for)."""
+def joint_slots(prob: Problem, both_sides: bool = True) -> list[list]:
+    """The rule-based joint centres each segment observes, [(joint, body coordinates), ...] per
+    segment, from the whole trial (the layout of :func:`segment_points`); [] without any."""
     jm = prob.joint_meas
     if jm is None or not np.isfinite(jm).any():
-        return prob.body, prob.meas[rows], prob.weight[rows]
-    n_s, k = prob.weight.shape[1:]
-    ends = [[] for _ in range(n_s)]  # (joint, body coordinates) per segment
+        return []
+    ends = [[] for _ in range(prob.n_segments)]
     for j in range(len(prob.parent)):
         if np.isfinite(jm[:, j, 0]).any():
             ends[int(prob.parent[j])].append((j, prob.l_parent[j]))
             if both_sides:
                 ends[int(prob.child[j])].append((j, prob.l_child[j]))
+    return ends
+
+
+def segment_points(prob: Problem, both_sides: bool = True, rows: slice = slice(None),
+                   slots: list[list] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each segment's fitting points: its markers, then its rule-based joint centres where the
+    problem has them (on both segments of a joint, or on the parent only: one observation per
+    joint). Returns body (S, K', 3), meas (F, S, K', 3) and weight (F, S, K'), for the frames
+    ``rows``. The layout K' is the whole trial's whichever frames are asked for: ``slots`` is
+    :func:`joint_slots`, computed here unless a caller that asks chunk by chunk passes it."""
+    ends = joint_slots(prob, both_sides) if slots is None else slots
+    if not ends:
+        return prob.body, prob.meas[rows], prob.weight[rows]
+    n_s, k = prob.weight.shape[1:]
     extra = max(len(e) for e in ends)
-    weight0, jm = prob.weight[rows], jm[rows]
+    weight0, jm = prob.weight[rows], prob.joint_meas[rows]
     n_f = weight0.shape[0]
     body = np.concatenate([prob.body, np.zeros((n_s, extra, 3))], axis=1)
     meas = np.concatenate([prob.meas[rows], np.full((n_f, n_s, extra, 3), np.nan)], axis=2)
@@ -154,9 +165,10 @@ def independent_fit(prob: Problem, backend: str | None = None) -> IndependentFit
     n_f, n_s, k = prob.weight.shape
     # in chunks of frames (mocap_fit.fit.memory): meas with its joint slots, and its copies
     step = chunk_length(n_s * (k + 4) * 3 * 8 * 4, minimum=256)
+    slots = joint_slots(prob)  # the layout, from the whole trial once
     parts = []
     for start in range(0, n_f, step):
-        body, meas, w = segment_points(prob, rows=slice(start, start + step))
+        body, meas, w = segment_points(prob, rows=slice(start, start + step), slots=slots)
         parts.append(segment_wahba(body, meas, w, backend))
     abar, bbar, bmat, degen, n_valid, scale, q = (
         np.concatenate(p) if len(parts) > 1 else p[0] for p in zip(*parts, strict=True))
