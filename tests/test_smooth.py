@@ -313,8 +313,9 @@ def test_roughness_kernel_equals_reference():
     q[7] *= -1.0  # either sign of a quaternion
     lam = rng.uniform(0.1, 10.0, 5)
     a, e, cost, *jac, grad = kernels.roughness(q, lam)
-    e_ref, cost_ref, jac_ref, grad_ref = _roughness(q, lam)
+    a_ref, e_ref, cost_ref, jac_ref, grad_ref = _roughness(q, lam)
     assert np.allclose(a, increments(q), atol=1e-14)
+    assert np.array_equal(a_ref, increments(q))
     assert np.allclose(e, e_ref, atol=1e-14)
     assert cost == pytest.approx(cost_ref, rel=1e-13)
     for j, jr in zip(jac, jac_ref, strict=True):

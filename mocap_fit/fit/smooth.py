@@ -363,8 +363,8 @@ def _roughness(q: np.ndarray, lam: np.ndarray):
         ∂e(t')/∂δ(t') = J_r⁻¹(a(t')),   ∂e(t')/∂δ(t' + 1) = −J_r⁻¹(a(t' + 1)) − J_l⁻¹(a(t')),
         ∂e(t')/∂δ(t' + 2) = J_l⁻¹(a(t' + 1)),
 
-    and the gradient Σ λ Jᵀ e (F, S, 3). The numpy reference of
-    :func:`mocap_fit.fit.kernels.roughness`."""
+    and the gradient Σ λ Jᵀ e (F, S, 3); returned after the increments a (F − 1, S, 3). The
+    numpy reference of :func:`mocap_fit.fit.kernels.roughness`."""
     a = increments(q)
     e = a[1:] - a[:-1]
     cost = 0.5 * float(np.einsum("s,fsa,fsa->", lam, e, e))
@@ -375,7 +375,7 @@ def _roughness(q: np.ndarray, lam: np.ndarray):
     grad = np.zeros(q.shape[:2] + (3,))
     for k in range(3):
         grad[k:k + m] += lam[None, :, None] * np.einsum("fsba,fsb->fsa", jac[k], e)
-    return e, cost, jac, grad
+    return a, e, cost, jac, grad
 
 
 def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
@@ -479,10 +479,10 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     lam = penalty_for_cutoff(cut, rate, info)
 
     def prior(q: np.ndarray):
-        """e, the cost, the Jacobians and the gradient of the roughness term (_roughness)."""
+        """a, e, the cost, the Jacobians and the gradient of the roughness term (_roughness)."""
         if compiled:
-            _, e, cost, *jac, grad = kernels.roughness(ca(q), lam)
-            return e, cost, tuple(jac), grad
+            a, e, cost, *jac, grad = kernels.roughness(ca(q), lam)
+            return a, e, cost, tuple(jac), grad
         return _roughness(q, lam)
 
     def rotate(q: np.ndarray, delta: np.ndarray) -> np.ndarray:
@@ -490,7 +490,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             return kernels.left_rotate(ca(q), ca(delta))
         return canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
 
-    e, cost_p, jac, g_p = prior(q)
+    a, e, cost_p, jac, g_p = prior(q)
     total = float(cost_m.sum()) + cost_p
     r = None
     mu_lm = 1e-6
@@ -524,7 +524,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             delta = factor(-g).reshape(n_f, n_s, 3)
             q_new = rotate(q, delta)
             cm_new, _, gm_new, r_new = markers(q_new, 1)
-            e_new, cp_new, jac_new, gp_new = prior(q_new)
+            a_new, e_new, cp_new, jac_new, gp_new = prior(q_new)
             new_total = float(cm_new.sum()) + cp_new
             if new_total <= total * (1 + 1e-12) + 1e-30:
                 break
@@ -534,10 +534,10 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             mu_lm *= 10.0
             if mu_lm > 1e8:
                 delta = np.zeros_like(delta)
-                q_new, e_new, jac_new, gp_new, new_total = q, e, jac, g_p, total
+                q_new, a_new, e_new, jac_new, gp_new, new_total = q, a, e, jac, g_p, total
                 cm_new, gm_new, r_new = cost_m, g_m, r
                 break
-        q, e, jac, g_p, total = q_new, e_new, jac_new, gp_new, new_total
+        q, a, e, jac, g_p, total = q_new, a_new, e_new, jac_new, gp_new, new_total
         cost_m, g_m, r = cm_new, gm_new, r_new
         hm = None  # the marker blocks of the new point are assembled only if it is factored
         size = np.abs(delta).max()
@@ -553,8 +553,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
 
         r = positions(prob, q, ref_com if ref_com is not None else np.zeros((n_f, 3)), valid_p,
                       amat, a_tilde)
-    dt = 1.0 / rate
-    a = increments(q)
+    dt = 1.0 / rate  # a: the increments of the final q, from its roughness term
     w = np.empty((n_f, n_s, 3))
     w[1:-1] = (a[:-1] + a[1:]) / (2.0 * dt)
     # second-order one-sided at the ends (a first-order end gave a tenfold H error there)
