@@ -473,8 +473,12 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         w0, v0 = sm.w, sm.v
         smoothing = {"cutoff_hz": {n: float(f) for n, f in zip(prob.names, sm.cutoff_hz,
                                                                 strict=True)},
-                     "requested": smooth, "iterations": sm.iterations}
+                     "requested": smooth, "iterations": sm.iterations,
+                     "converged": sm.converged}
         iterations["smoother"] = sm.iterations
+        if not sm.converged:
+            warns.append(f"smoother stopped after {sm.iterations} iterations without converging "
+                         f"(last step {np.degrees(sm.last_step):.2g}°)")
         orientation_sd = sm.orientation_sd
     else:
         w0, v0 = differentiate(q1, r1, tr.rate)

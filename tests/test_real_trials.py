@@ -134,3 +134,18 @@ def test_gravity_option_fits_a_981_flight_exactly(tmp_path):
             assert res.gravity == 9.81 and res.summary()["gravity_m_s2"] == 9.81
     assert errs[9.81] < 2e-6  # float32 of positions in mm near 1-2 m: ~1e-7 m steps
     assert errs[None] > 10 * errs[9.81]
+
+
+@pytest.mark.parametrize("name", list(WALKS))
+def test_smoother_converges_on_the_walks(name):
+    """The smoother's Newton blocks: on the pyCGM walk Gauss-Newton blocks took 30 iterations
+    (28 factorisations) and stopped unconverged; with the Newton terms both walks converge, in
+    4-5 iterations and one factorisation, with no warning."""
+    require_shared()
+    trial, static = WALKS[name]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(C3D_DIR / trial, static=C3D_DIR / static, sex="male", smooth="auto")
+    assert res.smoothing["converged"]
+    assert res.smoothing["iterations"] <= 8, res.smoothing["iterations"]
+    assert not [w for w in res.warnings if "smoother" in w]

@@ -280,7 +280,7 @@ def test_block_factor_solves_as_the_banded_reference(never):
     hred[:, :, cols] = 0.0
     hred[:, cols, cols] = 1.0
     b = np.random.default_rng(1).normal(size=hred.shape[:2])
-    ours = _factor(hred, jac, lam, never, 1e-6, compiled=True)(b)
+    ours = _factor(hred.copy(), jac, lam, never, 1e-6, compiled=True)(b)  # it spends hred
     ref = _factor(hred, jac, lam, never, 1e-6, compiled=False)(b)
     assert np.abs(ours - ref).max() < 1e-10 * np.abs(ref).max()
     # the matrix itself: H x = b
@@ -295,7 +295,7 @@ def test_block_factor_solves_as_the_banded_reference(never):
     assert np.allclose(dense @ ours.ravel(), b.ravel(), atol=1e-9 * np.abs(b).max())
     bad = hred.copy()
     bad[5] -= 1e3 * np.eye(hred.shape[1])
-    assert _factor(bad, jac, lam, never, 1e-6, compiled=True) is None
+    assert _factor(bad.copy(), jac, lam, never, 1e-6, compiled=True) is None
     assert _factor(bad, jac, lam, never, 1e-6, compiled=False) is None
 
 
@@ -342,9 +342,9 @@ def test_gradient_only_pass_equals_the_full_one(flight):
     rows = np.arange(len(q), dtype=np.int64)
     for free, mat in ((True, amat), (False, a_tilde)):
         c1, _, g1, r1 = kernels.normal_equations(q, *data, free, mat, *tree, rows, 1,
-                                                 np.empty((0, 42, 42)))
+                                                 np.empty((0, 42, 42)), rows)
         c2, _, g2, r2 = kernels.normal_equations(q, *data, free, mat, *tree, rows, 2,
-                                                 np.empty((len(q), 42, 42)))
+                                                 np.empty((len(q), 42, 42)), rows)
         assert np.array_equal(c1, c2) and np.array_equal(r1, r2)
         assert np.array_equal(g1, g2)
 
@@ -395,3 +395,133 @@ def test_smoother_kernels_equal_reference_with_and_without_the_cm_reference():
     assert a.iterations == b.iterations
     assert d.max() < 1e-9
     assert np.abs(a.r - b.r).max() < 1e-12
+
+
+@pytest.mark.skipif(jit.backend("numba") != "numba", reason="numba not importable")
+@pytest.mark.parametrize("cm_reference", [True, False])
+def test_newton_blocks_are_the_hessian(flight, cm_reference):
+    """The smoother's Newton blocks (marker pass level 3) are the Hessian of the marker cost:
+    at the per-frame solution they equal central differences of the gradient to 1e-8 of the
+    largest entry (Gauss-Newton's blocks are off by 8e-4 there), with the CM reference and with
+    the root free; stage 1 leaves the Newton terms out for a segment whose roll rests on the
+    roll prior, so those rows are not compared. The numpy reference's matrix is the kernel's."""
+    from mocap_fit.fit.exact1 import _gauss_newton, kernel_arrays, rotvec_quat, stage1_setup
+    from mocap_fit.fit.smooth import GAUSS_NEWTON, NEWTON
+    from mocap_fit.geometry.quaternion import canonical_sign, quat_mul, quat_normalize
+
+    _, per_frame, _ = flight
+    if not cm_reference:  # the per-frame solution with the root free
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            per_frame = fit_trial(SAMPLE / "flight.c3d", model=SAMPLE / "flight_model.json",
+                                  phases="none")
+        assert not per_frame.ref_valid.any()
+    prob, amat, a_tilde, _, roll_rows, roll_w, _ = stage1_setup(per_frame.problem)
+    ref = (np.where(per_frame.ref_valid[:, None], per_frame.ref_com, np.nan) if cm_reference
+           else None)
+    _, data, tree = kernel_arrays(prob, roll_rows, roll_w, ref)
+    kernels = jit.kernels()
+    mat = a_tilde if cm_reference else amat
+    frames = np.array([10, 40, 80], dtype=np.int64)
+    q = np.ascontiguousarray(per_frame.after.q[frames])
+    n = 3 * prob.n_segments
+
+    def blocks(qq, level):
+        out = np.empty((len(frames), n, n) if level >= GAUSS_NEWTON else (0, n, n))
+        _, h, g, _ = kernels.normal_equations(np.ascontiguousarray(qq), *data,
+                                              not cm_reference, mat, *tree, frames, level, out,
+                                              np.arange(len(frames)))
+        return h, g
+
+    newton, g0 = blocks(q, NEWTON)
+    gauss = blocks(q, GAUSS_NEWTON)[0]
+    assert np.abs(g0).max() < 1e-8  # a stationary point of the per-frame problems
+    eps = 1e-6
+    fd = np.empty_like(newton)
+    for k in range(n):
+        d = np.zeros((len(frames), n))
+        d[:, k] = eps
+        d = d.reshape(len(frames), -1, 3)
+        gp = blocks(canonical_sign(quat_normalize(quat_mul(rotvec_quat(d), q))), 1)[1]
+        gm = blocks(canonical_sign(quat_normalize(quat_mul(rotvec_quat(-d), q))), 1)[1]
+        fd[:, :, k] = (gp - gm) / (2 * eps)
+    prior = np.flatnonzero(roll_rows[frames].any(axis=0))
+    keep = np.setdiff1d(np.arange(n), (3 * prior[:, None] + np.arange(3)).ravel())
+    scale = np.abs(fd).max()
+    err_newton = np.abs(newton - fd)[:, keep][:, :, keep].max() / scale
+    err_gauss = np.abs(gauss - fd)[:, keep][:, :, keep].max() / scale
+    assert err_newton < 1e-8 < 1e-4 < err_gauss, (err_newton, err_gauss)
+    _, h_ref, g_ref = _gauss_newton(prob, q, prob.meas[frames], prob.weight[frames],
+                                    per_frame.ref_com[frames] if cm_reference else None, mat,
+                                    roll_rows[frames], roll_w[frames], 1, 0.0, newton=False,
+                                    assemble_only=True, second_order=True)
+    if not cm_reference:  # eliminate the root translation (the last block), as the kernel does
+        sol = np.linalg.solve(h_ref[:, n:, n:], np.swapaxes(h_ref[:, :n, n:], 1, 2))
+        h_ref = h_ref[:, :n, :n] - h_ref[:, :n, n:] @ sol
+    assert np.abs(h_ref - newton).max() < 1e-9 * np.abs(newton).max()
+
+
+def test_presmoothed_start_solves_each_segments_scalar_smoother():
+    """The start: each segment's path φ smoothed on its own, (diag(h) + λ D2ᵀD2) φ̂ = diag(h) φ,
+    against a dense solve; a segment in ``never`` and one observed in a single frame stay."""
+    from mocap_fit.fit.smooth import presmooth
+
+    rng = np.random.default_rng(5)
+    n_f, n_s = 40, 4
+    rv = np.cumsum(rng.normal(scale=0.05, size=(n_f, n_s, 3)), axis=0)
+    q = Rotation.from_rotvec(rv.reshape(-1, 3)).as_quat().reshape(n_f, n_s, 4)
+    phi = np.concatenate([np.zeros((1, n_s, 3)), np.cumsum(increments(q), axis=0)])
+    h = rng.uniform(0.5, 2.0, (n_f, n_s))
+    h[10:20, 1] = 0.0  # a gap: the prior carries the segment
+    h[:, 3] = 0.0
+    h[5, 3] = 1.0  # observed in one frame only
+    lam = np.array([3.0, 30.0, 1.0, 1.0])
+    out = presmooth(q, phi, h, lam, never=np.array([2]))
+    d2 = np.diff(np.eye(n_f), 2, axis=0)
+    for s in range(n_s):
+        moved = Rotation.from_quat(out[:, s]) * Rotation.from_quat(q[:, s]).inv()
+        if s >= 2:
+            assert np.allclose(moved.magnitude(), 0.0, atol=1e-15)
+            continue
+        a = np.diag(h[:, s]) + lam[s] * d2.T @ d2
+        a += 1e-12 * np.mean(np.diag(a)) * np.eye(n_f)
+        want = np.linalg.solve(a, h[:, s, None] * phi[:, s]) - phi[:, s]
+        assert np.allclose(moved.as_rotvec(), want, atol=1e-12)
+
+
+def test_a_smoother_that_does_not_converge_says_so(monkeypatch):
+    """Stopped by its iteration limit, the smoother reports it: converged False in the result
+    and in summary.json's smoothing, and a warning with the last step."""
+    import functools
+
+    import mocap_fit.fit.smooth as smooth
+
+    monkeypatch.setattr(smooth, "smooth_stage1",
+                        functools.partial(smooth.smooth_stage1, max_iter=1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(SAMPLE / "flight.c3d", model=SAMPLE / "flight_model.json",
+                        smooth="auto")
+    assert res.smoothing["iterations"] == 1 and res.smoothing["converged"] is False
+    assert res.summary()["smoothing"]["converged"] is False
+    said = [w for w in res.warnings if w.startswith("smoother stopped after 1 iterations")]
+    assert said and "last step" in said[0]
+
+
+@pytest.mark.skipif(jit.backend("numba") != "numba", reason="numba not importable")
+def test_inverse_block_traces_kernel_equals_numpy():
+    """The information's block traces of the inverse: compiled (from the Cholesky factor)
+    against np.linalg.inv, on random positive definite 3S x 3S matrices."""
+    from mocap_fit.fit.smooth import marginal_information
+
+    rng = np.random.default_rng(11)
+    a = rng.normal(size=(20, 15, 15))
+    h = a @ np.swapaxes(a, 1, 2) + 0.1 * np.eye(15)
+    want = np.einsum("fii->fi", np.linalg.inv(h)).reshape(20, 5, 3).sum(axis=-1)
+    got = jit.kernels().inverse_block_traces(h)
+    assert np.allclose(got, want, rtol=1e-11, atol=0)
+    assert np.allclose(marginal_information(h, compiled=True), marginal_information(h),
+                       rtol=1e-11, atol=0)
+    bad = h.copy()
+    bad[3] = -np.eye(15)
+    assert np.isinf(jit.kernels().inverse_block_traces(bad)[3]).all()

@@ -433,11 +433,12 @@ def follow_motion(q: np.ndarray, cost: np.ndarray, solve) -> tuple[np.ndarray, i
 
 def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max_iter, tol,
                   newton: bool = True, frozen: np.ndarray | None = None,
-                  assemble_only: bool = False):
+                  assemble_only: bool = False, second_order: bool = False):
     """Exact stage 1 by Gauss-Newton on frames (the numpy reference; see the module docstring):
     q, the largest iteration count, the final cost per frame. With ``assemble_only``: the cost
     (F,), the Gauss-Newton matrix (F, n, n) (n = 3S with the CM reference, 3S + 3 with the root
-    translation free, last) and gradient (F, n) at q, without iterating."""
+    translation free, last) and gradient (F, n) at q, without iterating; with ``second_order``
+    that matrix has Newton's second-order terms, as stage 1's from its third iteration."""
     n_s = prob.n_segments
     n_j = len(prob.parent)
     free_t = ref is None
@@ -505,7 +506,7 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max
         h[:, :, :n_s * 3] += t2
         h[:, :n_s * 3, :] += np.swapaxes(t2, 1, 2)
         blocks = vk
-        if newton and its > 2:
+        if (newton and its > 2) or second_order:
             # second-order terms (full Newton near the solution): for a vector c = R x under
             # R <- exp([δ]×) R, ρ·∂²c/∂δ² = ½(c ρᵀ + ρ cᵀ) − (ρ·c) I. Not where a segment's roll
             # rests on the weak roll pair (it would lose definiteness there).

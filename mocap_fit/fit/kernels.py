@@ -780,6 +780,7 @@ def warm_up() -> None:
     amat = np.array([[0.0], [1.0]])
     segment_wahba(body, meas, wgt, 1e-6)
     takahashi_diagonal(np.ones(3), np.zeros(3), np.zeros(3))
+    inverse_block_traces(np.eye(6)[None])
     jac = np.zeros((1, 2, 3, 3))
     _, *factor = penta_factor(np.eye(6)[None].repeat(3, 0), jac, jac, jac, np.ones(2),
                               np.zeros(2, np.bool_), 1e-6, np.empty((3, 6, 6)),
@@ -802,7 +803,7 @@ def warm_up() -> None:
                          parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
                          lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
                          np.zeros((1, 2, 3)), np.zeros((1, 2)), lay["pos"],
-                         np.zeros(1, np.int64), 2, np.empty((1, 6, 6)))
+                         np.zeros(1, np.int64), 2, np.empty((1, 6, 6)), np.zeros(1, np.int64))
         gauss_newton(q0, meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)), free_t, amat,
                      parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
                      lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
@@ -1250,11 +1251,12 @@ def determination(R, r, body, wgt, member, pivot_joint, parent, lpar):
 @njit(cache=True)
 def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpar, lchd,
                      jorder, root, pj, path_seg, path_len, mu, roll_ref, roll_rows, roll_w,
-                     prior_w, pos, rows, with_eq, hred):
+                     prior_w, pos, rows, with_eq, hred, hrow):
     """Per frame ``rows[i]`` at orientations q[i]: the marker (and roll-prior) cost and the
     CMs (F, S, 3), and stage 1's Gauss-Newton gradient (``with_eq`` ≥ 1) and matrix
-    (``with_eq`` = 2, written to hred (F, n, n), which the caller allocates once) reduced to the
-    3S orientation increments, in segment order (n = 3S): under the CM reference through the
+    (``with_eq`` = 2; with stage 1's second-order Newton terms for ``with_eq`` = 3; written to
+    hred[hrow[i]], hred allocated once by the caller, for every frame of the trial) reduced to
+    the 3S orientation increments, in segment order (n = 3S): under the CM reference through the
     constraint's null space Z = [I; −M], with the root free by eliminating its translation."""
     n_f, n_s = q.shape[0], q.shape[1]
     n_j = parent.shape[0]
@@ -1268,6 +1270,7 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
     mt = np.zeros((n_s, 3, 3))  # Z's lower blocks: −M_s for the CM reference, −H_tt⁻¹ H_ts free
     htt_inv = np.zeros((3, 3))
     wq = np.zeros((n_s, 3, 3))
+    it_eq = 3 if with_eq >= 3 else 1  # _assemble adds the Newton terms from iteration 3
     for i in range(n_f):
         f = rows[i]
         cost[i] = _evaluate(q[i], meas[f], wgt[f], body, nmk, ref[f], free_t, parent, child, lpar,
@@ -1278,9 +1281,9 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
                 r_out[i, s, a] = r[s, a]
         if with_eq == 0:
             continue
-        _assemble(f, 1, False, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj, path_seg,
-                  path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt, cmat, cxr,
-                  cvec, evec, cs, vv, blk, rho, ey, js, with_eq < 2)
+        _assemble(f, it_eq, with_eq >= 3, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj,
+                  path_seg, path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt,
+                  cmat, cxr, cvec, evec, cs, vv, blk, rho, ey, js, with_eq < 2)
         pt = pos[n_s]
         if free_t:
             if h[pt, pt, 0, 0] + h[pt, pt, 1, 1] + h[pt, pt, 2, 2] > 0.0:
@@ -1306,6 +1309,7 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
                 gred[i, 3 * s + a] = v
         if with_eq < 2:
             continue
+        hi = hrow[i]
         # reduced blocks (s, s2): h_ss2 + h_st T_s2 + T_sᵀ (h_ts2 + h_tt T_s2), T = mt
         for s2 in range(n_s):
             p2 = pos[s2]
@@ -1324,8 +1328,8 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
                              + h[ps, pt, a, 1] * mt[s2, 1, b] + h[ps, pt, a, 2] * mt[s2, 2, b]
                              + mt[s, 0, a] * wq[s2, 0, b] + mt[s, 1, a] * wq[s2, 1, b]
                              + mt[s, 2, a] * wq[s2, 2, b])
-                        hred[i, 3 * s + a, 3 * s2 + b] = v
-                        hred[i, 3 * s2 + b, 3 * s + a] = v
+                        hred[hi, 3 * s + a, 3 * s2 + b] = v
+                        hred[hi, 3 * s2 + b, 3 * s + a] = v
     return cost, hred, gred, r_out
 
 
@@ -1420,7 +1424,8 @@ def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, mtr, pp):
 
     H_{t+1,t} and H_{t+2,t} come from the roughness term alone, one 3 x 3 block per segment, so Q
     is kept for three frames only. The factor is written to mtr = Mᵀ and pp = P, (F, n, n)
-    each (a caller factoring repeatedly reuses them). Returns (ok, Mᵀ, P, H_{t+2,t} blocks
+    each (a caller factoring repeatedly reuses them); mtr may be hred itself, whose frame t is
+    read before Mᵀ_t is written (hred is then spent). Returns (ok, Mᵀ, P, H_{t+2,t} blocks
     (F, S, 3, 3)); ok is False if H is not positive definite."""
     n_f, n = hred.shape[0], hred.shape[1]
     n_s = n // 3
@@ -1626,11 +1631,30 @@ def takahashi_diagonal(diag_u, u1, u2):
     return s00
 
 
+@njit(cache=True)
+def inverse_block_traces(h):
+    """(F, S) the trace of each 3 x 3 diagonal block of h[f]⁻¹ for h (F, 3S, 3S) symmetric
+    positive definite, from its Cholesky factor: (H⁻¹)_kk = Σ_i (L⁻¹)_ik² (the numpy form:
+    the block traces of np.linalg.inv(h)); inf where h[f] is not positive definite."""
+    n_f, n = h.shape[0], h.shape[1]
+    out = np.zeros((n_f, n // 3))
+    lo = np.empty((n, n))
+    inv = np.empty((n, n))
+    for f in range(n_f):
+        if not _chol_inverse(h[f], lo, inv):
+            out[f] = np.inf
+            continue
+        for i in range(n):
+            for k in range(i + 1):
+                out[f, k // 3] += inv[i, k] * inv[i, k]
+    return out
+
+
 # The entry points run with SIGTERM and SIGINT deferred (mocap_fit.jit.signals_deferred): a Python
 # signal handler must not run inside numba's own C code. (No kernel calls another entry point.)
 ENTRY_POINTS = ("gauss_newton", "q_method", "segment_wahba", "stage2_exact", "determination",
                 "normal_equations", "penta_factor", "penta_solve", "takahashi_diagonal",
-                "left_rotate", "roughness")
+                "left_rotate", "roughness", "inverse_block_traces")
 for _name in ENTRY_POINTS:
     globals()[_name] = deferring_signals(globals()[_name])
 del _name

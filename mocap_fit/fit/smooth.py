@@ -12,8 +12,9 @@ the marker residuals (and the stage-1 roll prior) plus a roughness penalty on th
 differences of each orientation in the tangent space: the MAP estimate under a random-
 acceleration prior, the family of Rauch-Tung-Striebel smoothers and of Reinsch/Whittaker splines.
 
-Solution. Gauss-Newton with lab-frame increments R_i(t) <- exp([δ_i(t)]×) R_i(t) over all frames
-at once. A frame's marker block is stage 1's normal matrix reduced to the 3S orientation
+Solution. Newton steps with lab-frame increments R_i(t) <- exp([δ_i(t)]×) R_i(t) over all frames
+at once (Gauss-Newton for the roughness term). A frame's marker block is stage 1's normal
+matrix, with its second-order terms (below), reduced to the 3S orientation
 increments: under the CM reference through the null space of the constraint, with the root free
 by eliminating its translation. The roughness term couples a segment's increments at t − 1, t and
 t + 1 through the exact Jacobians of the logarithm:
@@ -24,9 +25,24 @@ The normal equations are therefore block-pentadiagonal over frames (a bandwidth 
 and the blocks between frames are the roughness term's alone, one 3 x 3 block per segment. They
 are solved in O(frames) by a block Cholesky factorisation, frame by frame with BLAS products on
 the 3S x 3S blocks (:func:`mocap_fit.fit.kernels.penta_factor`; its reference is LAPACK's banded
-Cholesky, through scipy), with Levenberg-Marquardt damping. The per-frame solution of stage 1 is
-the starting point; the matrix is factored there and after the first step, and the later steps
-reuse that factor (chord steps: the gradient is exact, so the solution is the same).
+Cholesky, through scipy), with Levenberg-Marquardt damping. A frame's block carries stage 1's
+second-order Newton terms (the residuals times the curvature of the rotated markers, left out
+where a segment's roll rests on the roll prior), as stage 1 does from its third iteration: on
+real trials, whose markers do not sit on rigid segments, Gauss-Newton alone converged only
+linearly (on the pyCGM walk 30 iterations without converging; with the Newton terms 5).
+
+The start. Stage 1's per-frame solution is noisy, and where a segment has few markers the
+smoother moves it by several degrees. It is first smoothed segment by segment: each segment's
+path φ_i(t) = Σ_{t' < t} a_i(t') solves the scalar problem
+
+    (diag(h_i) + λ_i D2ᵀD2) φ̂_i = diag(h_i) φ_i,   R_i(t) <- exp([φ̂_i(t) − φ_i(t)]×) R_i(t)
+
+with h_i(t) the trace / 3 of segment i's diagonal block of frame t's reduced normal matrix: one
+Gauss-Newton step of the whole problem with the coupling between segments dropped (the marker
+gradient is zero at the per-frame solution). The matrix is factored once at that start, and the
+later steps reuse the factor (chord steps: the gradient is exact, so the solution is the same);
+it is factored again, at the current point, only if a chord step fails or the steps shrink by
+less than half.
 
 The cut-off F. For one scalar series observed with information h, the penalty λ gives the
 zero-phase gain
@@ -81,6 +97,7 @@ from mocap_fit.geometry.quaternion import (
 )
 
 CUTOFF_GRID_HZ = np.geomspace(0.5, 60.0, 48)  # the cut-offs ``auto`` chooses among
+GAUSS_NEWTON, NEWTON = 2, 3  # the marker pass's levels of normal matrix (smooth_stage1.markers)
 
 
 @dataclass
@@ -94,6 +111,8 @@ class SmoothResult:
     iterations: int
     orientation_sd: np.ndarray  # (F, S) posterior SD of the orientation (marginal), rad
     cost: float
+    converged: bool = True  # False: stopped at max_iter, or where no step lowered the cost
+    last_step: float = 0.0  # the largest increment of the last step, rad
 
 
 def penalty_for_cutoff(cutoff_hz, rate: float, information=1.0):
@@ -174,9 +193,10 @@ def _factor(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float,
             compiled: bool, work: dict | None = None):
     """A solver of the smoother's damped normal equations H x = b (b, x: (F, n)), or None if H
     is not positive definite: the compiled block Cholesky
-    (:func:`mocap_fit.fit.kernels.penta_factor`, its factor in the arrays kept in ``work`` from
-    one call to the next, so that a long trial's memory is allocated once) or, as its
-    reference, LAPACK's banded Cholesky of :func:`_banded_normal`."""
+    (:func:`mocap_fit.fit.kernels.penta_factor`, which writes its diagonal blocks over hred, so
+    that hred is spent, and the others to an array kept in ``work`` from one call to the next:
+    a long trial's memory is allocated once) or, as its reference, LAPACK's banded Cholesky of
+    :func:`_banded_normal`."""
     n_f, n, _ = hred.shape
     if compiled:
         kernels = jit.kernels()
@@ -185,10 +205,11 @@ def _factor(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float,
         mask[never] = True
         work = {} if work is None else work
         if "factor" not in work:
-            work["factor"] = (np.empty((n_f, n, n)), np.empty((n_f, n, n)))
-        ok, *blocks = kernels.penta_factor(ca(hred), *(ca(j) for j in jac),
-                                           ca(lam, dtype=float), mask, float(mu_lm),
-                                           *work["factor"])
+            work["factor"] = np.empty((n_f, n, n))
+        if not (hred.flags.c_contiguous and hred.dtype == np.float64):
+            hred = ca(hred, dtype=float)
+        ok, *blocks = kernels.penta_factor(hred, *(ca(j) for j in jac), ca(lam, dtype=float),
+                                           mask, float(mu_lm), hred, work["factor"])
         if not ok:
             return None
         return lambda b: kernels.penta_solve(*blocks, ca(b, dtype=float))
@@ -232,6 +253,52 @@ def _banded_normal(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: 
     return ab
 
 
+def _scalar_bands(h: np.ndarray, lam: float) -> np.ndarray:
+    """diag(h) + λ D2ᵀD2 (D2 the (n − 2, n) second-difference matrix, n ≥ 3) in LAPACK's upper
+    banded storage (3, n), with 1e-12 of its mean diagonal added, for one scalar smoother."""
+    n = len(h)
+    dd = np.full(n, 6.0)
+    dd[[0, -1]] = 1.0
+    if n > 3:
+        dd[[1, -2]] = 5.0
+    else:
+        dd[1] = 4.0
+    o1 = np.full(n - 1, -4.0)
+    o1[[0, -1]] = -2.0
+    ab = np.zeros((3, n))
+    ab[2] = h + lam * dd
+    ab[2] += 1e-12 * ab[2].mean()
+    ab[1, 1:] = lam * o1
+    ab[0, 2:] = lam
+    return ab
+
+
+def presmooth(q: np.ndarray, phi: np.ndarray, h: np.ndarray, lam: np.ndarray,
+              never: np.ndarray) -> np.ndarray:
+    """The smoother's start (see the module docstring): q (F, S, 4) with each segment's path
+    phi (F, S, 3) (the cumulated lab-frame increments, rad) smoothed on its own,
+    (diag(h_i) + λ_i D2ᵀD2) φ̂_i = diag(h_i) φ_i with h (F, S) the segment's information per
+    frame (m²) and λ (S,) its penalty, and R_i(t) <- exp([φ̂_i(t) − φ_i(t)]×) R_i(t). The
+    segments ``never``, and any observed in fewer than two frames, are left as they are."""
+    from scipy.linalg import LinAlgError, solveh_banded
+
+    n_f, n_s = q.shape[:2]
+    delta = np.zeros((n_f, n_s, 3))
+    if n_f < 3:
+        return q
+    for s in np.setdiff1d(np.arange(n_s), never):
+        hs = np.maximum(h[:, s], 0.0)
+        if (hs > 0).sum() < 2:
+            continue
+        try:
+            sol = solveh_banded(_scalar_bands(hs, lam[s]), hs[:, None] * phi[:, s],
+                                check_finite=False)
+        except LinAlgError:
+            continue
+        delta[:, s] = sol - phi[:, s]
+    return canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
+
+
 def _penta_inverse_diagonal(h: np.ndarray, lam: float, compiled: bool = False) -> np.ndarray:
     """diag((diag(h) + λ D2ᵀD2)⁻¹) (F,) of one scalar smoother: the posterior variance per unit
     noise variance, by a banded Cholesky and the inverse's recurrence (Takahashi), which runs
@@ -242,23 +309,8 @@ def _penta_inverse_diagonal(h: np.ndarray, lam: float, compiled: bool = False) -
     n = len(h)
     if n < 3:
         return 1.0 / np.maximum(h, 1e-300)
-    # the three diagonals of λ D2ᵀD2 + diag(h), D2 the (n − 2, n) second-difference matrix
-    dd = np.full(n, 6.0)
-    dd[[0, -1]] = 1.0
-    if n > 3:
-        dd[[1, -2]] = 5.0
-    else:
-        dd[1] = 4.0
-    o1 = np.full(n - 1, -4.0)
-    o1[[0, -1]] = -2.0
-    main = h + lam * dd
-    off1 = lam * o1
-    off2 = lam * np.ones(n - 2)
-    ab = np.zeros((3, n))
-    ab[2] = main
-    ab[1, 1:] = off1
-    ab[0, 2:] = off2
-    c = cholesky_banded(ab + np.array([[0.0], [0.0], [1e-12 * main.mean()]]))  # upper: A = UᵀU
+    ab = _scalar_bands(h, lam)
+    c = cholesky_banded(ab)  # upper: A = UᵀU
     diag_u = c[2]
     u1 = np.concatenate([c[1, 1:], [0.0]])  # U[i, i + 1]
     u2 = np.concatenate([c[0, 2:], [0.0, 0.0]])  # U[i, i + 2]
@@ -282,11 +334,13 @@ def _penta_inverse_diagonal(h: np.ndarray, lam: float, compiled: bool = False) -
     return s00
 
 
-def marginal_information(hm: np.ndarray) -> np.ndarray:
+def marginal_information(hm: np.ndarray, compiled: bool = False) -> np.ndarray:
     """(S,) each segment's orientation information in the per-frame fit, m²: 3 / trace of its
     3 x 3 block of the inverse of the frame's reduced normal matrix (the information of that
     segment's per-frame estimate once the others are free), the median over frames (over 500
-    of them, evenly spread, in a longer trial)."""
+    of them, evenly spread, in a longer trial). The block traces come from the compiled
+    :func:`mocap_fit.fit.kernels.inverse_block_traces` or, as its reference, from
+    ``np.linalg.inv``."""
     step = max(1, hm.shape[0] // 500)  # the median of 500 frames spread over the trial
     hm = hm[::step]
     n = hm.shape[1]
@@ -298,8 +352,10 @@ def marginal_information(hm: np.ndarray) -> np.ndarray:
     hm, scale = hm[seen], scale[seen]
     n_f = hm.shape[0]
     reg = hm + 1e-9 * scale * np.eye(n)
-    cov = np.linalg.inv(reg)
-    tr = np.einsum("fii->fi", cov).reshape(n_f, n_s, 3).sum(axis=-1)
+    if compiled:
+        tr = jit.kernels().inverse_block_traces(np.ascontiguousarray(reg))
+    else:
+        tr = np.einsum("fii->fi", np.linalg.inv(reg)).reshape(n_f, n_s, 3).sum(axis=-1)
     info = np.median(3.0 / np.where(tr > 0, tr, np.inf), axis=0)
     good = info[info > 0]
     return np.where(info > 0, info, good.max() if good.size else 1.0)
@@ -419,7 +475,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
 
     def markers(q: np.ndarray, level: int):
         """Marker cost (F,), and the reduced gradient (F, n) (level ≥ 1) and normal matrix
-        (F, n, n) (level 2); with the compiled kernel also the CMs (F, S, 3), else None."""
+        (F, n, n): Gauss-Newton's (level 2, GAUSS_NEWTON) or Newton's (level 3, NEWTON); with
+        the compiled kernel also the CMs (F, S, 3), else None."""
         cost = np.zeros(n_f)
         hm = None
         if level >= 2:  # one array for every pass: a long trial's memory is allocated once
@@ -434,24 +491,24 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                 continue
             if compiled:
                 whole = rows.size == n_f  # one kind of frame: the kernel's arrays are the result
-                hk = (hm if whole else np.empty((rows.size, n, n))) if level >= 2 else empty
-                c, h, gg, rr = kernels.normal_equations(
+                rows = rows.astype(np.int64)
+                c, _, gg, rr = kernels.normal_equations(
                     ca(q if whole else q[rows], dtype=float), *data, not with_p,
-                    ca(a_tilde if with_p else amat), *tree, rows.astype(np.int64), level, hk)
+                    ca(a_tilde if with_p else amat), *tree, rows, level,
+                    hm if level >= 2 else empty, rows)  # the blocks go to hm's frames
                 if whole:
                     return c, hm, gg if level >= 1 else None, rr
                 cost[rows], r[rows] = c, rr
                 if level >= 1:
                     g[rows] = gg
-                if level >= 2:
-                    hm[rows] = h
                 continue
             for start in range(0, len(rows), 512):
                 sl = rows[start:start + 512]
                 c, h, gg = _gauss_newton(prob, q[sl], prob.meas[sl], prob.weight[sl],
                                          ref[sl] if with_p else None,
                                          a_tilde if with_p else amat, roll_rows[sl], roll_w[sl],
-                                         1, 0.0, newton=False, assemble_only=True)
+                                         1, 0.0, newton=False, assemble_only=True,
+                                         second_order=level >= NEWTON)
                 cost[sl] = c
                 if level == 0:
                     continue
@@ -467,15 +524,12 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         return cost, hm, g, r
 
     q = canonical_sign(quat_normalize(q0.copy()))
-    cost_m, hm, g_m, _ = markers(q, 2)
+    cost_m, hm, g_m, _ = markers(q, GAUSS_NEWTON)
     diag_blocks = np.einsum("fii->fi", hm).reshape(n_f, n_s, 3).copy()  # hm is reused
-    info = marginal_information(hm)
-    if cutoff == "auto":
-        a0 = kernels.roughness(ca(q), np.zeros(n_s))[0] if compiled else increments(q)
-        cum = np.concatenate([np.zeros((1, n_s, 3)), np.cumsum(a0, axis=0)])
-        cut = gcv_cutoff(cum, rate)
-    else:
-        cut = np.full(n_s, float(cutoff))
+    info = marginal_information(hm, compiled)
+    a0 = kernels.roughness(ca(q), np.zeros(n_s))[0] if compiled else increments(q)
+    phi = np.concatenate([np.zeros((1, n_s, 3)), np.cumsum(a0, axis=0)])  # each segment's path
+    cut = gcv_cutoff(phi, rate) if cutoff == "auto" else np.full(n_s, float(cutoff))
     lam = penalty_for_cutoff(cut, rate, info)
 
     def prior(q: np.ndarray):
@@ -490,16 +544,25 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             return kernels.left_rotate(ca(q), ca(delta))
         return canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
 
-    a, e, cost_p, jac, g_p = prior(q)
+    a, _, cost_p, jac, g_p = prior(q)
     total = float(cost_m.sum()) + cost_p
+    # the start: the per-frame solution smoothed segment by segment, kept if it lowers the cost
+    q_start = presmooth(q, phi, diag_blocks.sum(axis=-1) / 3.0, lam, never)
+    cm_s, hm_s, gm_s, _ = markers(q_start, NEWTON)
+    a_s, _, cp_s, jac_s, gp_s = prior(q_start)
+    if float(cm_s.sum()) + cp_s < total:
+        q, cost_m, hm, g_m = q_start, cm_s, hm_s, gm_s
+        a, cost_p, jac, g_p = a_s, cp_s, jac_s, gp_s
+        total = float(cost_m.sum()) + cost_p
+    else:  # rare: the per-frame solution itself, with its Newton matrix
+        hm = None
     r = None
     mu_lm = 1e-6
     its = 0
-    # the matrix is factored at the start and after the first step (which moves the per-frame
-    # solution by up to a few degrees); the later steps are chord steps with that factor (the
+    # the matrix is factored at the start; the later steps are chord steps with that factor (the
     # gradient is exact, so the fixed point is the same). It is factored again at the current
     # point if a chord step fails or the steps shrink by less than half
-    factor, last_size = None, np.inf
+    factor, last_size, converged, size = None, np.inf, False, np.inf
     for its in range(1, max_iter + 1):  # noqa: B007
         g = g_m + g_p.reshape(n_f, n)
         if never.size:
@@ -508,12 +571,14 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         while True:
             if factor is None:
                 if hm is None:
-                    _, hm, _, _ = markers(q, 2)
+                    _, hm, _, _ = markers(q, NEWTON)
                 if never.size:
                     hm[:, fixed_cols, :] = 0.0
                     hm[:, :, fixed_cols] = 0.0
                     hm[:, fixed_cols, fixed_cols] = 1.0
                 factor = _factor(hm, jac, lam, never, mu_lm, compiled, work)
+                if compiled:  # the compiled factor is written over the marker blocks
+                    hm = None
                 if factor is None:
                     mu_lm *= 10.0
                     if mu_lm > 1e8:
@@ -524,7 +589,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             delta = factor(-g).reshape(n_f, n_s, 3)
             q_new = rotate(q, delta)
             cm_new, _, gm_new, r_new = markers(q_new, 1)
-            a_new, e_new, cp_new, jac_new, gp_new = prior(q_new)
+            a_new, _, cp_new, jac_new, gp_new = prior(q_new)
             new_total = float(cm_new.sum()) + cp_new
             if new_total <= total * (1 + 1e-12) + 1e-30:
                 break
@@ -532,20 +597,21 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             if not fresh:  # a chord step failed: factor the matrix at the current point
                 continue
             mu_lm *= 10.0
-            if mu_lm > 1e8:
-                delta = np.zeros_like(delta)
-                q_new, a_new, e_new, jac_new, gp_new, new_total = q, a, e, jac, g_p, total
-                cm_new, gm_new, r_new = cost_m, g_m, r
+            if mu_lm > 1e8:  # no step lowers the cost: stop here, not converged
+                delta = None
                 break
-        q, a, e, jac, g_p, total = q_new, a_new, e_new, jac_new, gp_new, new_total
+        if delta is None:
+            break
+        q, a, jac, g_p, total = q_new, a_new, jac_new, gp_new, new_total
         cost_m, g_m, r = cm_new, gm_new, r_new
         hm = None  # the marker blocks of the new point are assembled only if it is factored
         size = np.abs(delta).max()
         if size <= tol:
+            converged = True
             break
-        shrink = size / last_size if np.isfinite(last_size) else 1.0
+        shrink = size / last_size if np.isfinite(last_size) else 0.0
         last_size = size
-        if its < 2 or shrink > 0.5:  # the first step, or the steps stall: a Newton step again
+        if shrink > 0.5:  # the chord steps stall: a Newton step again
             factor = None
             mu_lm = max(mu_lm / 10.0, 1e-9)
     if r is None:
@@ -569,4 +635,4 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     for s in range(n_s):
         sd[:, s] = np.sqrt(sigma2 * _penta_inverse_diagonal(h_frames[:, s], lam[s], compiled))
     return SmoothResult(q=q, r=r, w=w, v=v, cutoff_hz=cut, penalty=lam, iterations=its,
-                        orientation_sd=sd, cost=total)
+                        orientation_sd=sd, cost=total, converged=converged, last_step=size)
