@@ -136,16 +136,22 @@ def test_gravity_option_fits_a_981_flight_exactly(tmp_path):
     assert errs[None] > 10 * errs[9.81]
 
 
-@pytest.mark.parametrize("name", list(WALKS))
-def test_smoother_converges_on_the_walks(name):
-    """The smoother's Newton blocks: on the pyCGM walk Gauss-Newton blocks took 30 iterations
-    (28 factorisations) and stopped unconverged; with the Newton terms both walks converge, in
-    4-5 iterations and one factorisation, with no warning."""
+@pytest.mark.parametrize("name", [*WALKS, "tennis"])
+def test_smoother_converges_on_real_trials(name):
+    """The smoother's Hessian blocks: with Gauss-Newton blocks it stopped unconverged at its
+    limit of 30 iterations on the pyCGM walk (28 factorisations) and on the tennis serve (55);
+    now the walks converge in 4 iterations and the serve in 9, each with one factorisation
+    and no warning."""
     require_shared()
-    trial, static = WALKS[name]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = fit_trial(C3D_DIR / trial, static=C3D_DIR / static, sex="male", smooth="auto")
+        if name == "tennis":
+            res = fit_trial(C3D_DIR / "kineticstoolkit/kinematics_tennis_serve.c3d", mass=75.0,
+                            height=1.8, sex="male", subject=TENNIS_SUBJECT, smooth="auto")
+        else:
+            trial, static = WALKS[name]
+            res = fit_trial(C3D_DIR / trial, static=C3D_DIR / static, sex="male",
+                            smooth="auto")
     assert res.smoothing["converged"]
-    assert res.smoothing["iterations"] <= 8, res.smoothing["iterations"]
+    assert res.smoothing["iterations"] <= 12, res.smoothing["iterations"]
     assert not [w for w in res.warnings if "smoother" in w]

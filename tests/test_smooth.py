@@ -403,8 +403,8 @@ def test_newton_blocks_are_the_hessian(flight, cm_reference):
     """The smoother's Newton blocks (marker pass level 3) are the Hessian of the marker cost:
     at the per-frame solution they equal central differences of the gradient to 1e-8 of the
     largest entry (Gauss-Newton's blocks are off by 8e-4 there), with the CM reference and with
-    the root free; stage 1 leaves the Newton terms out for a segment whose roll rests on the
-    roll prior, so those rows are not compared. The numpy reference's matrix is the kernel's."""
+    the root free, in every segment: also the hands, whose roll rests on the roll prior (stage
+    1's own Newton steps leave their terms out). The numpy reference's matrix is the kernel's."""
     from mocap_fit.fit.exact1 import _gauss_newton, kernel_arrays, rotvec_quat, stage1_setup
     from mocap_fit.fit.smooth import GAUSS_NEWTON, NEWTON
     from mocap_fit.geometry.quaternion import canonical_sign, quat_mul, quat_normalize
@@ -445,11 +445,10 @@ def test_newton_blocks_are_the_hessian(flight, cm_reference):
         gp = blocks(canonical_sign(quat_normalize(quat_mul(rotvec_quat(d), q))), 1)[1]
         gm = blocks(canonical_sign(quat_normalize(quat_mul(rotvec_quat(-d), q))), 1)[1]
         fd[:, :, k] = (gp - gm) / (2 * eps)
-    prior = np.flatnonzero(roll_rows[frames].any(axis=0))
-    keep = np.setdiff1d(np.arange(n), (3 * prior[:, None] + np.arange(3)).ravel())
+    assert roll_rows[frames].any()  # the hands' rolls rest on the roll prior here
     scale = np.abs(fd).max()
-    err_newton = np.abs(newton - fd)[:, keep][:, :, keep].max() / scale
-    err_gauss = np.abs(gauss - fd)[:, keep][:, :, keep].max() / scale
+    err_newton = np.abs(newton - fd).max() / scale
+    err_gauss = np.abs(gauss - fd).max() / scale
     assert err_newton < 1e-8 < 1e-4 < err_gauss, (err_newton, err_gauss)
     _, h_ref, g_ref = _gauss_newton(prob, q, prob.meas[frames], prob.weight[frames],
                                     per_frame.ref_com[frames] if cm_reference else None, mat,

@@ -438,7 +438,8 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max
     q, the largest iteration count, the final cost per frame. With ``assemble_only``: the cost
     (F,), the Gauss-Newton matrix (F, n, n) (n = 3S with the CM reference, 3S + 3 with the root
     translation free, last) and gradient (F, n) at q, without iterating; with ``second_order``
-    that matrix has Newton's second-order terms, as stage 1's from its third iteration."""
+    that matrix is the Hessian: Newton's second-order terms in every segment, also where the
+    roll prior holds a segment's roll (stage 1's own Newton steps leave those out)."""
     n_s = prob.n_segments
     n_j = len(prob.parent)
     free_t = ref is None
@@ -510,7 +511,8 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max
             # second-order terms (full Newton near the solution): for a vector c = R x under
             # R <- exp([δ]×) R, ρ·∂²c/∂δ² = ½(c ρᵀ + ρ cᵀ) − (ρ·c) I. Not where a segment's roll
             # rests on the weak roll pair (it would lose definiteness there).
-            keep = (~roll_rows[active]).astype(float)[..., None, None]
+            keep = (np.ones(roll_rows[active].shape) if second_order
+                    else (~roll_rows[active]).astype(float))[..., None, None]
             own = 0.5 * (crT + np.swapaxes(crT, -1, -2)) - np.trace(
                 crT, axis1=-2, axis2=-1)[..., None, None] * np.eye(3)
             blocks = blocks + own * keep

@@ -300,11 +300,13 @@ def _constraint_vectors(lp, lc, mu, pj, path_seg, path_len, mvec):
 @njit(cache=True)
 def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj, path_seg,
               path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt, cmat, cxr, cvec,
-              evec, cs, vv, blk, rho, ey, js, grad_only=False):
+              evec, cs, vv, blk, rho, ey, js, grad_only=False, newton_roll=False):
     """Stage 1's Gauss-Newton matrix h (tree blocks, the root translation last) and gradient g
     of frame f from its evaluation (c, res, R, lp, lc), with Newton's second-order terms where
-    ``newton`` and it > 2 (see :func:`gauss_newton`). With ``grad_only`` only g and the blocks
-    of h in the root translation's row and column (which eliminating it needs)."""
+    ``newton`` and it > 2 (see :func:`gauss_newton`): not for a segment whose roll rests on the
+    roll prior, unless ``newton_roll`` (the smoother's full Hessian). With ``grad_only`` only g
+    and the blocks of h in the root translation's row and column (which eliminating it
+    needs)."""
     n_s = nmk.shape[0]
     n_j = parent.shape[0]
     h[:] = 0.0
@@ -412,7 +414,7 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
             g[pt, a] += sr[k, a]
     if newton and it > 2 and not grad_only:
         for k in range(n_s):
-            if not roll_rows[f, k]:
+            if newton_roll or not roll_rows[f, k]:
                 pk = pos[k]
                 trr = crt[k, 0, 0] + crt[k, 1, 1] + crt[k, 2, 2]
                 for a in range(3):
@@ -428,9 +430,9 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
                     for a in range(3):
                         rho[a] += ak * sr[k, a]
             sp, sc = parent[j], child[j]
-            if not roll_rows[f, sp]:
+            if newton_roll or not roll_rows[f, sp]:
                 _sym_outer_add(h[pos[sp], pos[sp]], lp[j], rho, 1.0)
-            if not roll_rows[f, sc]:
+            if newton_roll or not roll_rows[f, sc]:
                 _sym_outer_add(h[pos[sc], pos[sc]], lc[j], rho, -1.0)
     for s in range(n_s):
         rf = roll_ref[s]
@@ -1254,7 +1256,8 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
                      prior_w, pos, rows, with_eq, hred, hrow):
     """Per frame ``rows[i]`` at orientations q[i]: the marker (and roll-prior) cost and the
     CMs (F, S, 3), and stage 1's Gauss-Newton gradient (``with_eq`` ≥ 1) and matrix
-    (``with_eq`` = 2; with stage 1's second-order Newton terms for ``with_eq`` = 3; written to
+    (``with_eq`` = 2; with Newton's second-order terms in every segment, the Hessian, for
+    ``with_eq`` = 3; written to
     hred[hrow[i]], hred allocated once by the caller, for every frame of the trial) reduced to
     the 3S orientation increments, in segment order (n = 3S): under the CM reference through the
     constraint's null space Z = [I; −M], with the root free by eliminating its translation."""
@@ -1283,7 +1286,7 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
             continue
         _assemble(f, it_eq, with_eq >= 3, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj,
                   path_seg, path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt,
-                  cmat, cxr, cvec, evec, cs, vv, blk, rho, ey, js, with_eq < 2)
+                  cmat, cxr, cvec, evec, cs, vv, blk, rho, ey, js, with_eq < 2, with_eq >= 3)
         pt = pos[n_s]
         if free_t:
             if h[pt, pt, 0, 0] + h[pt, pt, 1, 1] + h[pt, pt, 2, 2] > 0.0:

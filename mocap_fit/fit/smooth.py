@@ -25,11 +25,14 @@ The normal equations are therefore block-pentadiagonal over frames (a bandwidth 
 and the blocks between frames are the roughness term's alone, one 3 x 3 block per segment. They
 are solved in O(frames) by a block Cholesky factorisation, frame by frame with BLAS products on
 the 3S x 3S blocks (:func:`mocap_fit.fit.kernels.penta_factor`; its reference is LAPACK's banded
-Cholesky, through scipy), with Levenberg-Marquardt damping. A frame's block carries stage 1's
-second-order Newton terms (the residuals times the curvature of the rotated markers, left out
-where a segment's roll rests on the roll prior), as stage 1 does from its third iteration: on
-real trials, whose markers do not sit on rigid segments, Gauss-Newton alone converged only
-linearly (on the pyCGM walk 30 iterations without converging; with the Newton terms 5).
+Cholesky, through scipy), with Levenberg-Marquardt damping. A frame's block is the Hessian of
+its marker cost: Gauss-Newton's matrix plus stage 1's second-order Newton terms (the residuals
+times the curvature of the rotated markers and of the joint chain), in every segment. Stage 1
+leaves them out where a segment's roll rests on the roll prior, to keep each frame's matrix
+definite; here the roughness term does that, and the damping guards it. On real trials, whose
+markers do not sit on rigid segments, Gauss-Newton alone converged only linearly (on the pyCGM
+walk 30 iterations without converging, on the tennis serve 14 where a hand's roll rests on the
+prior; with the Hessian 4 and 9).
 
 The start. Stage 1's per-frame solution is noisy, and where a segment has few markers the
 smoother moves it by several degrees. It is first smoothed segment by segment: each segment's
