@@ -524,3 +524,29 @@ def test_inverse_block_traces_kernel_equals_numpy():
     bad = h.copy()
     bad[3] = -np.eye(15)
     assert np.isinf(jit.kernels().inverse_block_traces(bad)[3]).all()
+
+
+def test_a_start_that_raises_the_cost_is_not_used(flight, monkeypatch):
+    """If the segment-by-segment start raised the cost, the smoother starts from the per-frame
+    solution instead (with its Newton matrix) and reaches the same minimum."""
+    import mocap_fit.fit.smooth as smooth
+    from mocap_fit.fit.exact1 import rotvec_quat
+    from mocap_fit.geometry.quaternion import quat_mul
+
+    _, per_frame, _ = flight
+    ref = np.where(per_frame.ref_valid[:, None], per_frame.ref_com, np.nan)
+    args = (per_frame.problem, per_frame.after.q, ref, per_frame.ref_valid, 8.0)
+    good = smooth_stage1(*args)
+    turned = []
+
+    def bad_start(q, *rest):
+        turned.append(True)
+        return quat_mul(rotvec_quat(np.full(q.shape[:2] + (3,), 0.3)), q)  # 30° off
+
+    monkeypatch.setattr(smooth, "presmooth", bad_start)
+    res = smooth_stage1(*args)
+    assert turned and res.converged
+    d = 2 * np.linalg.norm(res.q - good.q * np.sign(np.sum(res.q * good.q, -1, keepdims=True)),
+                           axis=-1)
+    assert d.max() < 1e-8
+    assert res.cost == pytest.approx(good.cost, rel=1e-12)
