@@ -475,17 +475,17 @@ def test_presmoothed_start_solves_each_segments_scalar_smoother():
     h[:, 3] = 0.0
     h[5, 3] = 1.0  # observed in one frame only
     lam = np.array([3.0, 30.0, 1.0, 1.0])
-    out = presmooth(q, phi, h, lam, never=np.array([2]))
+    delta = presmooth(phi, h, lam, never=np.array([2]))
     d2 = np.diff(np.eye(n_f), 2, axis=0)
     for s in range(n_s):
-        moved = Rotation.from_quat(out[:, s]) * Rotation.from_quat(q[:, s]).inv()
         if s >= 2:
-            assert np.allclose(moved.magnitude(), 0.0, atol=1e-15)
+            assert not delta[:, s].any()
             continue
         a = np.diag(h[:, s]) + lam[s] * d2.T @ d2
         a += 1e-12 * np.mean(np.diag(a)) * np.eye(n_f)
         want = np.linalg.solve(a, h[:, s, None] * phi[:, s]) - phi[:, s]
-        assert np.allclose(moved.as_rotvec(), want, atol=1e-12)
+        assert np.allclose(delta[:, s], want, atol=1e-12)
+        assert np.abs(want).max() > 1e-3  # the path moves
 
 
 def test_a_smoother_that_does_not_converge_says_so(monkeypatch):
@@ -530,8 +530,6 @@ def test_a_start_that_raises_the_cost_is_not_used(flight, monkeypatch):
     """If the segment-by-segment start raised the cost, the smoother starts from the per-frame
     solution instead (with its Newton matrix) and reaches the same minimum."""
     import mocap_fit.fit.smooth as smooth
-    from mocap_fit.fit.exact1 import rotvec_quat
-    from mocap_fit.geometry.quaternion import quat_mul
 
     _, per_frame, _ = flight
     ref = np.where(per_frame.ref_valid[:, None], per_frame.ref_com, np.nan)
@@ -539,9 +537,9 @@ def test_a_start_that_raises_the_cost_is_not_used(flight, monkeypatch):
     good = smooth_stage1(*args)
     turned = []
 
-    def bad_start(q, *rest):
+    def bad_start(phi, *rest):
         turned.append(True)
-        return quat_mul(rotvec_quat(np.full(q.shape[:2] + (3,), 0.3)), q)  # 30° off
+        return np.full(phi.shape, 0.3)  # 30° off
 
     monkeypatch.setattr(smooth, "presmooth", bad_start)
     res = smooth_stage1(*args)

@@ -276,19 +276,20 @@ def _scalar_bands(h: np.ndarray, lam: float) -> np.ndarray:
     return ab
 
 
-def presmooth(q: np.ndarray, phi: np.ndarray, h: np.ndarray, lam: np.ndarray,
-              never: np.ndarray) -> np.ndarray:
-    """The smoother's start (see the module docstring): q (F, S, 4) with each segment's path
-    phi (F, S, 3) (the cumulated lab-frame increments, rad) smoothed on its own,
-    (diag(h_i) + λ_i D2ᵀD2) φ̂_i = diag(h_i) φ_i with h (F, S) the segment's information per
-    frame (m²) and λ (S,) its penalty, and R_i(t) <- exp([φ̂_i(t) − φ_i(t)]×) R_i(t). The
-    segments ``never``, and any observed in fewer than two frames, are left as they are."""
+def presmooth(phi: np.ndarray, h: np.ndarray, lam: np.ndarray, never: np.ndarray
+              ) -> np.ndarray:
+    """The smoother's start (see the module docstring): the lab-frame increments
+    δ_i(t) = φ̂_i(t) − φ_i(t) (F, S, 3), rad, that smooth each segment's path phi (F, S, 3) (the
+    cumulated lab-frame increments of its orientations) on its own,
+    (diag(h_i) + λ_i D2ᵀD2) φ̂_i = diag(h_i) φ_i, with h (F, S) the segment's information per
+    frame (m²) and λ (S,) its penalty; the start is R_i(t) <- exp([δ_i(t)]×) R_i(t). The
+    segments ``never``, and any observed in fewer than two frames, keep δ = 0."""
     from scipy.linalg import LinAlgError, solveh_banded
 
-    n_f, n_s = q.shape[:2]
+    n_f, n_s = phi.shape[:2]
     delta = np.zeros((n_f, n_s, 3))
     if n_f < 3:
-        return q
+        return delta
     for s in np.setdiff1d(np.arange(n_s), never):
         hs = np.maximum(h[:, s], 0.0)
         if (hs > 0).sum() < 2:
@@ -299,7 +300,7 @@ def presmooth(q: np.ndarray, phi: np.ndarray, h: np.ndarray, lam: np.ndarray,
         except LinAlgError:
             continue
         delta[:, s] = sol - phi[:, s]
-    return canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
+    return delta
 
 
 def _penta_inverse_diagonal(h: np.ndarray, lam: float, compiled: bool = False) -> np.ndarray:
@@ -550,7 +551,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     a, _, cost_p, jac, g_p = prior(q)
     total = float(cost_m.sum()) + cost_p
     # the start: the per-frame solution smoothed segment by segment, kept if it lowers the cost
-    q_start = presmooth(q, phi, diag_blocks.sum(axis=-1) / 3.0, lam, never)
+    q_start = rotate(q, presmooth(phi, diag_blocks.sum(axis=-1) / 3.0, lam, never))
     cm_s, hm_s, gm_s, _ = markers(q_start, NEWTON)
     a_s, _, cp_s, jac_s, gp_s = prior(q_start)
     if float(cm_s.sum()) + cp_s < total:
