@@ -510,7 +510,8 @@ def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max
         if (newton and its > 2) or second_order:
             # second-order terms (full Newton near the solution): for a vector c = R x under
             # R <- exp([δ]×) R, ρ·∂²c/∂δ² = ½(c ρᵀ + ρ cᵀ) − (ρ·c) I. Not where a segment's roll
-            # rests on the weak roll pair (it would lose definiteness there).
+            # rests on the weak roll pair (it would lose definiteness there), except in the
+            # smoother's Hessian (second_order), whose roughness term keeps it definite.
             keep = (np.ones(roll_rows[active].shape) if second_order
                     else (~roll_rows[active]).astype(float))[..., None, None]
             own = 0.5 * (crT + np.swapaxes(crT, -1, -2)) - np.trace(

@@ -1256,11 +1256,11 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
                      prior_w, pos, rows, with_eq, hred, hrow):
     """Per frame ``rows[i]`` at orientations q[i]: the marker (and roll-prior) cost and the
     CMs (F, S, 3), and stage 1's Gauss-Newton gradient (``with_eq`` ≥ 1) and matrix
-    (``with_eq`` = 2; with Newton's second-order terms in every segment, the Hessian, for
-    ``with_eq`` = 3; written to
-    hred[hrow[i]], hred allocated once by the caller, for every frame of the trial) reduced to
-    the 3S orientation increments, in segment order (n = 3S): under the CM reference through the
-    constraint's null space Z = [I; −M], with the root free by eliminating its translation."""
+    (``with_eq`` = 2; the Hessian, with Newton's second-order terms in every segment, for
+    ``with_eq`` = 3), reduced to the 3S orientation increments, in segment order (n = 3S): under
+    the CM reference through the constraint's null space Z = [I; −M], with the root free by
+    eliminating its translation. The matrix of frame i goes to hred[hrow[i]]; the caller
+    allocates hred once, for every frame of the trial."""
     n_f, n_s = q.shape[0], q.shape[1]
     n_j = parent.shape[0]
     k_max = body.shape[1]

@@ -42,10 +42,11 @@ path φ_i(t) = Σ_{t' < t} a_i(t') solves the scalar problem
 
 with h_i(t) the trace / 3 of segment i's diagonal block of frame t's reduced normal matrix: one
 Gauss-Newton step of the whole problem with the coupling between segments dropped (the marker
-gradient is zero at the per-frame solution). The matrix is factored once at that start, and the
-later steps reuse the factor (chord steps: the gradient is exact, so the solution is the same);
-it is factored again, at the current point, only if a chord step fails or the steps shrink by
-less than half.
+gradient is zero at the per-frame solution). It is kept if it lowers the cost (it did on the
+nine trials of bench/RESULTS.md), else the per-frame solution is the start. The matrix is
+factored once there, and the later steps reuse the factor (chord steps: the gradient is exact,
+so the solution is the same); it is factored again, at the current point, only if a chord step
+fails or the steps shrink by less than half.
 
 The cut-off F. For one scalar series observed with information h, the penalty λ gives the
 zero-phase gain
