@@ -205,6 +205,36 @@ def test_pelvis_and_foot_progression_match_vicon(walk_angles):
         assert _rms(prog, mo[f"{side.upper()}FootProgressAngles"][:, 2]) < 3.0
 
 
+@pytest.mark.parametrize("walk", ["btk", "pycgm"])
+def test_smoothed_walk_keeps_vicons_angles_and_has_smaller_steps(walk_angles, walk):
+    """Issue 17 on the real walks: with ``--smooth 6`` the largest frame-to-frame rotation is
+    smaller than the per-frame fit's (btk 4.9° -> 4.3°, pycgm 4.0° -> 3.8° with this body), and
+    the hip, knee and ankle flexion stay within 0.3° RMS of the per-frame fit's agreement with
+    Vicon (measured: at most 0.24°, btk's right ankle)."""
+    from mocap_fit.fit.exact1 import step_angles
+    from mocap_fit.pipeline import fit_trial
+
+    per_frame, names, ang, _, _ = walk_angles[walk]
+    trial, static = WALKS[walk]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        smoothed = fit_trial(C3D_DIR / trial,
+                             static=None if static is None else C3D_DIR / static, sex="male",
+                             config="pig_fullbody15", smooth=6.0)
+    assert smoothed.smoothing["converged"]
+    assert step_angles(smoothed.after.q).max() < step_angles(per_frame.after.q).max()
+    ang_s = smoothed.joint_angles()[1]
+    mo = per_frame.trial.model_outputs
+    for side in "lr":
+        for joint, key, offset in (("hip", "HipAngles", False), ("knee", "KneeAngles", False),
+                                   ("ankle", "AnkleAngles", True)):
+            vicon = mo[f"{side.upper()}{key}"][:, 0]
+            j = names.index(f"{joint}_{side}")
+            before = _rms(ang[:, j, 0], vicon, offset)
+            after = _rms(ang_s[:, j, 0], vicon, offset)
+            assert after < before + 0.3, (joint, side, before, after)
+
+
 @pytest.mark.parametrize("kind", ["jump", "flight"])
 def test_synthetic_angles_follow_the_truth(kind):
     from mocap_fit.geometry.quaternion import quat_to_matrix
