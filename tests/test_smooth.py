@@ -280,9 +280,15 @@ def test_block_factor_solves_as_the_banded_reference(never):
     hred[:, :, cols] = 0.0
     hred[:, cols, cols] = 1.0
     b = np.random.default_rng(1).normal(size=hred.shape[:2])
-    ours = _factor(hred.copy(), jac, lam, never, 1e-6, compiled=True)(b)  # it spends hred
+    ours = _factor(hred.copy(), jac, lam, never, 1e-6, compiled=True, storage=np.float64)(b)
     ref = _factor(hred, jac, lam, never, 1e-6, compiled=False)(b)
     assert np.abs(ours - ref).max() < 1e-10 * np.abs(ref).max()
+    # the smoother's storage: float32, in hred's memory (it spends hred), products in float32
+    spent = hred.copy()
+    ours32 = _factor(spent, jac, lam, never, 1e-6, compiled=True)(b)
+    assert not np.array_equal(spent, hred)
+    err32 = np.abs(ours32 - ref).max() / np.abs(ref).max()
+    assert 1e-9 < err32 < 2e-6, err32  # 2.6e-7 and 1.9e-7 here
     # the matrix itself: H x = b
     ab = _banded_normal(hred, jac, lam, never, 1e-6)
     u = ab.shape[0] - 1
@@ -296,6 +302,7 @@ def test_block_factor_solves_as_the_banded_reference(never):
     bad = hred.copy()
     bad[5] -= 1e3 * np.eye(hred.shape[1])
     assert _factor(bad.copy(), jac, lam, never, 1e-6, compiled=True) is None
+    assert _factor(bad.copy(), jac, lam, never, 1e-6, compiled=True, storage=np.float64) is None
     assert _factor(bad, jac, lam, never, 1e-6, compiled=False) is None
 
 

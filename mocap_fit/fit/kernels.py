@@ -784,10 +784,10 @@ def warm_up() -> None:
     takahashi_diagonal(np.ones(3), np.zeros(3), np.zeros(3))
     inverse_block_traces(np.eye(6)[None])
     jac = np.zeros((1, 2, 3, 3))
-    _, *factor = penta_factor(np.eye(6)[None].repeat(3, 0), jac, jac, jac, np.ones(2),
-                              np.zeros(2, np.bool_), 1e-6, np.empty((3, 6, 6)),
-                              np.empty((3, 6, 6)))
-    penta_solve(*factor, np.ones((3, 6)))
+    for dtype in (np.float32, np.float64):  # the smoother's storage, and the reference's
+        _, *factor = penta_factor(np.eye(6)[None].repeat(3, 0), jac, jac, jac, np.ones(2),
+                                  np.zeros(2, np.bool_), 1e-6, np.empty((3, 2, 6, 6), dtype))
+        penta_solve(*factor, np.ones((3, 6)))
     left_rotate(q0, np.zeros((1, 2, 3)))
     roughness(np.repeat(q0, 3, axis=0), np.ones(2))
     determination(np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy(), np.zeros((1, 2, 3)), body,
@@ -1413,7 +1413,7 @@ def _transpose(src, dst):
 
 
 @njit(cache=True)
-def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, mtr, pp):
+def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, fac):
     """Block Cholesky factorisation H = L Lᵀ of the smoother's normal matrix, block-pentadiagonal
     over frames with blocks of n = 3S: the frames' reduced marker blocks hred (F, n, n) plus each
     segment's roughness blocks λ_s J_aᵀ J_b from the Jacobians of the second differences e(t'),
@@ -1426,9 +1426,11 @@ def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, mtr, pp):
         P_t = L_{t+1,t} = (H_{t+1,t} − Q_{t−1} P_{t−1}ᵀ) M_tᵀ,   Q_t = L_{t+2,t} = H_{t+2,t} M_tᵀ
 
     H_{t+1,t} and H_{t+2,t} come from the roughness term alone, one 3 x 3 block per segment, so Q
-    is kept for three frames only. The factor is written to mtr = Mᵀ and pp = P, (F, n, n)
-    each (a caller factoring repeatedly reuses them); mtr may be hred itself, whose frame t is
-    read before Mᵀ_t is written (hred is then spent). Returns (ok, Mᵀ, P, H_{t+2,t} blocks
+    is kept for three frames only. The factor is computed in float64 and stored in fac
+    (F, 2, n, n): fac[t, 0] = M_tᵀ, fac[t, 1] = P_t, in fac's dtype (float64, or float32 for
+    the smoother's chord steps: half the memory and memory traffic). fac may share hred's
+    memory (hred.view(np.float32).reshape(F, 2, n, n)): frame t of hred is read before
+    frame t of fac is written (hred is then spent). Returns (ok, fac, H_{t+2,t} blocks
     (F, S, 3, 3)); ok is False if H is not positive definite."""
     n_f, n = hred.shape[0], hred.shape[1]
     n_s = n // 3
@@ -1438,7 +1440,9 @@ def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, mtr, pp):
         for i in range(n):
             tot += abs(hred[t, i, i] + dpr[t, i // 3, i % 3, i % 3])
     floor = 1e-12 * tot / (n_f * n) + 1e-30
-    ptr = np.zeros((2, n, n))  # P_tᵀ of the last two frames
+    ptr = np.zeros((2, n, n))  # P_t and P_tᵀ of the last two frames, and M_tᵀ, in float64
+    p64 = np.zeros((2, n, n))
+    mt = np.empty((n, n))
     qr = np.zeros((3, n, n))  # Q_t and Q_tᵀ of the last three
     qtr = np.zeros((3, n, n))
     a = np.empty((n, n))
@@ -1455,15 +1459,15 @@ def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, mtr, pp):
         for i in range(n):
             a[i, i] += mu_lm * abs(a[i, i]) + floor
         if t >= 1:
-            np.dot(pp[t - 1], ptr[(t - 1) % 2], tmp)
+            np.dot(p64[(t - 1) % 2], ptr[(t - 1) % 2], tmp)
             a -= tmp
         if t >= 2:
             np.dot(qr[(t - 2) % 3], qtr[(t - 2) % 3], tmp)
             a -= tmp
         if not _chol_inverse(a, lo, inv):
-            return False, mtr, pp, cpr
-        mt = mtr[t]
+            return False, fac, cpr
         _transpose(inv, mt)
+        fac[t, 0] = mt
         if t + 1 < n_f:
             bt[:] = 0.0
             for s in range(n_s):
@@ -1473,8 +1477,9 @@ def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, mtr, pp):
             if t >= 1:
                 np.dot(qr[(t - 1) % 3], ptr[(t - 1) % 2], tmp)
                 bt -= tmp
-            np.dot(bt, mt, pp[t])
-            _transpose(pp[t], ptr[t % 2])
+            np.dot(bt, mt, p64[t % 2])
+            fac[t, 1] = p64[t % 2]
+            _transpose(p64[t % 2], ptr[t % 2])
         if t + 2 < n_f:
             q = qr[t % 3]
             for s in range(n_s):
@@ -1484,43 +1489,46 @@ def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, mtr, pp):
                         q[3 * s + y, j] = (c0 * mt[3 * s, j] + c1 * mt[3 * s + 1, j]
                                            + c2 * mt[3 * s + 2, j])
             _transpose(q, qtr[t % 3])
-    return True, mtr, pp, cpr
+    return True, fac, cpr
 
 
 @njit(cache=True, fastmath=REASSOCIATE)
-def penta_solve(mtr, pp, cpr, b):
-    """x (F, n) solving L Lᵀ x = b (F, n) with the factor of :func:`penta_factor`:
+def penta_solve(fac, cpr, b):
+    """x (F, n) float64 solving L Lᵀ x = b (F, n) with the factor of :func:`penta_factor`:
     y_t = M_t (b_t − P_{t−1} y_{t−1} − Q_{t−2} y_{t−2}), then
-    x_t = M_tᵀ (y_t − P_tᵀ x_{t+1} − Q_tᵀ x_{t+2}), with Q_t = H_{t+2,t} M_tᵀ."""
+    x_t = M_tᵀ (y_t − P_tᵀ x_{t+1} − Q_tᵀ x_{t+2}), with Q_t = H_{t+2,t} M_tᵀ; the products in
+    fac's dtype (BLAS), so to about 1e-6 of x with a float32 factor."""
     n_f, n = b.shape[0], b.shape[1]
     n_s = n // 3
-    y = np.empty((n_f, n))
-    x = np.empty((n_f, n))
-    w = np.empty(n)
-    u = np.empty(n)
+    y = np.empty((n_f, n), fac.dtype)
+    x = np.empty((n_f, n), fac.dtype)
+    w = np.empty(n, fac.dtype)
+    u = np.empty(n, fac.dtype)
     for t in range(n_f):
         w[:] = b[t]
         if t >= 1:
-            w -= np.dot(pp[t - 1], y[t - 1])
+            w -= np.dot(fac[t - 1, 1], y[t - 1])
         if t >= 2:
-            v = np.dot(mtr[t - 2], y[t - 2])  # M_{t−2}ᵀ y_{t−2}
+            v = np.dot(fac[t - 2, 0], y[t - 2])  # M_{t−2}ᵀ y_{t−2}
             for s in range(n_s):
                 for k in range(3):
                     w[3 * s + k] -= (cpr[t - 2, s, k, 0] * v[3 * s] + cpr[t - 2, s, k, 1]
                                      * v[3 * s + 1] + cpr[t - 2, s, k, 2] * v[3 * s + 2])
-        y[t] = np.dot(w, mtr[t])  # M_t w
+        y[t] = np.dot(w, fac[t, 0])  # M_t w
     for t in range(n_f - 1, -1, -1):
         w[:] = y[t]
         if t + 1 < n_f:
-            w -= np.dot(x[t + 1], pp[t])  # P_tᵀ x_{t+1}
+            w -= np.dot(x[t + 1], fac[t, 1])  # P_tᵀ x_{t+1}
         if t + 2 < n_f:
             for s in range(n_s):  # C_tᵀ x_{t+2}
                 for k in range(3):
                     u[3 * s + k] = (cpr[t, s, 0, k] * x[t + 2, 3 * s] + cpr[t, s, 1, k]
                                     * x[t + 2, 3 * s + 1] + cpr[t, s, 2, k] * x[t + 2, 3 * s + 2])
-            w -= np.dot(u, mtr[t])  # M_t u
-        x[t] = np.dot(mtr[t], w)  # M_tᵀ w
-    return x
+            w -= np.dot(u, fac[t, 0])  # M_t u
+        x[t] = np.dot(fac[t, 0], w)  # M_tᵀ w
+    out = np.empty((n_f, n))
+    out[:] = x
+    return out
 
 
 @njit(cache=True)

@@ -194,26 +194,27 @@ def gcv_cutoff(z: np.ndarray, rate: float, grid=CUTOFF_GRID_HZ):
 
 
 def _factor(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float,
-            compiled: bool, work: dict | None = None):
+            compiled: bool, storage=np.float32):
     """A solver of the smoother's damped normal equations H x = b (b, x: (F, n)), or None if H
     is not positive definite: the compiled block Cholesky
-    (:func:`mocap_fit.fit.kernels.penta_factor`, which writes its diagonal blocks over hred, so
-    that hred is spent, and the others to an array kept in ``work`` from one call to the next:
-    a long trial's memory is allocated once) or, as its reference, LAPACK's banded Cholesky of
-    :func:`_banded_normal`."""
+    (:func:`mocap_fit.fit.kernels.penta_factor`) or, as its reference, LAPACK's banded
+    Cholesky of :func:`_banded_normal`. The compiled factor is computed in float64 and stored
+    in ``storage``: float32 by default, in hred's own memory (hred is then spent), so that the
+    smoother needs no array for it and its solves read half the bytes; the solves agree with
+    float64 storage to about 1e-6 (``tests/test_smooth.py``), and they only drive the steps:
+    the gradient, and so the solution, stay float64."""
     n_f, n, _ = hred.shape
     if compiled:
         kernels = jit.kernels()
         ca = np.ascontiguousarray
         mask = np.zeros(n // 3, dtype=np.bool_)
         mask[never] = True
-        work = {} if work is None else work
-        if "factor" not in work:
-            work["factor"] = np.empty((n_f, n, n))
         if not (hred.flags.c_contiguous and hred.dtype == np.float64):
             hred = ca(hred, dtype=float)
+        fac = (hred.view(np.float32).reshape(n_f, 2, n, n) if storage == np.float32
+               else np.empty((n_f, 2, n, n), dtype=storage))
         ok, *blocks = kernels.penta_factor(hred, *(ca(j) for j in jac), ca(lam, dtype=float),
-                                           mask, float(mu_lm), hred, work["factor"])
+                                           mask, float(mu_lm), fac)
         if not ok:
             return None
         return lambda b: kernels.penta_solve(*blocks, ca(b, dtype=float))
@@ -471,7 +472,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         raise InputError("--smooth", "a trial of fewer than 3 frames cannot be smoothed")
 
     compiled = jit.backend(backend) == "numba"
-    work: dict = {}  # arrays reused from one pass or factorisation to the next
+    work: dict = {}  # the marker blocks, reused pass to pass (the factor is stored in them)
     empty = np.empty((0, n, n))
     if compiled:
         kernels = jit.kernels()
@@ -581,7 +582,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                     hm[:, fixed_cols, :] = 0.0
                     hm[:, :, fixed_cols] = 0.0
                     hm[:, fixed_cols, fixed_cols] = 1.0
-                factor = _factor(hm, jac, lam, never, mu_lm, compiled, work)
+                factor = _factor(hm, jac, lam, never, mu_lm, compiled)
                 if compiled:  # the compiled factor is written over the marker blocks
                     hm = None
                 if factor is None:
