@@ -1440,8 +1440,8 @@ def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, fac):
         for i in range(n):
             tot += abs(hred[t, i, i] + dpr[t, i // 3, i % 3, i % 3])
     floor = 1e-12 * tot / (n_f * n) + 1e-30
-    ptr = np.zeros((2, n, n))  # P_t and P_tᵀ of the last two frames, and M_tᵀ, in float64
-    p64 = np.zeros((2, n, n))
+    p64 = np.zeros((2, n, n))  # in float64: P_t and P_tᵀ of the last two frames, M_tᵀ
+    ptr = np.zeros((2, n, n))
     mt = np.empty((n, n))
     qr = np.zeros((3, n, n))  # Q_t and Q_tᵀ of the last three
     qtr = np.zeros((3, n, n))

@@ -25,7 +25,8 @@ The normal equations are therefore block-pentadiagonal over frames (a bandwidth 
 and the blocks between frames are the roughness term's alone, one 3 x 3 block per segment. They
 are solved in O(frames) by a block Cholesky factorisation, frame by frame with BLAS products on
 the 3S x 3S blocks (:func:`mocap_fit.fit.kernels.penta_factor`; its reference is LAPACK's banded
-Cholesky, through scipy), with Levenberg-Marquardt damping. A frame's block is the Hessian of
+Cholesky, through scipy), with Levenberg-Marquardt damping; the factor is computed in float64 and
+stored in float32 (:func:`_factor`). A frame's block is the Hessian of
 its marker cost: Gauss-Newton's matrix plus stage 1's second-order Newton terms (the residuals
 times the curvature of the rotated markers and of the joint chain), in every segment. Stage 1
 leaves them out where a segment's roll rests on the roll prior, to keep each frame's matrix
