@@ -784,10 +784,9 @@ def warm_up() -> None:
     takahashi_diagonal(np.ones(3), np.zeros(3), np.zeros(3))
     inverse_block_traces(np.eye(6)[None])
     jac = np.zeros((1, 2, 3, 3))
-    for dtype in (np.float32, np.float64):  # the smoother's storage, and the reference's
-        _, *factor = penta_factor(np.eye(6)[None].repeat(3, 0), jac, jac, jac, np.ones(2),
-                                  np.zeros(2, np.bool_), 1e-6, np.empty((3, 2, 6, 6), dtype))
-        penta_solve(*factor, np.ones((3, 6)))
+    _, *factor = penta_factor(np.eye(6)[None].repeat(3, 0), jac, jac, jac, np.ones(2),
+                              np.zeros(2, np.bool_), 1e-6, np.empty((3, 2, 6, 6), np.float32))
+    penta_solve(*factor, np.ones((3, 6)))  # the smoother's float32 storage (float64: tests only)
     left_rotate(q0, np.zeros((1, 2, 3)))
     roughness(np.repeat(q0, 3, axis=0), np.ones(2))
     determination(np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy(), np.zeros((1, 2, 3)), body,
