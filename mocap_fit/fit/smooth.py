@@ -551,18 +551,19 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             return kernels.left_rotate(ca(q), ca(delta))
         return canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
 
-    a, _, cost_p, jac, g_p = prior(q)
-    total = float(cost_m.sum()) + cost_p
     # the start: the per-frame solution smoothed segment by segment, kept if it lowers the cost
+    # (the roughness cost at the per-frame solution, ½ Σ λ |e|², from its increments a0)
+    e0 = a0[1:] - a0[:-1]
+    total0 = float(cost_m.sum()) + 0.5 * float(np.einsum("s,fsa,fsa->", lam, e0, e0))
     q_start = rotate(q, presmooth(phi, diag_blocks.sum(axis=-1) / 3.0, lam, never))
     cm_s, hm_s, gm_s, _ = markers(q_start, NEWTON)
-    a_s, _, cp_s, jac_s, gp_s = prior(q_start)
-    if float(cm_s.sum()) + cp_s < total:
+    a, _, cost_p, jac, g_p = prior(q_start)
+    if float(cm_s.sum()) + cost_p < total0:
         q, cost_m, hm, g_m = q_start, cm_s, hm_s, gm_s
-        a, cost_p, jac, g_p = a_s, cp_s, jac_s, gp_s
-        total = float(cost_m.sum()) + cost_p
     else:  # rare: the per-frame solution itself, with its Newton matrix
+        a, _, cost_p, jac, g_p = prior(q)
         hm = None
+    total = float(cost_m.sum()) + cost_p
     r = None
     mu_lm = 1e-6
     its = 0
