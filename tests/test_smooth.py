@@ -164,8 +164,12 @@ def test_smoother_kernels_equal_reference(flight):
     _, per_frame, _ = flight
     prob = per_frame.problem
     ref = np.where(per_frame.ref_valid[:, None], per_frame.ref_com, np.nan)
-    a = smooth_stage1(prob, per_frame.after.q, ref, per_frame.ref_valid, 8.0, backend="numba")
-    b = smooth_stage1(prob, per_frame.after.q, ref, per_frame.ref_valid, 8.0, backend="numpy")
+    # to 1e-10 rad: the fixed points compared, not where each stops within the default 1e-7
+    # (the compiled solves, in float32, differ from LAPACK's by about 1e-6 of each step)
+    a = smooth_stage1(prob, per_frame.after.q, ref, per_frame.ref_valid, 8.0, backend="numba",
+                      tol=1e-10)
+    b = smooth_stage1(prob, per_frame.after.q, ref, per_frame.ref_valid, 8.0, backend="numpy",
+                      tol=1e-10)
     d = 2 * np.linalg.norm(a.q - b.q * np.sign(np.sum(a.q * b.q, -1, keepdims=True)), axis=-1)
     assert a.iterations == b.iterations
     assert d.max() < 1e-9
@@ -239,7 +243,16 @@ def test_posterior_variance_recurrence_against_dense_inverse(compiled):
     d2 = np.diff(np.eye(n), 2, axis=0)
     a = np.diag(h) + lam * d2.T @ d2
     dense = np.diag(np.linalg.inv(a + 1e-12 * np.diag(a).mean() * np.eye(n)))
-    ours = _penta_inverse_diagonal(h, lam, compiled)
+    if compiled:  # the kernel runs several series at once: this one and a scaled copy
+        hh = np.stack([h, 2.0 * h], axis=1)
+        _, var, ok = jit.kernels().scalar_smoothers(hh, np.array([lam, 2.0 * lam]),
+                                                    np.zeros((n, 2, 0)))
+        assert ok.all()
+        assert np.allclose(var[:, 1], 0.5 * var[:, 0], rtol=1e-12)
+        ours = var[:, 0]
+        assert np.allclose(ours, _penta_inverse_diagonal(h, lam), rtol=1e-12)
+    else:
+        ours = _penta_inverse_diagonal(h, lam)
     assert np.allclose(ours, dense, rtol=1e-8)
     assert ours[25] > 3 * np.median(ours)  # the variance grows inside the gap
 
@@ -319,8 +332,13 @@ def test_roughness_kernel_equals_reference():
     q = Rotation.from_rotvec(rv.reshape(-1, 3)).as_quat().reshape(30, 5, 4)
     q[7] *= -1.0  # either sign of a quaternion
     lam = rng.uniform(0.1, 10.0, 5)
-    a, e, cost, *jac, grad = kernels.roughness(q, lam)
+    a, e, cost, *jac, grad = kernels.roughness(q, lam, True)
     a_ref, e_ref, cost_ref, jac_ref, grad_ref = _roughness(q, lam)
+    # a step's form, without the Jacobians: the same gradient
+    a2, e2, cost2, *jac2, grad2 = kernels.roughness(q, lam, False)
+    assert all(j.shape == (0, 5, 3, 3) for j in jac2)
+    assert np.array_equal(a2, a) and np.array_equal(e2, e) and cost2 == cost
+    assert np.array_equal(grad2, grad)
     assert np.allclose(a, increments(q), atol=1e-14)
     assert np.array_equal(a_ref, increments(q))
     assert np.allclose(e, e_ref, atol=1e-14)
@@ -354,6 +372,14 @@ def test_gradient_only_pass_equals_the_full_one(flight):
                                                  np.empty((len(q), 42, 42)), rows)
         assert np.array_equal(c1, c2) and np.array_equal(r1, r2)
         assert np.array_equal(g1, g2)
+        # the diagonal alone (the smoother's first pass) is the matrix's diagonal
+        c4, hd, g4, r4 = kernels.normal_equations(q, *data, free, mat, *tree, rows, 4,
+                                                  np.empty((len(q), 1, 42)), rows)
+        assert np.array_equal(c4, c1) and np.array_equal(r4, r1) and np.array_equal(g4, g1)
+        _, h2, _, _ = kernels.normal_equations(q, *data, free, mat, *tree, rows, 2,
+                                               np.empty((len(q), 42, 42)), rows)
+        diag = np.einsum("fii->fi", h2)
+        assert np.abs(hd[:, 0] - diag).max() <= 1e-12 * np.abs(diag).max()
 
 
 def test_smoothed_velocities_are_second_order_at_the_ends():
@@ -467,9 +493,13 @@ def test_newton_blocks_are_the_hessian(flight, cm_reference):
     assert np.abs(h_ref - newton).max() < 1e-9 * np.abs(newton).max()
 
 
-def test_presmoothed_start_solves_each_segments_scalar_smoother():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_presmoothed_start_solves_each_segments_scalar_smoother(compiled):
     """The start: each segment's path φ smoothed on its own, (diag(h) + λ D2ᵀD2) φ̂ = diag(h) φ,
-    against a dense solve; a segment in ``never`` and one observed in a single frame stay."""
+    against a dense solve; a segment in ``never`` and one observed in a single frame stay. The
+    compiled kernel (every segment at once) and the reference (scipy, one at a time)."""
+    if compiled and jit.backend("numba") != "numba":
+        pytest.skip("numba not importable")
     from mocap_fit.fit.smooth import presmooth
 
     rng = np.random.default_rng(5)
@@ -482,7 +512,7 @@ def test_presmoothed_start_solves_each_segments_scalar_smoother():
     h[:, 3] = 0.0
     h[5, 3] = 1.0  # observed in one frame only
     lam = np.array([3.0, 30.0, 1.0, 1.0])
-    delta = presmooth(phi, h, lam, never=np.array([2]))
+    delta = presmooth(phi, h, lam, never=np.array([2]), compiled=compiled)
     d2 = np.diff(np.eye(n_f), 2, axis=0)
     for s in range(n_s):
         if s >= 2:
@@ -541,7 +571,7 @@ def test_a_start_that_raises_the_cost_is_not_used(flight, monkeypatch):
     _, per_frame, _ = flight
     ref = np.where(per_frame.ref_valid[:, None], per_frame.ref_com, np.nan)
     args = (per_frame.problem, per_frame.after.q, ref, per_frame.ref_valid, 8.0)
-    good = smooth_stage1(*args)
+    good = smooth_stage1(*args, tol=1e-10)  # both to 1e-10 rad: the minimum, from either start
     turned = []
 
     def bad_start(phi, *rest):
@@ -549,7 +579,7 @@ def test_a_start_that_raises_the_cost_is_not_used(flight, monkeypatch):
         return np.full(phi.shape, 0.3)  # 30° off
 
     monkeypatch.setattr(smooth, "presmooth", bad_start)
-    res = smooth_stage1(*args)
+    res = smooth_stage1(*args, tol=1e-10)
     assert turned and res.converged
     d = 2 * np.linalg.norm(res.q - good.q * np.sign(np.sum(res.q * good.q, -1, keepdims=True)),
                            axis=-1)

@@ -300,16 +300,26 @@ def _constraint_vectors(lp, lc, mu, pj, path_seg, path_len, mvec):
 @njit(cache=True)
 def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj, path_seg,
               path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt, cmat, cxr, cvec,
-              evec, cs, vv, blk, rho, ey, js, grad_only=False, newton_roll=False):
+              evec, cs, vv, blk, rho, ey, js, grad_only=False, newton_roll=False,
+              diag_only=False):
     """Stage 1's Gauss-Newton matrix h (tree blocks, the root translation last) and gradient g
     of frame f from its evaluation (c, res, R, lp, lc), with Newton's second-order terms where
     ``newton`` and it > 2 (see :func:`gauss_newton`): not for a segment whose roll rests on the
     roll prior, unless ``newton_roll`` (the smoother's full Hessian). With ``grad_only`` only g
     and the blocks of h in the root translation's row and column (which eliminating it
-    needs)."""
+    needs); with ``diag_only`` those and the segments' diagonal blocks. Those two passes clear
+    only the blocks they write."""
     n_s = nmk.shape[0]
     n_j = parent.shape[0]
-    h[:] = 0.0
+    if grad_only or diag_only:  # only the blocks these passes write (and read) are cleared
+        pt = pos[n_s]
+        h[pt] = 0.0
+        h[:, pt] = 0.0
+        if diag_only:
+            for s in range(n_s):
+                h[pos[s], pos[s]] = 0.0
+    else:
+        h[:] = 0.0
     g[:] = 0.0
     for k in range(n_s):
         wk = 0.0
@@ -381,7 +391,7 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
             _add_sym_block(h, p1, pt, blk)
             if grad_only:
                 continue
-            for d2 in range(d1 + 1):
+            for d2 in range(d1 if diag_only else 0, d1 + 1):
                 s2 = path_seg[k, d2]
                 p2 = pos[s2]
                 vb = vv[d2]
@@ -457,8 +467,9 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
                     jj = wr * js[a] * js[bb]
                     h[ps, ps, a, bb] += jj
                     h[pr, pr, a, bb] += jj
-                    h[ps, pr, a, bb] -= jj
-                    h[pr, ps, a, bb] -= jj
+                    if not diag_only:
+                        h[ps, pr, a, bb] -= jj
+                        h[pr, ps, a, bb] -= jj
 
 
 @njit(cache=True)
@@ -781,14 +792,20 @@ def warm_up() -> None:
     mu = np.array([0.5, 0.5])
     amat = np.array([[0.0], [1.0]])
     segment_wahba(body, meas, wgt, 1e-6)
-    takahashi_diagonal(np.ones(3), np.zeros(3), np.zeros(3))
+    scalar_smoothers(np.ones((3, 2)), np.ones(2), np.zeros((3, 2, 3)))
     inverse_block_traces(np.eye(6)[None])
     jac = np.zeros((1, 2, 3, 3))
     _, *factor = penta_factor(np.eye(6)[None].repeat(3, 0), jac, jac, jac, np.ones(2),
                               np.zeros(2, np.bool_), 1e-6, np.empty((3, 2, 6, 6), np.float32))
     penta_solve(*factor, np.ones((3, 6)))  # the smoother's float32 storage (float64: tests only)
     left_rotate(q0, np.zeros((1, 2, 3)))
-    roughness(np.repeat(q0, 3, axis=0), np.ones(2))
+    for with_jac in (True, False):
+        roughness(np.repeat(q0, 3, axis=0), np.ones(2), with_jac)
+    normal_equations(q0, meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)), True, amat, parent,
+                     child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"], lay["path_seg"],
+                     lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool), np.zeros((1, 2, 3)),
+                     np.zeros((1, 2)), lay["pos"], np.zeros(1, np.int64), 4,
+                     np.empty((1, 1, 6)), np.zeros(1, np.int64))
     determination(np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy(), np.zeros((1, 2, 3)), body,
                   wgt, np.ones((2, 2), np.bool_), np.array([-1, 0]), parent, lpar)
     jl = joint_layout(parent, child, lay["depth"])
@@ -1259,7 +1276,9 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
     ``with_eq`` = 3), reduced to the 3S orientation increments, in segment order (n = 3S): under
     the CM reference through the constraint's null space Z = [I; −M], with the root free by
     eliminating its translation. The matrix of frame i goes to hred[hrow[i]]; the caller
-    allocates hred once, for every frame of the trial."""
+    allocates hred once, for every frame of the trial. ``with_eq`` = 4: the gradient and only
+    the diagonal of Gauss-Newton's reduced matrix, to hred[hrow[i], 0] (hred (·, 1, n)); it
+    skips the blocks between segments, which is most of the matrix's assembly."""
     n_f, n_s = q.shape[0], q.shape[1]
     n_j = parent.shape[0]
     k_max = body.shape[1]
@@ -1272,7 +1291,7 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
     mt = np.zeros((n_s, 3, 3))  # Z's lower blocks: −M_s for the CM reference, −H_tt⁻¹ H_ts free
     htt_inv = np.zeros((3, 3))
     wq = np.zeros((n_s, 3, 3))
-    it_eq = 3 if with_eq >= 3 else 1  # _assemble adds the Newton terms from iteration 3
+    it_eq = 3 if with_eq == 3 else 1  # _assemble adds the Newton terms from iteration 3
     for i in range(n_f):
         f = rows[i]
         cost[i] = _evaluate(q[i], meas[f], wgt[f], body, nmk, ref[f], free_t, parent, child, lpar,
@@ -1283,9 +1302,10 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
                 r_out[i, s, a] = r[s, a]
         if with_eq == 0:
             continue
-        _assemble(f, it_eq, with_eq >= 3, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj,
+        _assemble(f, it_eq, with_eq == 3, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj,
                   path_seg, path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt,
-                  cmat, cxr, cvec, evec, cs, vv, blk, rho, ey, js, with_eq < 2, with_eq >= 3)
+                  cmat, cxr, cvec, evec, cs, vv, blk, rho, ey, js, with_eq < 2, with_eq == 3,
+                  with_eq == 4)
         pt = pos[n_s]
         if free_t:
             if h[pt, pt, 0, 0] + h[pt, pt, 1, 1] + h[pt, pt, 2, 2] > 0.0:
@@ -1312,6 +1332,18 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
         if with_eq < 2:
             continue
         hi = hrow[i]
+        if with_eq == 4:  # the diagonal of the reduced blocks (s, s) below
+            for s in range(n_s):
+                ps = pos[s]
+                for a in range(3):
+                    v = h[ps, ps, a, a]
+                    for k in range(3):
+                        wk = h[pt, ps, k, a]
+                        for m in range(3):
+                            wk += h[pt, pt, k, m] * mt[s, m, a]
+                        v += h[ps, pt, a, k] * mt[s, k, a] + mt[s, k, a] * wk
+                    hred[hi, 0, 3 * s + a] = v
+            continue
         # reduced blocks (s, s2): h_ss2 + h_st T_s2 + T_sᵀ (h_ts2 + h_tt T_s2), T = mt
         for s2 in range(n_s):
             p2 = pos[s2]
@@ -1348,11 +1380,12 @@ def _chol_inverse(a, lo, inv):
             return False
         d = np.sqrt(d)
         lo[j, j] = d
+        r = 1.0 / d  # one division a column: n² / 2 of them took a quarter of the time
         for i in range(j + 1, n):
             v = a[i, j]
             for k in range(j):
                 v -= lo[i, k] * lo[j, k]
-            lo[i, j] = v / d
+            lo[i, j] = v * r
     inv[:] = 0.0
     for i in range(n):
         di = 1.0 / lo[i, i]
@@ -1404,32 +1437,26 @@ def _roughness_blocks(jm, j0, jp, lam, never, n_f):
 
 
 @njit(cache=True)
-def _transpose(src, dst):
-    n = src.shape[0]
-    for i in range(n):
-        for j in range(n):
-            dst[j, i] = src[i, j]
-
-
-@njit(cache=True)
 def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, fac):
-    """Block Cholesky factorisation H = L Lᵀ of the smoother's normal matrix, block-pentadiagonal
+    """Block LDLᵀ factorisation H = L D Lᵀ of the smoother's normal matrix, block-pentadiagonal
     over frames with blocks of n = 3S: the frames' reduced marker blocks hred (F, n, n) plus each
     segment's roughness blocks λ_s J_aᵀ J_b from the Jacobians of the second differences e(t'),
     t' = 0 .. F − 3 (centred at t' + 1), with respect to frames t' (jm), t' + 1 (j0) and t' + 2
     (jp), (F − 2, S, 3, 3); none for the segments ``never`` (S,) (held fixed); Marquardt damping
     mu_lm |diag| (+ 1e-12 of its mean) on the diagonal. The same matrix as the reference's
-    banded storage (fit.smooth._banded_normal), factored frame by frame with BLAS products:
+    banded storage (fit.smooth._banded_normal), factored frame by frame with BLAS products.
+    With B_t = H_{t+1,t} and C_t = H_{t+2,t}, which come from the roughness term alone (one 3 x 3
+    block per segment), L's blocks are L_{t+1,t} = Z_tᵀ and L_{t+2,t} = C_t S_t⁻¹, D = diag(S_t):
 
-        S_t = H_tt − P_{t−1} P_{t−1}ᵀ − Q_{t−2} Q_{t−2}ᵀ = L_tt L_ttᵀ,   M_t = L_tt⁻¹
-        P_t = L_{t+1,t} = (H_{t+1,t} − Q_{t−1} P_{t−1}ᵀ) M_tᵀ,   Q_t = L_{t+2,t} = H_{t+2,t} M_tᵀ
+        S_t = H_tt − B̄_{t−1} Z_{t−1} − C_{t−2} S_{t−2}⁻¹ C_{t−2}ᵀ,
+        B̄_t = B_t − C_{t−1} Z_{t−1},   Z_t = S_t⁻¹ B̄_tᵀ
 
-    H_{t+1,t} and H_{t+2,t} come from the roughness term alone, one 3 x 3 block per segment, so Q
-    is kept for three frames only. The factor is computed in float64 and stored in fac
-    (F, 2, n, n): fac[t, 0] = M_tᵀ, fac[t, 1] = P_t, in fac's dtype (float64, or float32 for
+    three n x n products a frame (S_t⁻¹ from its Cholesky factor, B̄ Z and S⁻¹ B̄ᵀ); the products
+    with C are block-diagonal, hence cheap. The factor is computed in float64 and stored in fac
+    (F, 2, n, n): fac[t, 0] = S_t⁻¹, fac[t, 1] = Z_t, in fac's dtype (float64, or float32 for
     the smoother's chord steps: half the memory and memory traffic). fac may share hred's
     memory (hred.view(np.float32).reshape(F, 2, n, n)): frame t of hred is read before
-    frame t of fac is written (hred is then spent). Returns (ok, fac, H_{t+2,t} blocks
+    frame t of fac is written (hred is then spent). Returns (ok, fac, C_t blocks
     (F, S, 3, 3)); ok is False if H is not positive definite."""
     n_f, n = hred.shape[0], hred.shape[1]
     n_s = n // 3
@@ -1439,16 +1466,14 @@ def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, fac):
         for i in range(n):
             tot += abs(hred[t, i, i] + dpr[t, i // 3, i % 3, i % 3])
     floor = 1e-12 * tot / (n_f * n) + 1e-30
-    p64 = np.zeros((2, n, n))  # in float64: P_t and P_tᵀ of the last two frames, M_tᵀ
-    ptr = np.zeros((2, n, n))
-    mt = np.empty((n, n))
-    qr = np.zeros((3, n, n))  # Q_t and Q_tᵀ of the last three
-    qtr = np.zeros((3, n, n))
+    sinv = np.zeros((3, n, n))  # S_t⁻¹ of the last three frames, in float64
+    zz = np.zeros((2, n, n))  # Z_t and B̄_t of the last two
+    bb = np.zeros((2, n, n))
     a = np.empty((n, n))
     lo = np.empty((n, n))
     inv = np.empty((n, n))
     tmp = np.empty((n, n))
-    bt = np.empty((n, n))
+    cs = np.empty((n, n))
     for t in range(n_f):
         a[:] = hred[t]
         for s in range(n_s):
@@ -1458,73 +1483,81 @@ def penta_factor(hred, jm, j0, jp, lam, never, mu_lm, fac):
         for i in range(n):
             a[i, i] += mu_lm * abs(a[i, i]) + floor
         if t >= 1:
-            np.dot(p64[(t - 1) % 2], ptr[(t - 1) % 2], tmp)
+            np.dot(bb[(t - 1) % 2], zz[(t - 1) % 2], tmp)
             a -= tmp
-        if t >= 2:
-            np.dot(qr[(t - 2) % 3], qtr[(t - 2) % 3], tmp)
-            a -= tmp
+        if t >= 2:  # C S⁻¹ Cᵀ, C block-diagonal (only the lower triangle is read)
+            sp = sinv[(t - 2) % 3]
+            for s in range(n_s):
+                for y in range(3):
+                    c0, c1, c2 = cpr[t - 2, s, y, 0], cpr[t - 2, s, y, 1], cpr[t - 2, s, y, 2]
+                    for j in range(n):
+                        cs[3 * s + y, j] = (c0 * sp[3 * s, j] + c1 * sp[3 * s + 1, j]
+                                            + c2 * sp[3 * s + 2, j])
+            for i in range(n):
+                s2 = i // 3
+                y = i % 3
+                c0, c1, c2 = cpr[t - 2, s2, y, 0], cpr[t - 2, s2, y, 1], cpr[t - 2, s2, y, 2]
+                for j in range(i + 1):
+                    a[i, j] -= c0 * cs[j, 3 * s2] + c1 * cs[j, 3 * s2 + 1] + c2 * cs[j, 3 * s2 + 2]
         if not _chol_inverse(a, lo, inv):
             return False, fac, cpr
-        _transpose(inv, mt)
-        fac[t, 0] = mt
+        st = sinv[t % 3]
+        np.dot(inv.T, inv, st)  # S⁻¹ = L⁻ᵀ L⁻¹
+        fac[t, 0] = st
         if t + 1 < n_f:
-            bt[:] = 0.0
+            b = bb[t % 2]
+            b[:] = 0.0
             for s in range(n_s):
                 for x in range(3):
                     for y in range(3):
-                        bt[3 * s + x, 3 * s + y] = bpr[t, s, x, y]
-            if t >= 1:
-                np.dot(qr[(t - 1) % 3], ptr[(t - 1) % 2], tmp)
-                bt -= tmp
-            np.dot(bt, mt, p64[t % 2])
-            fac[t, 1] = p64[t % 2]
-            _transpose(p64[t % 2], ptr[t % 2])
-        if t + 2 < n_f:
-            q = qr[t % 3]
-            for s in range(n_s):
-                for y in range(3):
-                    c0, c1, c2 = cpr[t, s, y, 0], cpr[t, s, y, 1], cpr[t, s, y, 2]
-                    for j in range(n):
-                        q[3 * s + y, j] = (c0 * mt[3 * s, j] + c1 * mt[3 * s + 1, j]
-                                           + c2 * mt[3 * s + 2, j])
-            _transpose(q, qtr[t % 3])
+                        b[3 * s + x, 3 * s + y] = bpr[t, s, x, y]
+            if t >= 1:  # − C_{t−1} Z_{t−1}
+                zp = zz[(t - 1) % 2]
+                for s in range(n_s):
+                    for y in range(3):
+                        c0, c1, c2 = cpr[t - 1, s, y, 0], cpr[t - 1, s, y, 1], cpr[t - 1, s, y, 2]
+                        for j in range(n):
+                            b[3 * s + y, j] -= (c0 * zp[3 * s, j] + c1 * zp[3 * s + 1, j]
+                                                + c2 * zp[3 * s + 2, j])
+            np.dot(st, b.T, zz[t % 2])
+            fac[t, 1] = zz[t % 2]
     return True, fac, cpr
 
 
 @njit(cache=True, fastmath=REASSOCIATE)
 def penta_solve(fac, cpr, b):
-    """x (F, n) float64 solving L Lᵀ x = b (F, n) with the factor of :func:`penta_factor`:
-    y_t = M_t (b_t − P_{t−1} y_{t−1} − Q_{t−2} y_{t−2}), then
-    x_t = M_tᵀ (y_t − P_tᵀ x_{t+1} − Q_tᵀ x_{t+2}), with Q_t = H_{t+2,t} M_tᵀ; the products in
+    """x (F, n) float64 solving L D Lᵀ x = b (F, n) with the factor of :func:`penta_factor`:
+    forwards z_t = b_t − Z_{t−1}ᵀ z_{t−1} − C_{t−2} y_{t−2} with y_t = S_t⁻¹ z_t, then backwards
+    x_t = S_t⁻¹ (z_t − C_tᵀ x_{t+2}) − Z_t x_{t+1}: four matrix-vector products a frame, in
     fac's dtype (BLAS), so to about 1e-6 of x with a float32 factor."""
     n_f, n = b.shape[0], b.shape[1]
     n_s = n // 3
-    y = np.empty((n_f, n), fac.dtype)
+    z = np.empty((n_f, n), fac.dtype)
+    y = np.empty((3, n), fac.dtype)
     x = np.empty((n_f, n), fac.dtype)
     w = np.empty(n, fac.dtype)
-    u = np.empty(n, fac.dtype)
     for t in range(n_f):
         w[:] = b[t]
         if t >= 1:
-            w -= np.dot(fac[t - 1, 1], y[t - 1])
+            w -= np.dot(z[t - 1], fac[t - 1, 1])  # Z_{t−1}ᵀ z_{t−1}
         if t >= 2:
-            v = np.dot(fac[t - 2, 0], y[t - 2])  # M_{t−2}ᵀ y_{t−2}
+            yp = y[(t - 2) % 3]
             for s in range(n_s):
                 for k in range(3):
-                    w[3 * s + k] -= (cpr[t - 2, s, k, 0] * v[3 * s] + cpr[t - 2, s, k, 1]
-                                     * v[3 * s + 1] + cpr[t - 2, s, k, 2] * v[3 * s + 2])
-        y[t] = np.dot(w, fac[t, 0])  # M_t w
+                    w[3 * s + k] -= (cpr[t - 2, s, k, 0] * yp[3 * s] + cpr[t - 2, s, k, 1]
+                                     * yp[3 * s + 1] + cpr[t - 2, s, k, 2] * yp[3 * s + 2])
+        z[t] = w
+        y[t % 3] = np.dot(fac[t, 0], w)
     for t in range(n_f - 1, -1, -1):
-        w[:] = y[t]
-        if t + 1 < n_f:
-            w -= np.dot(x[t + 1], fac[t, 1])  # P_tᵀ x_{t+1}
+        w[:] = z[t]
         if t + 2 < n_f:
-            for s in range(n_s):  # C_tᵀ x_{t+2}
+            for s in range(n_s):  # − C_tᵀ x_{t+2}
                 for k in range(3):
-                    u[3 * s + k] = (cpr[t, s, 0, k] * x[t + 2, 3 * s] + cpr[t, s, 1, k]
-                                    * x[t + 2, 3 * s + 1] + cpr[t, s, 2, k] * x[t + 2, 3 * s + 2])
-            w -= np.dot(u, fac[t, 0])  # M_t u
-        x[t] = np.dot(fac[t, 0], w)  # M_tᵀ w
+                    w[3 * s + k] -= (cpr[t, s, 0, k] * x[t + 2, 3 * s] + cpr[t, s, 1, k]
+                                     * x[t + 2, 3 * s + 1] + cpr[t, s, 2, k] * x[t + 2, 3 * s + 2])
+        x[t] = np.dot(fac[t, 0], w)
+        if t + 1 < n_f:
+            x[t] -= np.dot(fac[t, 1], x[t + 1])
     out = np.empty((n_f, n))
     out[:] = x
     return out
@@ -1542,7 +1575,7 @@ def left_rotate(q, delta):
 
 
 @njit(cache=True)
-def roughness(q, lam):
+def roughness(q, lam, with_jac):
     """The smoother's roughness term at the orientations q (F, S, 4), F ≥ 3: the increments
     a(t) = log(q(t + 1) ⊗ q(t)*) (F − 1, S, 3), their differences e(t') = a(t' + 1) − a(t')
     (F − 2, S, 3), the cost ½ Σ_s λ_s Σ |e|², the Jacobians of e(t') with respect to the
@@ -1551,8 +1584,11 @@ def roughness(q, lam):
         J(t') = J_r⁻¹(a(t')),   J(t' + 1) = −J_r⁻¹(a(t' + 1)) − J_l⁻¹(a(t')),
         J(t' + 2) = J_l⁻¹(a(t' + 1)),   J_l⁻¹(a) = I − ½[a]× + c(θ)[a]×²,  J_r⁻¹ = J_l⁻ᵀ
 
-    with c(θ) = 1/θ² − (1 + cos θ)/(2θ sin θ) (1/12 below θ = 1e-5), and the gradient
-    Σ λ_s Jᵀ e (F, S, 3) (fit.smooth.increments, jl_inv and smooth_stage1's numpy loop)."""
+    with c(θ) = 1/θ² − (1 + cos θ)/(2θ sin θ) (1/12 below θ = 1e-5; from the quaternion, with no
+    further sine or cosine), and the gradient
+    Σ λ_s Jᵀ e (F, S, 3) (fit.smooth.increments, jl_inv and smooth_stage1's numpy loop).
+    Without ``with_jac`` the Jacobians are not kept (they are returned empty, (0, S, 3, 3)):
+    a step of the smoother needs only the gradient."""
     n_f, n_s = q.shape[0], q.shape[1]
     a = np.empty((n_f - 1, n_s, 3))
     jl = np.empty((n_f - 1, n_s, 3, 3))
@@ -1576,8 +1612,8 @@ def roughness(q, lam):
             th = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
             if th < 1e-5:
                 c = 1.0 / 12.0
-            else:
-                c = 1.0 / th ** 2 - (1.0 + np.cos(th)) / (2.0 * th * np.sin(th))
+            else:  # (1 + cos θ) / (2θ sin θ) = cot(θ/2) / (2θ), cot(θ/2) = w / |v|
+                c = 1.0 / th ** 2 - w / (2.0 * th * sn)
             # I − ½[a]× + c [a]×², with [a]×² = a aᵀ − |a|² I
             sq = a0 * a0 + a1 * a1 + a2 * a2
             m = jl[t, s]
@@ -1592,9 +1628,13 @@ def roughness(q, lam):
             m[2, 1] = -0.5 * a0 + c * a1 * a2
     n_e = n_f - 2
     e = np.empty((n_e, n_s, 3))
-    jm = np.empty((n_e, n_s, 3, 3))
-    j0 = np.empty((n_e, n_s, 3, 3))
-    jp = np.empty((n_e, n_s, 3, 3))
+    n_keep = n_e if with_jac else 0
+    jm = np.empty((n_keep, n_s, 3, 3))
+    j0 = np.empty((n_keep, n_s, 3, 3))
+    jp = np.empty((n_keep, n_s, 3, 3))
+    bm = np.empty((3, 3))  # one frame's Jacobians where they are not kept
+    b0 = np.empty((3, 3))
+    bp = np.empty((3, 3))
     grad = np.zeros((n_f, n_s, 3))
     cost = 0.0
     for t in range(n_e):
@@ -1603,32 +1643,29 @@ def roughness(q, lam):
             for i in range(3):
                 e[t, s, i] = a[t + 1, s, i] - a[t, s, i]
                 cost += 0.5 * ls * e[t, s, i] * e[t, s, i]
+            um = jm[t, s] if with_jac else bm
+            u0 = j0[t, s] if with_jac else b0
+            up = jp[t, s] if with_jac else bp
             for i in range(3):
                 for j in range(3):
-                    jm[t, s, i, j] = jl[t, s, j, i]
-                    j0[t, s, i, j] = -jl[t + 1, s, j, i] - jl[t, s, i, j]
-                    jp[t, s, i, j] = jl[t + 1, s, i, j]
+                    um[i, j] = jl[t, s, j, i]
+                    u0[i, j] = -jl[t + 1, s, j, i] - jl[t, s, i, j]
+                    up[i, j] = jl[t + 1, s, i, j]
+            e0, e1, e2 = e[t, s, 0], e[t, s, 1], e[t, s, 2]
             for j in range(3):
-                grad[t, s, j] += ls * (jm[t, s, 0, j] * e[t, s, 0] + jm[t, s, 1, j] * e[t, s, 1]
-                                       + jm[t, s, 2, j] * e[t, s, 2])
-                grad[t + 1, s, j] += ls * (j0[t, s, 0, j] * e[t, s, 0]
-                                           + j0[t, s, 1, j] * e[t, s, 1]
-                                           + j0[t, s, 2, j] * e[t, s, 2])
-                grad[t + 2, s, j] += ls * (jp[t, s, 0, j] * e[t, s, 0]
-                                           + jp[t, s, 1, j] * e[t, s, 1]
-                                           + jp[t, s, 2, j] * e[t, s, 2])
+                grad[t, s, j] += ls * (um[0, j] * e0 + um[1, j] * e1 + um[2, j] * e2)
+                grad[t + 1, s, j] += ls * (u0[0, j] * e0 + u0[1, j] * e1 + u0[2, j] * e2)
+                grad[t + 2, s, j] += ls * (up[0, j] * e0 + up[1, j] * e1 + up[2, j] * e2)
     return a, e, cost, jm, j0, jp, grad
 
 
 @njit(cache=True)
-def takahashi_diagonal(diag_u, u1, u2):
-    """diag(A⁻¹) of a pentadiagonal A = UᵀU from its upper Cholesky factor (diagonal diag_u,
-    U[i, i + 1] = u1[i], U[i, i + 2] = u2[i]) by the recurrence from the last row up:
-    Σ_ij = δ_ij / U_ii² − Σ_k>i U_ik Σ_kj / U_ii (fit.smooth._penta_inverse_diagonal)."""
+def _takahashi(diag_u, u1, u2, s00, s01, s02):
+    """diag(A⁻¹) into s00 of a pentadiagonal A = UᵀU from its upper Cholesky factor (diagonal
+    diag_u, U[i, i + 1] = u1[i], U[i, i + 2] = u2[i]) by the recurrence from the last row up,
+    Σ_ij = δ_ij / U_ii² − Σ_k>i U_ik Σ_kj / U_ii (Takahashi; s01, s02: work arrays of the same
+    length; the reference is fit.smooth._penta_inverse_diagonal)."""
     n = diag_u.shape[0]
-    s00 = np.zeros(n)
-    s01 = np.zeros(n)
-    s02 = np.zeros(n)
     for i in range(n - 1, -1, -1):
         a1 = u1[i] / diag_u[i]
         a2 = u2[i] / diag_u[i]
@@ -1638,7 +1675,86 @@ def takahashi_diagonal(diag_u, u1, u2):
         s02[i] = -(a1 * s12 + a2 * s22)
         s01[i] = -(a1 * s11 + a2 * s12)
         s00[i] = 1.0 / diag_u[i] ** 2 - (a1 * s01[i] + a2 * s02[i])
-    return s00
+
+
+@njit(cache=True)
+def scalar_smoothers(h, lam, rhs):
+    """S scalar smoothers at once (fit.smooth.presmooth and the posterior SD): for each series
+    s, A_s = diag(h[:, s]) + λ_s D2ᵀD2 (F ≥ 3; D2 the second-difference matrix), with 1e-12 of
+    its mean diagonal added (fit.smooth._scalar_bands), factored A_s = UᵀU (U upper, bandwidth
+    two), the solution x[:, s] of A_s x = rhs[:, s] (rhs (F, S, d)) and the diagonal of A_s⁻¹
+    (F, S) by Takahashi's recurrence (:func:`_takahashi`). ok[s] is False where A_s is not
+    positive definite (its x and diagonal are then zero). The numpy reference is scipy's
+    banded Cholesky (fit.smooth.presmooth, fit.smooth._penta_inverse_diagonal)."""
+    n, n_s = h.shape
+    n_d = rhs.shape[2]
+    x = np.zeros((n, n_s, n_d))
+    var = np.zeros((n, n_s))
+    ok = np.ones(n_s, np.bool_)
+    dd = np.full(n, 6.0)  # D2ᵀD2: diagonal dd, first off-diagonal o1, second 1
+    dd[0] = 1.0
+    dd[n - 1] = 1.0
+    if n > 3:
+        dd[1] = 5.0
+        dd[n - 2] = 5.0
+    else:
+        dd[1] = 4.0
+    o1 = np.full(n - 1, -4.0)
+    o1[0] = -2.0
+    o1[n - 2] = -2.0
+    u0 = np.empty(n)
+    u1 = np.zeros(n)
+    u2 = np.zeros(n)
+    s00 = np.empty(n)
+    s01 = np.empty(n)
+    s02 = np.empty(n)
+    for s in range(n_s):
+        ls = lam[s]
+        mean = 0.0
+        for i in range(n):
+            mean += h[i, s] + ls * dd[i]
+        floor = 1e-12 * (mean / n)
+        good = True
+        for i in range(n):
+            d = h[i, s] + ls * dd[i] + floor
+            if i >= 1:
+                d -= u1[i - 1] * u1[i - 1]
+            if i >= 2:
+                d -= u2[i - 2] * u2[i - 2]
+            if not d > 0.0:
+                good = False
+                break
+            u0[i] = np.sqrt(d)
+            if i + 1 < n:
+                v = ls * o1[i]
+                if i >= 1:
+                    v -= u1[i - 1] * u2[i - 1]
+                u1[i] = v / u0[i]
+            else:
+                u1[i] = 0.0
+            u2[i] = ls / u0[i] if i + 2 < n else 0.0
+        if not good:
+            ok[s] = False
+            continue
+        for i in range(n):  # Uᵀ y = rhs, in x
+            for k in range(n_d):
+                v = rhs[i, s, k]
+                if i >= 1:
+                    v -= u1[i - 1] * x[i - 1, s, k]
+                if i >= 2:
+                    v -= u2[i - 2] * x[i - 2, s, k]
+                x[i, s, k] = v / u0[i]
+        for i in range(n - 1, -1, -1):  # U x = y
+            for k in range(n_d):
+                v = x[i, s, k]
+                if i + 1 < n:
+                    v -= u1[i] * x[i + 1, s, k]
+                if i + 2 < n:
+                    v -= u2[i] * x[i + 2, s, k]
+                x[i, s, k] = v / u0[i]
+        _takahashi(u0, u1, u2, s00, s01, s02)
+        var[:, s] = s00
+    return x, var, ok
 
 
 @njit(cache=True)
@@ -1663,7 +1779,7 @@ def inverse_block_traces(h):
 # The entry points run with SIGTERM and SIGINT deferred (mocap_fit.jit.signals_deferred): a Python
 # signal handler must not run inside numba's own C code. (No kernel calls another entry point.)
 ENTRY_POINTS = ("gauss_newton", "q_method", "segment_wahba", "stage2_exact", "determination",
-                "normal_equations", "penta_factor", "penta_solve", "takahashi_diagonal",
+                "normal_equations", "penta_factor", "penta_solve", "scalar_smoothers",
                 "left_rotate", "roughness", "inverse_block_traces")
 for _name in ENTRY_POINTS:
     globals()[_name] = deferring_signals(globals()[_name])

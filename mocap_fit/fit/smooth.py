@@ -47,7 +47,9 @@ gradient is zero at the per-frame solution). It is kept if it lowers the cost (i
 nine trials of bench/RESULTS.md), else the per-frame solution is the start. The matrix is
 factored once there, and the later steps reuse the factor (chord steps: the gradient is exact,
 so the solution is the same); it is factored again, at the current point, only if a chord step
-fails or the steps shrink by less than half.
+fails or the steps shrink by less than half. It stops when the distance left to the minimum is
+under ``tol`` (1e-7 rad, stage 1's): after two chord steps with one factor ρ / (1 − ρ) times
+the step, ρ the ratio of the two (chord steps converge linearly); otherwise the step itself.
 
 The cut-off F. For one scalar series observed with information h, the penalty λ gives the
 zero-phase gain
@@ -102,7 +104,14 @@ from mocap_fit.geometry.quaternion import (
 )
 
 CUTOFF_GRID_HZ = np.geomspace(0.5, 60.0, 48)  # the cut-offs ``auto`` chooses among
-GAUSS_NEWTON, NEWTON = 2, 3  # the marker pass's levels of normal matrix (smooth_stage1.markers)
+# the marker pass's levels (smooth_stage1.markers): the gradient, Gauss-Newton's or Newton's
+# normal matrix, or the gradient and only the diagonal of Gauss-Newton's
+GRADIENT, GAUSS_NEWTON, NEWTON, DIAGONAL = 1, 2, 3, 4
+# about as many frames, evenly spread, of the median in marginal_information: with 100 the
+# penalties of the four real trials of tests/test_real_trials.py are within 0.9 % of all
+# frames' (0.010° in the smoothed orientations; with 50 0.9 % and 0.016°), and the pass costs a
+# fifth of one with 500
+INFORMATION_FRAMES = 100
 
 
 @dataclass
@@ -279,24 +288,33 @@ def _scalar_bands(h: np.ndarray, lam: float) -> np.ndarray:
     return ab
 
 
-def presmooth(phi: np.ndarray, h: np.ndarray, lam: np.ndarray, never: np.ndarray
-              ) -> np.ndarray:
+def presmooth(phi: np.ndarray, h: np.ndarray, lam: np.ndarray, never: np.ndarray,
+              compiled: bool = False) -> np.ndarray:
     """The smoother's start (see the module docstring): the lab-frame increments
     δ_i(t) = φ̂_i(t) − φ_i(t) (F, S, 3), rad, that smooth each segment's path phi (F, S, 3) (the
     cumulated lab-frame increments of its orientations) on its own,
     (diag(h_i) + λ_i D2ᵀD2) φ̂_i = diag(h_i) φ_i, with h (F, S) the segment's information per
     frame (m²) and λ (S,) its penalty; the start is R_i(t) <- exp([δ_i(t)]×) R_i(t). The
-    segments ``never``, and any observed in fewer than two frames, keep δ = 0."""
+    segments ``never``, and any observed in fewer than two frames, keep δ = 0. The S banded
+    solves run in one compiled kernel (:func:`mocap_fit.fit.kernels.scalar_smoothers`) or, as
+    its reference, through scipy's banded Cholesky."""
     from scipy.linalg import LinAlgError, solveh_banded
 
     n_f, n_s = phi.shape[:2]
     delta = np.zeros((n_f, n_s, 3))
     if n_f < 3:
         return delta
-    for s in np.setdiff1d(np.arange(n_s), never):
-        hs = np.maximum(h[:, s], 0.0)
-        if (hs > 0).sum() < 2:
-            continue
+    hp = np.maximum(h, 0.0)
+    use = np.setdiff1d(np.flatnonzero((hp > 0).sum(axis=0) >= 2), never)
+    if compiled:
+        sol, _, ok = jit.kernels().scalar_smoothers(np.ascontiguousarray(hp),
+                                                    np.asarray(lam, dtype=float),
+                                                    np.ascontiguousarray(hp[..., None] * phi))
+        use = use[ok[use]]
+        delta[:, use] = sol[:, use] - phi[:, use]
+        return delta
+    for s in use:
+        hs = hp[:, s]
         try:
             sol = solveh_banded(_scalar_bands(hs, lam[s]), hs[:, None] * phi[:, s],
                                 check_finite=False)
@@ -306,11 +324,10 @@ def presmooth(phi: np.ndarray, h: np.ndarray, lam: np.ndarray, never: np.ndarray
     return delta
 
 
-def _penta_inverse_diagonal(h: np.ndarray, lam: float, compiled: bool = False) -> np.ndarray:
+def _penta_inverse_diagonal(h: np.ndarray, lam: float) -> np.ndarray:
     """diag((diag(h) + λ D2ᵀD2)⁻¹) (F,) of one scalar smoother: the posterior variance per unit
-    noise variance, by a banded Cholesky and the inverse's recurrence (Takahashi), which runs
-    frame by frame: compiled (:func:`mocap_fit.fit.kernels.takahashi_diagonal`) or in Python
-    (the reference)."""
+    noise variance, by a banded Cholesky and the inverse's recurrence (Takahashi), frame by
+    frame from the last: the reference of :func:`mocap_fit.fit.kernels.scalar_smoothers`."""
     from scipy.linalg import cholesky_banded
 
     n = len(h)
@@ -321,10 +338,6 @@ def _penta_inverse_diagonal(h: np.ndarray, lam: float, compiled: bool = False) -
     diag_u = c[2]
     u1 = np.concatenate([c[1, 1:], [0.0]])  # U[i, i + 1]
     u2 = np.concatenate([c[0, 2:], [0.0, 0.0]])  # U[i, i + 2]
-    if compiled:
-        kernels = jit.kernels()
-
-        return kernels.takahashi_diagonal(np.ascontiguousarray(diag_u), u1, u2)
     # Σ = A⁻¹ from the bottom: Σ_ii = 1/U_ii² − Σ_k>i U_ik Σ_ki / U_ii
     s00 = np.zeros(n)
     s01 = np.zeros(n)  # Σ[i, i + 1]
@@ -341,15 +354,20 @@ def _penta_inverse_diagonal(h: np.ndarray, lam: float, compiled: bool = False) -
     return s00
 
 
+def information_frames(n_f: int) -> np.ndarray:
+    """The frames of :func:`marginal_information`'s median: every k-th frame, k the nearest
+    integer to n_f / INFORMATION_FRAMES (every frame of a trial of fewer than 1.5 x
+    INFORMATION_FRAMES; else from 2/3 to 4/3 of INFORMATION_FRAMES frames), evenly spread."""
+    return np.arange(0, n_f, max(1, round(n_f / INFORMATION_FRAMES)))
+
+
 def marginal_information(hm: np.ndarray, compiled: bool = False) -> np.ndarray:
     """(S,) each segment's orientation information in the per-frame fit, m²: 3 / trace of its
     3 x 3 block of the inverse of the frame's reduced normal matrix (the information of that
-    segment's per-frame estimate once the others are free), the median over frames (over 500
-    of them, evenly spread, in a longer trial). The block traces come from the compiled
-    :func:`mocap_fit.fit.kernels.inverse_block_traces` or, as its reference, from
+    segment's per-frame estimate once the others are free), the median over the frames of hm
+    (the smoother passes those of :func:`information_frames`). The block traces come from the
+    compiled :func:`mocap_fit.fit.kernels.inverse_block_traces` or, as its reference, from
     ``np.linalg.inv``."""
-    step = max(1, hm.shape[0] // 500)  # the median of 500 frames spread over the trial
-    hm = hm[::step]
     n = hm.shape[1]
     n_s = n // 3
     scale = np.abs(np.einsum("fii->fi", hm)).mean(axis=1)[:, None, None]
@@ -480,43 +498,53 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         ca = np.ascontiguousarray
         _, data, tree = kernel_arrays(prob, roll_rows, roll_w, ref_com)
 
-    def markers(q: np.ndarray, level: int):
-        """Marker cost (F,), and the reduced gradient (F, n) (level ≥ 1) and normal matrix
-        (F, n, n): Gauss-Newton's (level 2, GAUSS_NEWTON) or Newton's (level 3, NEWTON); with
-        the compiled kernel also the CMs (F, S, 3), else None."""
-        cost = np.zeros(n_f)
+    def markers(q: np.ndarray, level: int, frames: np.ndarray | None = None):
+        """Marker cost (F,), and the reduced gradient (F, n) (level ≥ GRADIENT) and normal
+        matrix (F, n, n): Gauss-Newton's (GAUSS_NEWTON) or Newton's (NEWTON), or the diagonal
+        of Gauss-Newton's alone (DIAGONAL, (F, 1, n)); with the compiled kernel also the CMs
+        (F, S, 3), else None. With ``frames``, of those frames only (q is the whole trial's)."""
+        sel = np.arange(n_f) if frames is None else np.asarray(frames)
+        m = len(sel)
+        cost = np.zeros(m)
         hm = None
-        if level >= 2:  # one array for every pass: a long trial's memory is allocated once
-            if "hm" not in work:
-                work["hm"] = np.empty((n_f, n, n))
-            hm = work["hm"]
-        g = np.zeros((n_f, n)) if level >= 1 else None
-        r = np.empty((n_f, n_s, 3)) if compiled else None
+        if level in (GAUSS_NEWTON, NEWTON):
+            if frames is not None:
+                hm = np.empty((m, n, n))
+            else:  # one array for every pass: a long trial's memory is allocated once
+                if "hm" not in work:
+                    work["hm"] = np.empty((n_f, n, n))
+                hm = work["hm"]
+        elif level == DIAGONAL:
+            hm = np.empty((m, 1, n))
+        g = np.zeros((m, n)) if level >= GRADIENT else None
+        r = np.empty((m, n_s, 3)) if compiled else None
+        kinds = valid_p[sel]
         for with_p in (True, False):
-            rows = np.flatnonzero(valid_p == with_p)
-            if rows.size == 0:
+            at = np.flatnonzero(kinds == with_p)  # positions in sel
+            if at.size == 0:
                 continue
+            rows = sel[at]
             if compiled:
-                whole = rows.size == n_f  # one kind of frame: the kernel's arrays are the result
+                whole = at.size == n_f  # every frame, of one kind: the kernel's arrays are it
                 rows = rows.astype(np.int64)
                 c, _, gg, rr = kernels.normal_equations(
                     ca(q if whole else q[rows], dtype=float), *data, not with_p,
                     ca(a_tilde if with_p else amat), *tree, rows, level,
-                    hm if level >= 2 else empty, rows)  # the blocks go to hm's frames
+                    empty if hm is None else hm, at.astype(np.int64))  # blocks to hm[at]
                 if whole:
-                    return c, hm, gg if level >= 1 else None, rr
-                cost[rows], r[rows] = c, rr
-                if level >= 1:
-                    g[rows] = gg
+                    return c, hm, gg if level >= GRADIENT else None, rr
+                cost[at], r[at] = c, rr
+                if level >= GRADIENT:
+                    g[at] = gg
                 continue
             for start in range(0, len(rows), 512):
-                sl = rows[start:start + 512]
+                sl, pl = rows[start:start + 512], at[start:start + 512]
                 c, h, gg = _gauss_newton(prob, q[sl], prob.meas[sl], prob.weight[sl],
                                          ref[sl] if with_p else None,
                                          a_tilde if with_p else amat, roll_rows[sl], roll_w[sl],
                                          1, 0.0, newton=False, assemble_only=True,
-                                         second_order=level >= NEWTON)
-                cost[sl] = c
+                                         second_order=level == NEWTON)
+                cost[pl] = c
                 if level == 0:
                     continue
                 if not with_p:  # eliminate the free root translation (the last block)
@@ -525,26 +553,32 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                     sol = np.linalg.solve(htt + 1e-300 * np.eye(3), np.swapaxes(hdt, 1, 2))
                     h = h[:, :n, :n] - hdt @ sol
                     gg = gg[:, :n] - np.einsum("fab,fa->fb", sol, gg[:, n:])
-                g[sl] = gg
-                if level >= 2:
-                    hm[sl] = h
+                g[pl] = gg
+                if level == DIAGONAL:
+                    hm[pl, 0] = np.einsum("fii->fi", h)
+                elif level >= GAUSS_NEWTON:
+                    hm[pl] = h
         return cost, hm, g, r
 
     q = canonical_sign(quat_normalize(q0.copy()))
-    cost_m, hm, g_m, _ = markers(q, GAUSS_NEWTON)
-    diag_blocks = np.einsum("fii->fi", hm).reshape(n_f, n_s, 3).copy()  # hm is reused
-    info = marginal_information(hm, compiled)
-    a0 = kernels.roughness(ca(q), np.zeros(n_s))[0] if compiled else increments(q)
+    # at the per-frame solution: the diagonal of the marker blocks (each segment's information
+    # per frame, for the start and the SD), and the full blocks of information_frames only
+    cost_m, hd, g_m, _ = markers(q, DIAGONAL)
+    diag_blocks = hd[:, 0].reshape(n_f, n_s, 3)
+    info = marginal_information(markers(q, GAUSS_NEWTON, information_frames(n_f))[1], compiled)
+    a0 = kernels.roughness(ca(q), np.zeros(n_s), False)[0] if compiled else increments(q)
     phi = np.concatenate([np.zeros((1, n_s, 3)), np.cumsum(a0, axis=0)])  # each segment's path
     cut = gcv_cutoff(phi, rate) if cutoff == "auto" else np.full(n_s, float(cutoff))
     lam = penalty_for_cutoff(cut, rate, info)
 
-    def prior(q: np.ndarray):
-        """a, e, the cost, the Jacobians and the gradient of the roughness term (_roughness)."""
+    def prior(q: np.ndarray, with_jac: bool = False):
+        """a, e, the cost, the Jacobians (None unless ``with_jac``: only a factorisation needs
+        them) and the gradient of the roughness term (_roughness)."""
         if compiled:
-            a, e, cost, *jac, grad = kernels.roughness(ca(q), lam)
-            return a, e, cost, tuple(jac), grad
-        return _roughness(q, lam)
+            a, e, cost, *jac, grad = kernels.roughness(ca(q), lam, with_jac)
+            return a, e, cost, tuple(jac) if with_jac else None, grad
+        a, e, cost, jac, grad = _roughness(q, lam)
+        return a, e, cost, jac if with_jac else None, grad
 
     def rotate(q: np.ndarray, delta: np.ndarray) -> np.ndarray:
         if compiled:
@@ -555,13 +589,13 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # (the roughness cost at the per-frame solution, ½ Σ λ |e|², from its increments a0)
     e0 = a0[1:] - a0[:-1]
     total0 = float(cost_m.sum()) + 0.5 * float(np.einsum("s,fsa,fsa->", lam, e0, e0))
-    q_start = rotate(q, presmooth(phi, diag_blocks.sum(axis=-1) / 3.0, lam, never))
+    q_start = rotate(q, presmooth(phi, diag_blocks.sum(axis=-1) / 3.0, lam, never, compiled))
     cm_s, hm_s, gm_s, _ = markers(q_start, NEWTON)
-    a, _, cost_p, jac, g_p = prior(q_start)
+    a, _, cost_p, jac, g_p = prior(q_start, True)
     if float(cm_s.sum()) + cost_p < total0:
         q, cost_m, hm, g_m = q_start, cm_s, hm_s, gm_s
     else:  # rare: the per-frame solution itself, with its Newton matrix
-        a, _, cost_p, jac, g_p = prior(q)
+        a, _, cost_p, jac, g_p = prior(q, True)
         hm = None
     total = float(cost_m.sum()) + cost_p
     r = None
@@ -570,7 +604,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # the matrix is factored at the start; the later steps are chord steps with that factor (the
     # gradient is exact, so the fixed point is the same). It is factored again at the current
     # point if a chord step fails or the steps shrink by less than half
-    factor, last_size, converged, size = None, np.inf, False, np.inf
+    factor, last_size, last_fresh, converged, size = None, np.inf, True, False, np.inf
     for its in range(1, max_iter + 1):  # noqa: B007
         g = g_m + g_p.reshape(n_f, n)
         if never.size:
@@ -580,6 +614,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             if factor is None:
                 if hm is None:
                     _, hm, _, _ = markers(q, NEWTON)
+                if jac is None:
+                    jac = prior(q, True)[3]
                 if never.size:
                     hm[:, fixed_cols, :] = 0.0
                     hm[:, :, fixed_cols] = 0.0
@@ -596,7 +632,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                 fresh = True
             delta = factor(-g).reshape(n_f, n_s, 3)
             q_new = rotate(q, delta)
-            cm_new, _, gm_new, r_new = markers(q_new, 1)
+            cm_new, _, gm_new, r_new = markers(q_new, GRADIENT)
             a_new, _, cp_new, jac_new, gp_new = prior(q_new)
             new_total = float(cm_new.sum()) + cp_new
             if new_total <= total * (1 + 1e-12) + 1e-30:
@@ -614,11 +650,15 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         cost_m, g_m, r = cm_new, gm_new, r_new
         hm = None  # the marker blocks of the new point are assembled only if it is factored
         size = np.abs(delta).max()
-        if size <= tol:
+        shrink = size / last_size if np.isfinite(last_size) else 0.0
+        # the distance left to the minimum: after two chord steps with one factor, which shrink
+        # linearly by ρ (the shrink), ρ / (1 − ρ) of the step; else the step itself
+        chord = not fresh and not last_fresh and shrink < 0.5
+        left = size * shrink / (1.0 - shrink) if chord else size
+        if left <= tol:
             converged = True
             break
-        shrink = size / last_size if np.isfinite(last_size) else 0.0
-        last_size = size
+        last_size, last_fresh = size, fresh
         if shrink > 0.5:  # the chord steps stall: a Newton step again
             factor = None
             mu_lm = max(mu_lm / 10.0, 1e-9)
@@ -639,8 +679,12 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     n_obs = float((marker_prob.weight > 0).sum() * 3)
     sigma2 = 2.0 * float(cost_m.sum()) / max(n_obs - 3 * n_s * n_f, 1.0)
     h_frames = diag_blocks.sum(axis=-1) / 3.0
-    sd = np.empty((n_f, n_s))
-    for s in range(n_s):
-        sd[:, s] = np.sqrt(sigma2 * _penta_inverse_diagonal(h_frames[:, s], lam[s], compiled))
+    if compiled:  # the S scalar smoothers in one kernel
+        var = kernels.scalar_smoothers(ca(h_frames), lam, np.zeros((n_f, n_s, 0)))[1]
+        sd = np.sqrt(sigma2 * var)
+    else:
+        sd = np.empty((n_f, n_s))
+        for s in range(n_s):
+            sd[:, s] = np.sqrt(sigma2 * _penta_inverse_diagonal(h_frames[:, s], lam[s]))
     return SmoothResult(q=q, r=r, w=w, v=v, cutoff_hz=cut, penalty=lam, iterations=its,
                         orientation_sd=sd, cost=total, converged=converged, last_step=size)
