@@ -140,7 +140,7 @@ def test_gravity_option_fits_a_981_flight_exactly(tmp_path):
 def test_smoother_converges_on_real_trials(name):
     """The smoother's Hessian blocks: with Gauss-Newton blocks it stopped unconverged at its
     limit of 30 iterations on the pyCGM walk (28 factorisations) and on the tennis serve (55);
-    now the walks converge in 4 iterations and the serve in 9, each with one factorisation
+    now the walks converge in 3 iterations and the serve in 8, each with one factorisation
     and no warning."""
     require_shared()
     with warnings.catch_warnings():

@@ -23,10 +23,11 @@ t + 1 through the exact Jacobians of the logarithm:
 
 The normal equations are therefore block-pentadiagonal over frames (a bandwidth of two frames),
 and the blocks between frames are the roughness term's alone, one 3 x 3 block per segment. They
-are solved in O(frames) by a block Cholesky factorisation, frame by frame with BLAS products on
-the 3S x 3S blocks (:func:`mocap_fit.fit.kernels.penta_factor`; its reference is LAPACK's banded
-Cholesky, through scipy), with Levenberg-Marquardt damping; the factor is computed in float64 and
-stored in float32 (:func:`_factor`). A frame's block is the Hessian of
+are solved in O(frames) by a block LDLᵀ factorisation, frame by frame: the inverse of each
+frame's Schur complement and three BLAS products of 3S x 3S blocks
+(:func:`mocap_fit.fit.kernels.penta_factor`; its reference is LAPACK's banded Cholesky, through
+scipy), with Levenberg-Marquardt damping; the factor is computed in float64 and stored in
+float32 (:func:`_factor`). A frame's block is the Hessian of
 its marker cost: Gauss-Newton's matrix plus stage 1's second-order Newton terms (the residuals
 times the curvature of the rotated markers and of the joint chain), in every segment. Stage 1
 leaves them out where a segment's roll rests on the roll prior, to keep each frame's matrix
@@ -62,9 +63,9 @@ f_s / 4 the two gains agree to 0.015 for F ≤ f_s / 16 and to 0.06 for F ≤ f_
 tan, so the smoother's stop band falls off a little more slowly (``tests/test_smooth.py``).
 Segment i takes λ_i from the information h_i of its per-frame estimate: 3 / trace of its 3 x 3
 block of the inverse of the frame's reduced normal matrix (the other segments free), the median
-over frames, in m². ``auto`` chooses F_i for each segment by generalised
-cross-validation of that scalar smoother on the per-frame solution's orientation increments,
-using the circulant approximation of the smoother matrix.
+over about 100 frames evenly spread (:func:`information_frames`), in m². ``auto`` chooses F_i
+for each segment by generalised cross-validation of that scalar smoother on the per-frame
+solution's orientation increments, using the circulant approximation of the smoother matrix.
 
 Velocities. ω follows from the smoothed trajectory without a differentiating filter: the central
 mean of the increments on either side of a frame, ω(t) = (a(t − 1) + a(t)) / (2 Δt), and at the
@@ -206,7 +207,7 @@ def gcv_cutoff(z: np.ndarray, rate: float, grid=CUTOFF_GRID_HZ):
 def _factor(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float,
             compiled: bool, storage=np.float32):
     """A solver of the smoother's damped normal equations H x = b (b, x: (F, n)), or None if H
-    is not positive definite: the compiled block Cholesky
+    is not positive definite: the compiled block LDLᵀ
     (:func:`mocap_fit.fit.kernels.penta_factor`) or, as its reference, LAPACK's banded
     Cholesky of :func:`_banded_normal`. The compiled factor is computed in float64 and stored
     in ``storage``: float32 by default, in hred's own memory (hred is then spent), so that the
@@ -564,7 +565,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # at the per-frame solution: the diagonal of the marker blocks (each segment's information
     # per frame, for the start and the SD), and the full blocks of information_frames only
     cost_m, hd, g_m, _ = markers(q, DIAGONAL)
-    diag_blocks = hd[:, 0].reshape(n_f, n_s, 3)
+    h_frames = hd[:, 0].reshape(n_f, n_s, 3).sum(axis=-1) / 3.0  # (F, S), m²
     info = marginal_information(markers(q, GAUSS_NEWTON, information_frames(n_f))[1], compiled)
     a0 = kernels.roughness(ca(q), np.zeros(n_s), False)[0] if compiled else increments(q)
     phi = np.concatenate([np.zeros((1, n_s, 3)), np.cumsum(a0, axis=0)])  # each segment's path
@@ -589,7 +590,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # (the roughness cost at the per-frame solution, ½ Σ λ |e|², from its increments a0)
     e0 = a0[1:] - a0[:-1]
     total0 = float(cost_m.sum()) + 0.5 * float(np.einsum("s,fsa,fsa->", lam, e0, e0))
-    q_start = rotate(q, presmooth(phi, diag_blocks.sum(axis=-1) / 3.0, lam, never, compiled))
+    q_start = rotate(q, presmooth(phi, h_frames, lam, never, compiled))
     cm_s, hm_s, gm_s, _ = markers(q_start, NEWTON)
     a, _, cost_p, jac, g_p = prior(q_start, True)
     if float(cm_s.sum()) + cost_p < total0:
@@ -633,7 +634,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             delta = factor(-g).reshape(n_f, n_s, 3)
             q_new = rotate(q, delta)
             cm_new, _, gm_new, r_new = markers(q_new, GRADIENT)
-            a_new, _, cp_new, jac_new, gp_new = prior(q_new)
+            a_new, _, cp_new, _, gp_new = prior(q_new)
             new_total = float(cm_new.sum()) + cp_new
             if new_total <= total * (1 + 1e-12) + 1e-30:
                 break
@@ -646,7 +647,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                 break
         if delta is None:
             break
-        q, a, jac, g_p, total = q_new, a_new, jac_new, gp_new, new_total
+        q, a, jac, g_p, total = q_new, a_new, None, gp_new, new_total
         cost_m, g_m, r = cm_new, gm_new, r_new
         hm = None  # the marker blocks of the new point are assembled only if it is factored
         size = np.abs(delta).max()
@@ -678,13 +679,16 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # the noise variance from the marker residuals (σ² = 2 cost / (observations − unknowns))
     n_obs = float((marker_prob.weight > 0).sum() * 3)
     sigma2 = 2.0 * float(cost_m.sum()) / max(n_obs - 3 * n_s * n_f, 1.0)
-    h_frames = diag_blocks.sum(axis=-1) / 3.0
     if compiled:  # the S scalar smoothers in one kernel
-        var = kernels.scalar_smoothers(ca(h_frames), lam, np.zeros((n_f, n_s, 0)))[1]
-        sd = np.sqrt(sigma2 * var)
+        _, var, ok = kernels.scalar_smoothers(ca(h_frames), lam, np.zeros((n_f, n_s, 0)))
+        var[:, ~ok] = np.nan  # not positive definite: no SD
     else:
-        sd = np.empty((n_f, n_s))
+        var = np.full((n_f, n_s), np.nan)
         for s in range(n_s):
-            sd[:, s] = np.sqrt(sigma2 * _penta_inverse_diagonal(h_frames[:, s], lam[s]))
+            try:
+                var[:, s] = _penta_inverse_diagonal(h_frames[:, s], lam[s])
+            except LinAlgError:
+                continue
+    sd = np.sqrt(sigma2 * var)
     return SmoothResult(q=q, r=r, w=w, v=v, cutoff_hz=cut, penalty=lam, iterations=its,
                         orientation_sd=sd, cost=total, converged=converged, last_step=size)
