@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/process.py
 	$(BIN)/python bench/scaling.py
 	$(BIN)/python bench/smoother.py
+	$(BIN)/python bench/smoother_real.py
 
 $(VENV)/.bench-installed: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'

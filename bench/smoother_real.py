@@ -1,0 +1,68 @@
+"""Benchmark (not a test): the trajectory smoother (``--smooth auto``, issue 17) against the
+exact stage 1 on the real trials of ``../shared/c3d``, inside the whole fit.
+
+Run by ``make bench`` (skipped without ../shared). Each trial is fitted ``--repeat`` times in
+one process (one BLAS thread, set by ``common``) with ``smooth="auto"``; the table gives the
+fastest stage 1 and the fastest smoother of those runs (``FitResult.step_s``) and their ratio.
+Issue 17's target is a smoother at most twice the exact stage 1. Where stage 1 converges in few
+iterations a frame (the btk walk) it is cheapest, and the ratio highest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import warnings
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(__file__))
+from common import machine  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+C3D = ROOT.parent / "shared" / "c3d"
+sys.path.insert(0, str(ROOT / "tests"))
+
+TRIALS = {  # name: (trial, keyword arguments of fit_trial)
+    "pyCGM walk": ("pycgm/Movement_trial.c3d", {"static": "pycgm/Static_trial.c3d"}),
+    "btk walk": ("btk/PiG_Motion-FlatFoot-Full.c3d",
+                 {"static": "btk/PiG_Calibration-FlatFoot-Full.c3d"}),
+    "tennis serve": ("kineticstoolkit/kinematics_tennis_serve.c3d",
+                     {"mass": 75.0, "height": 1.8, "subject": "TENNIS_SUBJECT"}),
+    "Sample_Jump2": ("c3d-org/sample00/Sample_Jump2.c3d", {"config": "helen_hayes"}),
+}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--repeat", type=int, default=8)
+    args = ap.parse_args(argv)
+    if not (C3D / "MANIFEST.md").exists():
+        print(f"skipped: the shared C3D corpus is missing at {C3D}")
+        return
+    from test_real_trials import TENNIS_SUBJECT
+
+    from mocap_fit import jit
+    from mocap_fit.pipeline import fit_trial
+
+    jit.warm_up()
+    print(f"Machine: {machine()}")
+    print("| trial | frames | exact stage 1 (ms) | smoother (ms) | smoother / stage 1 | "
+          "iterations |")
+    print("|---|---|---|---|---|---|")
+    for name, (trial, extra) in TRIALS.items():
+        kw = {k: (str(C3D / v) if k == "static" else TENNIS_SUBJECT if v == "TENNIS_SUBJECT"
+                  else v) for k, v in extra.items()}
+        t1 = ts = float("inf")
+        for _ in range(args.repeat):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = fit_trial(C3D / trial, sex="male", smooth="auto", **kw)
+            t1 = min(t1, res.step_s["stage1"])
+            ts = min(ts, res.step_s["smoother"])
+        print(f"| {name} | {res.problem.n_frames:,} | {t1 * 1e3:.1f} | {ts * 1e3:.1f} | "
+              f"{ts / t1:.2f} | {res.smoothing['iterations']} |")
+
+
+if __name__ == "__main__":
+    main()
