@@ -525,6 +525,23 @@ def test_presmoothed_start_solves_each_segments_scalar_smoother(compiled):
         assert np.abs(want).max() > 1e-3  # the path moves
 
 
+@pytest.mark.parametrize("cutoff", ["auto", 6.0])
+def test_smoother_stops_within_its_tolerance_of_the_minimum(flight, cutoff):
+    """The stop on the estimated distance left (ρ / (1 − ρ) of the last chord step): the result
+    is within tol = 1e-7 rad of the minimum, here one converged to 1e-11 (measured 3.5e-9 and
+    3.4e-8 rad), and the tighter run takes more steps."""
+    _, per_frame, _ = flight
+    ref = np.where(per_frame.ref_valid[:, None], per_frame.ref_com, np.nan)
+    args = (per_frame.problem, per_frame.after.q, ref, per_frame.ref_valid, cutoff)
+    res = smooth_stage1(*args)
+    tight = smooth_stage1(*args, tol=1e-11, max_iter=60)
+    assert res.converged and tight.converged
+    d = 2 * np.linalg.norm(res.q - tight.q * np.sign(np.sum(res.q * tight.q, -1, keepdims=True)),
+                           axis=-1)
+    assert d.max() < 1e-7
+    assert tight.iterations > res.iterations
+
+
 def test_a_smoother_that_does_not_converge_says_so(monkeypatch):
     """Stopped by its iteration limit, the smoother reports it: converged False in the result
     and in summary.json's smoothing, and a warning with the last step."""

@@ -50,7 +50,8 @@ factored once there, and the later steps reuse the factor (chord steps: the grad
 so the solution is the same); it is factored again, at the current point, only if a chord step
 fails or the steps shrink by less than half. It stops when the distance left to the minimum is
 under ``tol`` (1e-7 rad, stage 1's): after two chord steps with one factor ρ / (1 − ρ) times
-the step, ρ the ratio of the two (chord steps converge linearly); otherwise the step itself.
+the step, ρ the ratio of the two (chord steps converge linearly; after three, the larger of the
+last two ratios); otherwise the step itself.
 
 The cut-off F. For one scalar series observed with information h, the penalty λ gives the
 zero-phase gain
@@ -606,6 +607,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # gradient is exact, so the fixed point is the same). It is factored again at the current
     # point if a chord step fails or the steps shrink by less than half
     factor, last_size, last_fresh, converged, size = None, np.inf, True, False, np.inf
+    last_shrink, last_chord = 0.0, False
     for its in range(1, max_iter + 1):  # noqa: B007
         g = g_m + g_p.reshape(n_f, n)
         if never.size:
@@ -653,13 +655,15 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         size = np.abs(delta).max()
         shrink = size / last_size if np.isfinite(last_size) else 0.0
         # the distance left to the minimum: after two chord steps with one factor, which shrink
-        # linearly by ρ (the shrink), ρ / (1 − ρ) of the step; else the step itself
-        chord = not fresh and not last_fresh and shrink < 0.5
-        left = size * shrink / (1.0 - shrink) if chord else size
+        # linearly by ρ (the shrink; the larger of the last two where there are two), ρ / (1 − ρ)
+        # of the step; else the step itself
+        chord = not fresh and not last_fresh
+        rho = max(shrink, last_shrink) if chord and last_chord else shrink
+        left = size * rho / (1.0 - rho) if chord and rho < 0.5 else size
         if left <= tol:
             converged = True
             break
-        last_size, last_fresh = size, fresh
+        last_size, last_fresh, last_shrink, last_chord = size, fresh, shrink, chord
         if shrink > 0.5:  # the chord steps stall: a Newton step again
             factor = None
             mu_lm = max(mu_lm / 10.0, 1e-9)
