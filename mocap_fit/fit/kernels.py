@@ -301,20 +301,22 @@ def _constraint_vectors(lp, lc, mu, pj, path_seg, path_len, mvec):
 def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj, path_seg,
               path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt, cmat, cxr, cvec,
               evec, cs, vv, blk, rho, ey, js, grad_only=False, newton_roll=False,
-              diag_only=False):
+              diag_only=False, pt_blocks=True):
     """Stage 1's Gauss-Newton matrix h (tree blocks, the root translation last) and gradient g
     of frame f from its evaluation (c, res, R, lp, lc), with Newton's second-order terms where
     ``newton`` and it > 2 (see :func:`gauss_newton`): not for a segment whose roll rests on the
     roll prior, unless ``newton_roll`` (the smoother's full Hessian). With ``grad_only`` only g
     and the blocks of h in the root translation's row and column (which eliminating it
-    needs); with ``diag_only`` those and the segments' diagonal blocks. Those two passes clear
-    only the blocks they write."""
+    needs; none of them without ``pt_blocks``, for a gradient under the CM reference); with
+    ``diag_only`` those and the segments' diagonal blocks. Those passes clear only the blocks
+    they write."""
     n_s = nmk.shape[0]
     n_j = parent.shape[0]
     if grad_only or diag_only:  # only the blocks these passes write (and read) are cleared
         pt = pos[n_s]
-        h[pt] = 0.0
-        h[:, pt] = 0.0
+        if pt_blocks:
+            h[pt] = 0.0
+            h[:, pt] = 0.0
         if diag_only:
             for s in range(n_s):
                 h[pos[s], pos[s]] = 0.0
@@ -384,11 +386,12 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
                 for a in range(3):
                     g[p1, a] += cxr[a]
             # block (s1, t): −W [v]× (+ [Σ w c]× on the segment itself)
-            blk[:] = 0.0
-            _skew_add(blk, va, -wk)
-            if d1 == 0:
-                _skew_add(blk, cs, 1.0)
-            _add_sym_block(h, p1, pt, blk)
+            if pt_blocks:
+                blk[:] = 0.0
+                _skew_add(blk, va, -wk)
+                if d1 == 0:
+                    _skew_add(blk, cs, 1.0)
+                _add_sym_block(h, p1, pt, blk)
             if grad_only:
                 continue
             for d2 in range(d1 if diag_only else 0, d1 + 1):
@@ -420,7 +423,8 @@ def _assemble(f, it, newton, wgt, nmk, c, res, R, lp, lc, amat, parent, child, p
                         blk[a, a] += trc
                 _add_sym_block(h, p1, p2, blk)  # block (s1, s2) and its transpose
         for a in range(3):
-            h[pt, pt, a, a] += wk
+            if pt_blocks:
+                h[pt, pt, a, a] += wk
             g[pt, a] += sr[k, a]
     if newton and it > 2 and not grad_only:
         for k in range(n_s):
@@ -1292,6 +1296,8 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
     htt_inv = np.zeros((3, 3))
     wq = np.zeros((n_s, 3, 3))
     it_eq = 3 if with_eq == 3 else 1  # _assemble adds the Newton terms from iteration 3
+    grad_only = with_eq < 2
+    pt_blocks = free_t or not grad_only  # a gradient under P = 0 needs no block of h
     for i in range(n_f):
         f = rows[i]
         cost[i] = _evaluate(q[i], meas[f], wgt[f], body, nmk, ref[f], free_t, parent, child, lpar,
@@ -1304,8 +1310,8 @@ def normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, 
             continue
         _assemble(f, it_eq, with_eq == 3, wgt, nmk, c, res, R, lp, lc, amat, parent, child, pj,
                   path_seg, path_len, pos, roll_ref, roll_rows, roll_w, prior_w, h, g, sr, crt,
-                  cmat, cxr, cvec, evec, cs, vv, blk, rho, ey, js, with_eq < 2, with_eq == 3,
-                  with_eq == 4)
+                  cmat, cxr, cvec, evec, cs, vv, blk, rho, ey, js, grad_only, with_eq == 3,
+                  with_eq == 4, pt_blocks)
         pt = pos[n_s]
         if free_t:
             if h[pt, pt, 0, 0] + h[pt, pt, 1, 1] + h[pt, pt, 2, 2] > 0.0:

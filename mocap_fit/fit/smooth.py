@@ -64,7 +64,7 @@ f_s / 4 the two gains agree to 0.015 for F ≤ f_s / 16 and to 0.06 for F ≤ f_
 tan, so the smoother's stop band falls off a little more slowly (``tests/test_smooth.py``).
 Segment i takes λ_i from the information h_i of its per-frame estimate: 3 / trace of its 3 x 3
 block of the inverse of the frame's reduced normal matrix (the other segments free), the median
-over about 100 frames evenly spread (:func:`information_frames`), in m². ``auto`` chooses F_i
+over about 50 frames evenly spread (:func:`information_frames`), in m². ``auto`` chooses F_i
 for each segment by generalised cross-validation of that scalar smoother on the per-frame
 solution's orientation increments, using the circulant approximation of the smoother matrix.
 
@@ -109,11 +109,11 @@ CUTOFF_GRID_HZ = np.geomspace(0.5, 60.0, 48)  # the cut-offs ``auto`` chooses am
 # the marker pass's levels (smooth_stage1.markers): the gradient, Gauss-Newton's or Newton's
 # normal matrix, or the gradient and only the diagonal of Gauss-Newton's
 GRADIENT, GAUSS_NEWTON, NEWTON, DIAGONAL = 1, 2, 3, 4
-# about as many frames, evenly spread, of the median in marginal_information: with 100 the
+# about as many frames, evenly spread, of the median in marginal_information: with 50 the
 # penalties of the four real trials of tests/test_real_trials.py are within 0.9 % of all
-# frames' (0.010° in the smoothed orientations; with 50 0.9 % and 0.016°), and the pass costs a
-# fifth of one with 500
-INFORMATION_FRAMES = 100
+# frames' (0.016° in the smoothed orientations; with 100 0.9 % and 0.010°). Each frame costs
+# about 37 µs, 40-70 % of an exact stage 1's frame on bench-peers' and the real trials
+INFORMATION_FRAMES = 50
 
 
 @dataclass
