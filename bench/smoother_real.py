@@ -22,13 +22,14 @@ from common import machine  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 C3D = ROOT.parent / "shared" / "c3d"
 sys.path.insert(0, str(ROOT / "tests"))
+from test_real_trials import TENNIS_SUBJECT  # noqa: E402
 
 TRIALS = {  # name: (trial, keyword arguments of fit_trial)
-    "pyCGM walk": ("pycgm/Movement_trial.c3d", {"static": "pycgm/Static_trial.c3d"}),
+    "pyCGM walk": ("pycgm/Movement_trial.c3d", {"static": C3D / "pycgm/Static_trial.c3d"}),
     "btk walk": ("btk/PiG_Motion-FlatFoot-Full.c3d",
-                 {"static": "btk/PiG_Calibration-FlatFoot-Full.c3d"}),
+                 {"static": C3D / "btk/PiG_Calibration-FlatFoot-Full.c3d"}),
     "tennis serve": ("kineticstoolkit/kinematics_tennis_serve.c3d",
-                     {"mass": 75.0, "height": 1.8, "subject": "TENNIS_SUBJECT"}),
+                     {"mass": 75.0, "height": 1.8, "subject": TENNIS_SUBJECT}),
     "Sample_Jump2": ("c3d-org/sample00/Sample_Jump2.c3d", {"config": "helen_hayes"}),
 }
 
@@ -40,8 +41,6 @@ def main(argv=None) -> None:
     if not (C3D / "MANIFEST.md").exists():
         print(f"skipped: the shared C3D corpus is missing at {C3D}")
         return
-    from test_real_trials import TENNIS_SUBJECT
-
     from mocap_fit import jit
     from mocap_fit.pipeline import fit_trial
 
@@ -50,9 +49,7 @@ def main(argv=None) -> None:
     print("| trial | frames | exact stage 1 (ms) | smoother (ms) | smoother / stage 1 | "
           "iterations |")
     print("|---|---|---|---|---|---|")
-    for name, (trial, extra) in TRIALS.items():
-        kw = {k: (str(C3D / v) if k == "static" else TENNIS_SUBJECT if v == "TENNIS_SUBJECT"
-                  else v) for k, v in extra.items()}
+    for name, (trial, kw) in TRIALS.items():
         t1 = ts = float("inf")
         for _ in range(args.repeat):
             with warnings.catch_warnings():
