@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test lint demo bench bench-peers clean
+.PHONY: install test lint demo bench bench-peers tables clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)"; exit 2; }
@@ -41,6 +41,9 @@ $(VENV)/.bench-installed: $(STAMP)
 
 bench-peers: $(VENV)/.bench-installed
 	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 PYTHONIOENCODING=utf-8 $(BIN)/python bench/peers/run.py
+
+tables: $(STAMP)
+	$(BIN)/python bench/readme_tables.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -79,7 +79,7 @@ def test_signs_follow_plug_in_gait(seg, axis, deg, joint, col, expected):
 
 def test_shoulder_is_isb_yxy():
     model = BodyModel.from_json(SAMPLES / "jump_model.json")
-    names, k = model.names, model.names.index("upperarm_r")
+    k = model.names.index("upperarm_r")
     for rot, plane in ((_rot("y", -90), 90.0), (_rot("x", -90), 0.0)):  # flexion, abduction
         R = _standing(model).copy()
         R[0, k] = rot @ R[0, k]
@@ -87,7 +87,6 @@ def test_shoulder_is_isb_yxy():
         plane_got, elevation, _ = ang[0, jn.index("shoulder_r")]
         assert elevation == pytest.approx(-90.0, abs=1e-6)
         assert plane_got == pytest.approx(plane, abs=1e-6)
-    assert names  # the model has the segments used
 
 
 def test_left_is_the_mirror_of_right():
@@ -179,11 +178,41 @@ KNEES = [("btk", "l"), ("btk", "r"), ("pycgm", "l"),
                                  "trial (flexion leaking into it); see the README's table"))]
 
 
+# RMS (°) against Vicon as `make tables` prints them (the README's angle table, pig_fullbody15
+# rows: btk with its static, pycgm self-calibrated); regression bounds 25 % above, beside the
+# acceptance bound of 5°
+MEASURED_RMS = {("btk", "knee", "l"): 2.2, ("btk", "knee", "r"): 4.0,
+                ("pycgm", "knee", "l"): 3.4, ("pycgm", "knee", "r"): 7.1,
+                ("btk", "ankle", "l"): 1.6, ("btk", "ankle", "r"): 1.8,
+                ("pycgm", "ankle", "l"): 4.5, ("pycgm", "ankle", "r"): 4.6,
+                ("btk", "hip", "l"): 3.1, ("btk", "hip", "r"): 4.1,
+                ("pycgm", "hip", "l"): 2.2, ("pycgm", "hip", "r"): 3.1}
+
+
 @pytest.mark.parametrize("walk,side", KNEES)
 def test_knee_flexion_matches_vicon(walk_angles, walk, side):
     res, names, ang, _, _ = walk_angles[walk]
     vicon = res.trial.model_outputs[f"{side.upper()}KneeAngles"][:, 0]
-    assert _rms(ang[:, names.index(f"knee_{side}"), 0], vicon) < 5.0
+    rms = _rms(ang[:, names.index(f"knee_{side}"), 0], vicon)
+    assert rms < 1.25 * MEASURED_RMS[walk, "knee", side], rms
+    assert rms < 5.0
+
+
+def test_pycgm_right_knee_stays_where_it_is(walk_angles):
+    """The pycgm right knee misses the 5° acceptance bound (the xfail above); its regression
+    bound still holds it near today's 7.1°."""
+    res, names, ang, _, _ = walk_angles["pycgm"]
+    vicon = res.trial.model_outputs["RKneeAngles"][:, 0]
+    assert _rms(ang[:, names.index("knee_r"), 0], vicon) < 1.25 * MEASURED_RMS["pycgm", "knee", "r"]
+
+
+@pytest.mark.parametrize("walk", ["btk", "pycgm"])
+@pytest.mark.parametrize("side", ["l", "r"])
+def test_hip_flexion_matches_vicon(walk_angles, walk, side):
+    res, names, ang, _, _ = walk_angles[walk]
+    vicon = res.trial.model_outputs[f"{side.upper()}HipAngles"][:, 0]
+    rms = _rms(ang[:, names.index(f"hip_{side}"), 0], vicon)
+    assert rms < 1.25 * MEASURED_RMS[walk, "hip", side], rms
 
 
 @pytest.mark.parametrize("walk", ["btk", "pycgm"])
@@ -191,7 +220,9 @@ def test_knee_flexion_matches_vicon(walk_angles, walk, side):
 def test_ankle_flexion_matches_vicon_without_static_offset(walk_angles, walk, side):
     res, names, ang, _, _ = walk_angles[walk]
     vicon = res.trial.model_outputs[f"{side.upper()}AnkleAngles"][:, 0]
-    assert _rms(ang[:, names.index(f"ankle_{side}"), 0], vicon, remove_offset=True) < 5.0
+    rms = _rms(ang[:, names.index(f"ankle_{side}"), 0], vicon, remove_offset=True)
+    assert rms < 5.0
+    assert rms < 1.25 * MEASURED_RMS[walk, "ankle", side], rms
 
 
 def test_pelvis_and_foot_progression_match_vicon(walk_angles):

@@ -50,13 +50,16 @@ def test_batch_with_corrupt_trials(study, tmp_path):
     stamp = {k: (out / f"good{k}.mocapfit" / "summary.json").stat().st_mtime_ns
              for k in range(4)}
     res = CliRunner().invoke(main, args)
+    assert res.exit_code == 1, res.output  # the two bad trials fail again
     table = pd.read_csv(out / "batch_summary.csv")
     assert (table.status == "skipped").sum() == 4
     assert all((out / f"good{k}.mocapfit" / "summary.json").stat().st_mtime_ns == stamp[k]
                for k in range(4))
     res = CliRunner().invoke(main, args + ["--force"])
+    assert res.exit_code == 1, res.output
     table = pd.read_csv(out / "batch_summary.csv")
     assert (table.status == "ok").sum() == 4
+    assert (table[table.status == "ok"].after_joint_gap_max_m < 1e-9).all()
     assert all((out / f"good{k}.mocapfit" / "summary.json").stat().st_mtime_ns > stamp[k]
                for k in range(4))
 

@@ -38,6 +38,22 @@ def test_every_output_file(fitted):
                 "plots/momentum_errors.png", "plots/marker_residuals.png", "flight.rrd"}
     assert expected <= names
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".flight.mocapfit")]
+    # the files hold what they say: the plots are drawn images, the TRC is the fitted markers
+    from matplotlib.image import imread
+
+    from mocap_fit.io import load_trial
+
+    for png in sorted(p for p in names if p.endswith(".png")):
+        img = imread(out / png)
+        assert img.shape[0] > 200 and img.shape[1] > 200, png
+        assert len(np.unique(img.reshape(-1, img.shape[-1]), axis=0)) > 50, png  # not blank
+    trc, fitted_csv = load_trial(out / "flight_fit.trc"), load_trial(out / "markers_fit.csv")
+    # the TRC adds the joint centres after the fitted markers
+    n_mk = len(fitted_csv.labels)
+    assert trc.labels[:n_mk] == fitted_csv.labels and trc.n_frames == fitted_csv.n_frames
+    assert np.allclose(trc.markers[:, :n_mk], fitted_csv.markers, atol=1e-5, equal_nan=True)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["after"]["joint_gap_max_m"] < 1e-9 < summary["before"]["joint_gap_max_m"]
 
 
 def test_csv_contract_and_rows(fitted):
@@ -75,11 +91,11 @@ def test_values_agree_with_python_api(fitted):
     names = res.problem.names
     trunk = kin[kin.segment == "trunk"]
     k = names.index("trunk")
-    assert np.allclose(trunk[["x", "y", "z"]].to_numpy(), res.after.r[:, k], atol=1e-9)
-    assert np.allclose(trunk[["wx", "wy", "wz"]].to_numpy(), res.after.w[:, k], atol=1e-7)
+    # the fit is deterministic and the CSV keeps every bit (repr of each float)
+    assert np.array_equal(trunk[["x", "y", "z"]].to_numpy(), res.after.r[:, k])
+    assert np.array_equal(trunk[["wx", "wy", "wz"]].to_numpy(), res.after.w[:, k])
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["after"]["H_max_kg_m2_s"] == pytest.approx(
-        res.summary()["after"]["H_max_kg_m2_s"], rel=1e-3, abs=1e-12)
+    assert summary["after"] == res.summary()["after"]
 
 
 def test_independent_recomputation(fitted):
@@ -238,8 +254,9 @@ def test_real_plug_in_gait_trial(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["frames"] == 323 and s["after"]["joint_gap_max_m"] < 1e-9
     assert s["before"]["joint_gap_max_m"] > 1e-3
-    assert s["after"]["marker_rms_m"] < 0.05
-    assert (out / "plots" / "joint_gaps.png").exists()
+    # 21.3 mm (`make tables`, the real-trial table): regression bound 25 % above it
+    assert s["after"]["marker_rms_m"] < 0.0213 * 1.25
+    assert s["after"]["P_max_m"] < 1e-9  # the plates' reference met inside its intervals
 
 
 def test_strict_exits_1_on_warnings(tmp_path, fitted):

@@ -38,6 +38,7 @@ def test_inspect_text_report():
 
 def test_inspect_reports_gaps():
     res = CliRunner().invoke(main, ["inspect", "--json", str(C3D_DIR / "pycgm/Movement_trial.c3d")])
+    assert res.exit_code == 0, res.output
     info = json.loads(res.stdout)
     gaps = [m for m in info["markers"] if m["missing_pct"] > 0]
     assert gaps and all(m["longest_gap_frames"] > 0 for m in gaps)

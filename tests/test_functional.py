@@ -128,10 +128,15 @@ def test_calibrate_functional_corrects_a_wrong_hip_rule():
         func = calibrate(stand, None, mass=model.mass, height=model.height, sex="male",
                          functional=rom)
     true = {j.name: j.in_parent for j in model.joints}
+    # measured by `make tables` (functional): the README's figures; regression bounds 25 % above
+    measured_mm = {"hip_l": 1.10, "hip_r": 0.58, "shoulder_l": 1.44, "shoulder_r": 0.28}
     for j_rule, j_func in zip(rule.joints, func.joints, strict=True):
         if j_rule.name.startswith("hip"):
             assert np.linalg.norm(j_rule.in_parent - true[j_rule.name]) > 0.01
             assert np.linalg.norm(j_func.in_parent - true[j_func.name]) < 0.005, j_func.name
+        if j_rule.name in measured_mm:
+            err = 1000.0 * np.linalg.norm(j_func.in_parent - true[j_func.name])
+            assert err < 1.25 * measured_mm[j_rule.name], (j_rule.name, err)
     assert set(func.functional) == {"hip_l", "hip_r", "shoulder_l", "shoulder_r"}
     # kept in model.json, so that the fit places the functional centres in every frame
     from mocap_fit.model import BodyModel

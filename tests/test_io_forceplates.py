@@ -58,6 +58,69 @@ def test_plates_agree_with_ezc3d(name):
         assert np.abs(p.free_moment[loaded] - tz[loaded]).max() < 1e-6
 
 
+@pytest.mark.parametrize("name", ["type-2a.c3d", "type-4a.c3d", "TYPE-2.C3D", "TYPE-4.C3D"])
+def test_zero_baseline_of_sample10(name):
+    """sample10 stores FORCE_PLATFORM:ZERO = (1, 10): the C3D specification's baseline, the mean
+    of each plate channel over those (unloaded) frames, is subtracted; ezc3d does not subtract
+    it. So ours is ezc3d's minus ezc3d's mean over frames 1-10, to rounding where the plate is
+    flat (type-2a/4a) and to 0.05 % of the peak where its corners tilt it by 1.6 mm (TYPE-2/4:
+    the two normals differ by 3 mrad). And the frames where nobody stands on a plate read zero
+    (measured: 0.15 N at most, against 6.4 N without the baseline; TYPE-2/4 0.04 against
+    0.33 N)."""
+    ezc3d = pytest.importorskip("ezc3d")
+    path = C3D_DIR / "c3d-org/sample10" / name
+    trial = load_trial(path)
+    c = ezc3d.c3d(str(path), extract_forceplat_data=True)
+    assert list(c["parameters"]["FORCE_PLATFORM"]["ZERO"]["value"]) == [1, 10]
+    flat = name.islower()
+    for p, ref in zip(trial.force_plates, c["data"]["platform"], strict=True):
+        ratio = round(p.analog_rate / trial.rate)
+        theirs = ref["force"].T
+        base = theirs[: 10 * ratio].mean(axis=0)
+        peak = np.abs(p.force).max()
+        tol = 1e-4 if flat else 5e-4 * peak
+        assert np.abs(p.force - (theirs - base)).max() < tol
+        assert np.abs(base).max() > (5.0 if flat else 0.3)  # the baseline is there to remove
+        quiet = np.abs(theirs[:, 2] - base[2]) < 0.01 * peak  # nobody on the plate
+        assert quiet.mean() > 0.7
+        assert np.abs(p.force[quiet].mean(axis=0)).max() < (0.2 if flat else 0.06)
+        assert np.abs(theirs[quiet].mean(axis=0)).max() > (5.0 if flat else 0.2)
+
+
+def test_zero_range_on_a_loaded_plate_is_not_used(monkeypatch):
+    """A ZERO range where the plate carries a load is not a baseline (the specification: the
+    plates must be unloaded there): it is ignored, with a warning that names the parameter and
+    the plate. sample10's type-2a read with ZERO moved onto frames in which the subject stands on
+    plate 1; (0, 10) reads as (1, 10) and (0, 0) subtracts nothing."""
+    from mocap_fit.io import c3d_reader
+
+    path = C3D_DIR / "c3d-org/sample10/type-2a.c3d"
+    real = c3d_reader.read_raw_c3d
+
+    def with_zero(first, last):
+        def read(p):
+            raw = real(p)
+            raw.params["FORCE_PLATFORM"]["ZERO"] = np.array([first, last])
+            return raw
+        monkeypatch.setattr(c3d_reader, "read_raw_c3d", read)
+        return load_trial(path)
+
+    plain = with_zero(0, 0)
+    assert plain.first_frame == 1
+    fz = plain.force_plates[0].force_pt[:, 2]
+    on = int(np.flatnonzero(fz > 300.0)[0]) + 1  # 1-based frame numbers
+    loaded = with_zero(on, on + 4)
+    assert any(w.startswith(f"FORCE_PLATFORM:ZERO frames {on}-{on + 4}: plate 1 is loaded "
+                            "there") for w in loaded.warnings), loaded.warnings
+    assert np.array_equal(loaded.force_plates[0].force, plain.force_plates[0].force)
+    first10 = with_zero(1, 10)
+    assert not [w for w in first10.warnings if "ZERO" in w]
+    base = plain.force_plates[0].force[:10 * 16].mean(axis=0)  # 960 Hz analog, 60 Hz frames
+    assert np.allclose(first10.force_plates[0].force, plain.force_plates[0].force - base,
+                       atol=1e-6) and np.abs(base).max() > 5.0
+    assert np.array_equal(with_zero(0, 10).force_plates[0].force, first10.force_plates[0].force)
+
+
 def test_point_rate_resampling_is_block_mean():
     trial = load_trial(C3D_DIR / "pycgm/Movement_trial.c3d")
     p = trial.force_plates[0]

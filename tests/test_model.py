@@ -7,7 +7,8 @@ import re
 
 import numpy as np
 import pytest
-from conftest import C3D_DIR, SHARED
+from conftest import C3D_DIR, SHARED, require_shared
+from snapshots import CASES, calibration_figures, case_key, read_snapshot
 
 from mocap_fit.errors import InputError
 from mocap_fit.io import load_trial
@@ -262,3 +263,25 @@ def test_hand_written_model_is_accepted_by_the_fit(tmp_path):
     s = res.summary()
     assert s["after"]["joint_gap_max_m"] < 1e-12 and s["after"]["H_max_kg_m2_s"] < 1e-9
     assert np.abs(res.after.r - truth.r).max() < 0.01
+
+
+@pytest.mark.parametrize("config,trial,kwargs", CASES,
+                         ids=[case_key(c, t) for c, t, _ in CASES])
+def test_calibration_stays_pinned(config, trial, kwargs):
+    """Every shipped configuration calibrates its shared trial as it did when the snapshot was
+    taken (`python bench/readme_tables.py snapshot`): lengths and joint centres within 0.5 mm,
+    masses within 0.1 %. The plausibility bounds above (±20-25 % of de Leva's lengths) would not
+    see a joint-centre rule moved by a centimetre; this does."""
+    require_shared()
+    want = read_snapshot()[case_key(config, trial)]
+    got = calibration_figures(config, trial, kwargs)
+    assert got["mass_kg"] == pytest.approx(want["mass_kg"], rel=1e-3)
+    assert set(got["segments"]) == set(want["segments"])
+    for name, seg in want["segments"].items():
+        assert got["segments"][name]["length_mm"] == pytest.approx(seg["length_mm"], abs=0.5), name
+        assert got["segments"][name]["mass_kg"] == pytest.approx(seg["mass_kg"], rel=1e-3), name
+    assert set(got["joints"]) == set(want["joints"])
+    for name, jt in want["joints"].items():
+        for side in ("in_parent_mm", "in_child_mm"):
+            d = np.abs(np.subtract(got["joints"][name][side], jt[side])).max()
+            assert d <= 0.5, (name, side, d)

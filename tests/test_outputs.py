@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from click.testing import CliRunner
 
 from mocap_fit.cli import main
 
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "sample_trials"
 
 
@@ -128,25 +129,41 @@ def test_warnings_go_through_logging(caplog):
 
 
 def test_batch_log_has_no_progress_frames(tmp_path):
-    """A redirected batch log gets no tqdm carriage returns."""
+    """A redirected batch log gets no tqdm carriage returns; both trials fit (exit code 0)."""
+    import csv
     import shutil
 
-    for name in ("flight.c3d", "planar3.c3d"):
-        shutil.copy(SAMPLES / name, tmp_path / name)
+    for name in ("a.c3d", "b.c3d"):
+        shutil.copy(SAMPLES / "planar3.c3d", tmp_path / name)
     proc = subprocess.run([sys.executable, "-m", "mocap_fit", "batch", str(tmp_path / "*.c3d"),
                            "--model", str(SAMPLES / "planar3_model.json"), "-j", "1",
                            "--no-rrd", "--no-plots", "--out", str(tmp_path / "out")],
                           capture_output=True, text=True, cwd=tmp_path)
-    assert "batch_summary" in proc.stdout or (tmp_path / "out" / "batch_summary.csv").exists()
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "2 fitted, 0 failed" in proc.stdout
+    with open(tmp_path / "out" / "batch_summary.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(Path(r["trial"]).name, r["status"], r["frames"]) for r in rows] == [
+        ("a.c3d", "ok", "101"), ("b.c3d", "ok", "101")]
+    # planar3's fit closes its joints (measured 4.4e-16 m after, 4.0e-2 m before)
+    assert all(float(r["after_joint_gap_max_m"]) < 1e-12 for r in rows)
     assert "\r" not in proc.stderr
 
 
 def test_plots_written(jump):
+    """Every plot is there and drawn: an image with axes, lines and labels, not a blank page."""
+    from matplotlib.image import imread
+
     _, d = jump
     names = {p.name for p in (d / "csv" / "plots").iterdir()}
     assert {"joint_gaps.png", "momentum_errors.png", "cm_reference.png",
             "momentum_components.png", "grf.png", "marker_residuals.png",
-            "determination.png"} <= names
+            "determination.png", "joint_moments.png", "residuals.png"} <= names
+    for name in sorted(names):
+        img = imread(d / "csv" / "plots" / name)
+        assert min(img.shape[:2]) > 200, name
+        colours = np.unique(img.reshape(-1, img.shape[-1]), axis=0)
+        assert len(colours) > 50, (name, len(colours))
 
 
 def test_limb_groups(jump):

@@ -33,14 +33,24 @@ def walks():
     return out
 
 
+# measured by `make tables` (the README's real-trial table): largest frame-to-frame rotation (°),
+# largest |ω| (rad/s) and marker RMS after the fit (mm); the regression bounds sit 25 % above
+MEASURED = {"pycgm": {"step": 9.5, "w": 17.2, "rms": 21.3},
+            "btk": {"step": 4.7, "w": 8.1, "rms": 10.8}}
+MARGIN = 1.25
+
+
 @pytest.mark.parametrize("name", list(WALKS))
 def test_walk_is_continuous(walks, name):
     res = walks[name]
     steps = np.degrees(step_angles(res.after.q))
     worst = {n: float(steps[:, s].max()) for s, n in enumerate(res.problem.names)}
-    assert max(worst.values()) < 20.0, worst  # 100-120 Hz walks
-    w = np.linalg.norm(res.after.w, axis=-1)
-    assert np.nanmax(w) <= 40.0
+    w = float(np.nanmax(np.linalg.norm(res.after.w, axis=-1)))
+    assert max(worst.values()) < 20.0 and w <= 40.0  # the acceptance bounds (issue 26)
+    assert max(worst.values()) < MARGIN * MEASURED[name]["step"], worst
+    assert w < MARGIN * MEASURED[name]["w"], w
+    rms = 1000.0 * res.summary()["after"]["marker_rms_m"]
+    assert rms < MARGIN * MEASURED[name]["rms"], rms
 
 
 @pytest.mark.parametrize("name", list(WALKS))
@@ -141,7 +151,8 @@ def test_smoother_converges_on_real_trials(name):
     """The smoother's Hessian blocks: with Gauss-Newton blocks it stopped unconverged at its
     limit of 30 iterations on the pyCGM walk (28 factorisations) and on the tennis serve (55);
     now the walks converge in 3 iterations and the serve in 8, each with one factorisation
-    and no warning."""
+    and no warning (measured with `fit_trial(..., smooth="auto").smoothing`); the bound
+    sits 25 % above, rounded down."""
     require_shared()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -153,5 +164,6 @@ def test_smoother_converges_on_real_trials(name):
             res = fit_trial(C3D_DIR / trial, static=C3D_DIR / static, sex="male",
                             smooth="auto")
     assert res.smoothing["converged"]
-    assert res.smoothing["iterations"] <= 12, res.smoothing["iterations"]
+    measured = {"pycgm": 3, "btk": 3, "tennis": 8}[name]
+    assert res.smoothing["iterations"] <= int(MARGIN * measured), res.smoothing["iterations"]
     assert not [w for w in res.warnings if "smoother" in w]

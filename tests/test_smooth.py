@@ -20,7 +20,6 @@ from mocap_fit.fit.smooth import (
     penalty_for_cutoff,
     smooth_stage1,
 )
-from mocap_fit.geometry.quaternion import quat_to_matrix
 from mocap_fit.io import load_trial
 from mocap_fit.model.body import BodyModel
 from mocap_fit.pipeline import fit_trial
@@ -57,13 +56,30 @@ def test_cutoff_mapping_matches_butterworth_filtfilt():
         assert amp == pytest.approx(gain(f0, 6.0, rate), abs=0.01)
 
 
-def test_filtfilt_reference_at_the_cutoff():
-    """The Butterworth reference itself: filtfilt halves a sinusoid at the cut-off."""
-    rate, cutoff = 100.0, 6.0
+def test_presmoother_gain_is_the_butterworths():
+    """Our scalar smoother (`presmooth`, the smoother's start and its per-segment core) with
+    λ = penalty_for_cutoff(F): the amplitude it leaves of a sinusoidal rotation is scipy's
+    2nd-order Butterworth gain run forwards and backwards, |H(f)|², to 0.015 for f ≤ f_s / 16
+    (½ at the cut-off itself)."""
+    from mocap_fit.fit.smooth import presmooth
+
+    rate, cutoff, n = 100.0, 6.0, 3000
+    t = np.arange(n) / rate
     b, a = butter(2, cutoff / (rate / 2))
-    t = np.arange(4000) / rate
-    y = filtfilt(b, a, np.sin(2 * np.pi * cutoff * t))
-    assert np.sqrt(2 * np.mean(y[500:-500] ** 2)) == pytest.approx(0.5, abs=0.01)
+    freqs = (1.0, 3.0, 6.0)
+    _, resp = freqz(b, a, worN=np.array(freqs), fs=rate)
+    phi = np.zeros((n, len(freqs), 3))
+    for s, f0 in enumerate(freqs):
+        phi[:, s, 2] = 0.2 * np.sin(2 * np.pi * f0 * t)  # a 0.2 rad swing about z
+    h = np.ones((n, len(freqs)))
+    lam = np.full(len(freqs), float(penalty_for_cutoff(cutoff, rate)))
+    out = phi + presmooth(phi, h, lam, never=np.zeros(0, dtype=int), compiled=False)
+    mid = slice(500, -500)
+    for s, f0 in enumerate(freqs):
+        amp = np.sqrt(2 * np.mean(out[mid, s, 2] ** 2)) / 0.2
+        assert amp == pytest.approx(np.abs(resp[s]) ** 2, abs=0.015), f0
+        assert np.abs(out[:, s, :2]).max() < 1e-12  # the other axes stay still
+    assert np.sqrt(2 * np.mean(out[mid, 2, 2] ** 2)) / 0.2 == pytest.approx(0.5, abs=0.01)
 
 
 def test_log_jacobian_against_finite_differences():
@@ -83,12 +99,10 @@ def test_log_jacobian_against_finite_differences():
 
 
 def test_increments_against_scipy():
-    rng = np.random.default_rng(1)
     q = Rotation.random(50, random_state=2).as_quat()
     a = increments(q[:, None])[:, 0]
     ref = (Rotation.from_quat(q[1:]) * Rotation.from_quat(q[:-1]).inv()).as_rotvec()
     assert np.allclose(a, ref, atol=1e-12)
-    assert rng is not None
 
 
 def test_automatic_cutoffs_on_a_noisy_sinusoid():
@@ -201,14 +215,24 @@ def test_cli_smooth_option(tmp_path):
 
 
 def test_smoothed_velocities_follow_the_trajectory(flight):
-    """ω is the central mean of the smoothed increments (before stage 2 adjusts it)."""
+    """ω (before stage 2 adjusts it) is the derivative of the smoothed orientations: against
+    scipy's rotation over two frames, ω ≈ log(R(t+1) R(t-1)ᵀ) / 2Δt, to second order in Δt."""
     _, per_frame, _ = flight
     prob = per_frame.problem
     sm = smooth_stage1(prob, per_frame.after.q, None, None, 10.0)
-    a = increments(sm.q)
-    assert np.allclose(sm.w[5], (a[4] + a[5]) / 2 * prob.rate)
-    R = quat_to_matrix(sm.q)
+    n_f, n_s = sm.q.shape[:2]
+    rot = Rotation.from_quat(sm.q.reshape(-1, 4))
+    R = rot.as_matrix().reshape(n_f, n_s, 3, 3)
     assert np.isfinite(R).all()
+    fd = Rotation.from_quat(sm.q[2:].reshape(-1, 4)) * Rotation.from_quat(
+        sm.q[:-2].reshape(-1, 4)).inv()
+    fd = fd.as_rotvec().reshape(n_f - 2, n_s, 3) * prob.rate / 2.0
+    err = np.linalg.norm(sm.w[1:-1] - fd, axis=-1)
+    scale = np.linalg.norm(fd, axis=-1).max()
+    assert scale > 1.0  # the body turns (rad/s)
+    # the central mean of two increments and the two-frame rotation differ by O(Δt²|ω||ω̇|):
+    # measured 3.4e-3 rad/s at |ω| up to 8.9 rad/s; bound 30 % above
+    assert err.max() < 5e-4 * scale, (err.max(), scale)
 
 
 @pytest.mark.parametrize("case", ["all_markers_gap", "hand_never_seen"])

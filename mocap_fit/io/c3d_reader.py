@@ -242,7 +242,8 @@ def _load_c3d(path: str | Path, vertical: str = "auto") -> Trial:
 
     plates = []
     try:
-        plates = _plates(raw, analog, an_units, scale, analog_rate, ratio, raw.first_frame)
+        plates = _plates(raw, analog, an_units, scale, analog_rate, ratio, raw.first_frame,
+                         warns)
     except InputError:
         raise
     except Exception as exc:  # a malformed FORCE_PLATFORM group should not hide the markers
@@ -266,7 +267,8 @@ def _per_channel(value, n: int, default: float) -> np.ndarray:
     return arr
 
 
-def _plates(raw: RawC3D, analog, units, length_scale, analog_rate, ratio, first_frame):
+def _plates(raw: RawC3D, analog, units, length_scale, analog_rate, ratio, first_frame,
+            warns: list[str]):
     fp = raw.params.get("FORCE_PLATFORM", {})
     used = int(_num(raw, "FORCE_PLATFORM:USED", 0))
     if used <= 0 or analog.shape[1] == 0:
@@ -278,10 +280,14 @@ def _plates(raw: RawC3D, analog, units, length_scale, analog_rate, ratio, first_
     chan = chan.reshape(used, -1) if chan.ndim < 2 else chan
     cal = fp.get("CAL_MATRIX")
     zero = fp.get("ZERO")
+    # FORCE_PLATFORM:ZERO (c3d.org): the range of 3D frames (first, last) whose mean of each
+    # plate channel is the baseline to subtract; (0, 0) means no correction and (0, 10) reads
+    # as (1, 10). Applied only where the plate is unloaded in that range (checked below).
     zero_rng = None
     if zero is not None and np.asarray(zero).size >= 2:
         z0, z1 = (int(v) for v in np.asarray(zero).ravel()[:2])
-        if z0 >= 1 and z1 > z0:
+        z0 = max(z0, 1)
+        if z1 >= z0:
             zero_rng = (z0 - first_frame, z1 - first_frame + 1)
     plates = []
     for k in range(used):
@@ -310,6 +316,29 @@ def _plates(raw: RawC3D, analog, units, length_scale, analog_rate, ratio, first_
             ch = ch @ c  # (ch @ C.T) with C[row, col] = c[col, row]
         with _warnings.catch_warnings():
             _warnings.simplefilter("ignore")
-            plates.append(compute_plate(k + 1, ptype, corners[k], origin, ch, ms,
-                                        analog_rate, ratio, zero_rng))
+            plate = compute_plate(k + 1, ptype, corners[k], origin, ch, ms, analog_rate, ratio)
+            window = _zero_window(zero_rng, plate.force_pt.shape[0])
+            if window is not None:
+                fz = plate.force_pt[window[0]:window[1], 2]
+                if abs(float(fz.mean())) > ZERO_LOADED_N or float(fz.std()) > ZERO_NOISE_N:
+                    warns.append(f"FORCE_PLATFORM:ZERO frames {zero[0]}-{zero[1]}: plate {k + 1}"
+                                 f" is loaded there (Fz {fz.mean():.0f} ± {fz.std():.0f} N): "
+                                 f"no baseline subtracted")
+                else:
+                    plate = compute_plate(k + 1, ptype, corners[k], origin, ch, ms,
+                                          analog_rate, ratio, window)
+            plates.append(plate)
     return plates
+
+
+# a ZERO range is taken as unloaded when the plate's vertical force there stays within these
+ZERO_LOADED_N = 50.0  # |mean|, N (offsets of unloaded plates seen: up to 25 N)
+ZERO_NOISE_N = 10.0  # standard deviation, N
+
+
+def _zero_window(zero_rng: tuple[int, int] | None, n_frames: int) -> tuple[int, int] | None:
+    """The ZERO range as 0-based point frames [a, b) inside the trial, or None."""
+    if zero_rng is None:
+        return None
+    a, b = max(zero_rng[0], 0), min(zero_rng[1], n_frames)
+    return (a, b) if b > a else None

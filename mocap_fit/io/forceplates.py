@@ -88,13 +88,17 @@ def compute_plate(index: int, ptype: int, corners: np.ndarray, origin: np.ndarra
     corners, origin : in metres (lab frame / plate frame).
     ratio : int
         Analog samples per point frame.
-    zero : (first, last) point-frame range (0-based) whose mean is subtracted, or None.
+    zero : [first, last) point-frame range (0-based) whose mean is subtracted (the C3D
+        FORCE_PLATFORM:ZERO baseline), or None.
     """
     ch = channels * moment_scale[None, :]
     if zero is not None:
         a, b = zero
         if 0 <= a < b and b * ratio <= ch.shape[0]:
-            ch = ch - ch[a * ratio : b * ratio].mean(axis=0)
+            base = ch[a * ratio : b * ratio].mean(axis=0)
+            if ptype == 1:
+                base[3:5] = 0.0  # type 1 stores the COP itself: no baseline on a position
+            ch = ch - base
     rot = plate_axes(corners)
     centre = corners.mean(axis=0)
 

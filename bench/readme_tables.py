@@ -1,0 +1,198 @@
+"""Print every figure of the README's real-trial, angle and functional tables (`make tables`).
+
+Each table of the README names this script beside it; the tests' regression bounds quote the
+same figures. Needs the shared C3D corpus (``../shared/c3d``), read only.
+
+    python bench/readme_tables.py [real|angles|functional|proportions|snapshot ...]
+"""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+C3D = ROOT.parent / "shared" / "c3d"
+sys.path.insert(0, str(ROOT / "tests"))
+
+TENNIS = "kineticstoolkit/kinematics_tennis_serve.c3d"
+TENNIS_SUBJECT = {"LeftLegLength": 0.9, "RightLegLength": 0.9, "LeftKneeWidth": 0.1,
+                  "RightKneeWidth": 0.1, "LeftAnkleWidth": 0.07, "RightAnkleWidth": 0.07,
+                  "LeftElbowWidth": 0.07, "RightElbowWidth": 0.07, "LeftWristWidth": 0.05,
+                  "RightWristWidth": 0.05}
+PYCGM = ("pycgm/Movement_trial.c3d", "pycgm/Static_trial.c3d")
+BTK = ("btk/PiG_Motion-FlatFoot-Full.c3d", "btk/PiG_Calibration-FlatFoot-Full.c3d")
+
+
+def _fit(trial, static=None, **kw):
+    from mocap_fit.pipeline import fit_trial
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return fit_trial(C3D / trial, static=None if static is None else C3D / static,
+                         sex="male", **kw)
+
+
+def _mm(res, which):
+    return 1000.0 * res.summary()[which]["marker_rms_m"]
+
+
+def real_trials() -> None:
+    """The real-trial table: continuity (the figures of ../shared/tools/continuity.py) and fit."""
+    from mocap_fit.fit.exact1 import step_angles
+
+    print("| trial | steps > 20° | max step (°) | max |ω| (rad/s) | marker RMS before / after "
+          "(mm) | flight / reference |")
+    rows = [("pycgm walk (120 Hz)", _fit(*PYCGM)), ("btk FlatFoot walk (100 Hz)", _fit(*BTK)),
+            ("tennis serve (50 Hz)", _fit(TENNIS, mass=75.0, height=1.8,
+                                          subject=TENNIS_SUBJECT))]
+    for name, res in rows:
+        steps = np.degrees(step_angles(res.after.q))
+        w = np.nanmax(np.linalg.norm(res.after.w, axis=-1))
+        fl = [p for p in res.phases if p.kind == "flight"]
+        kinds = [k for _, _, k in res.reference_intervals]
+        dur = [res.time[p.stop - 1] - res.time[p.start] for p in fl]
+        ref = (f"{len(fl)} flights of {min(dur):.2f}-{max(dur):.2f} s" if fl else "none") + \
+            f" / {len(kinds)} intervals ({', '.join(sorted(set(kinds)))})"
+        print(f"| {name} | {int((steps > 20).sum())} | {np.nanmax(steps):.1f} | {w:.1f} | "
+              f"{_mm(res, 'before'):.1f} / {_mm(res, 'after'):.1f} | {ref} |")
+        over = {n: f"{steps[:, s].max():.1f}° ({int((steps[:, s] > 20).sum())})"
+                for s, n in enumerate(res.problem.names) if steps[:, s].max() > 20}
+        if over:
+            print(f"    {name}: segments with steps over 20°, max (count): {over}")
+
+
+def _rms(ours, vicon, remove_offset=False):
+    ok = np.isfinite(ours) & np.isfinite(vicon) & (vicon != 0)
+    d = ours[ok] - vicon[ok]
+    if remove_offset:
+        d = d - d.mean()
+    return float(np.sqrt(np.mean(d ** 2)))
+
+
+def angles() -> None:
+    """The angle table: RMS differences (°) from Vicon's stored Plug-in Gait angles."""
+    print("| trial, calibration | config | hip flex/add/rot | knee flex/add/rot | ankle flex "
+          "(offset removed)/inv/rot | pelvis tilt/obl/rot | foot progression | marker RMS "
+          "before/after (mm) |")
+    cases = [("btk, its static", BTK), ("pycgm, self-calibrated", (PYCGM[0], None)),
+             ("pycgm, its static", PYCGM)]
+    for label, (trial, static) in cases:
+        for config in ("pig_fullbody", "pig_fullbody15"):
+            res = _fit(trial, static, config=config)
+            names, ang = res.joint_angles()
+            snames, seg = res.segment_angles()
+            mo = res.trial.model_outputs
+            cells = []
+            for joint, key in (("hip", "HipAngles"), ("knee", "KneeAngles"),
+                               ("ankle", "AnkleAngles")):
+                sides = []
+                for side in "lr":
+                    a = ang[:, names.index(f"{joint}_{side}")]
+                    v = mo[f"{side.upper()}{key}"]
+                    sides.append(f"{side.upper()} " + "/".join(
+                        f"{_rms(a[:, c], v[:, c], joint == 'ankle' and c == 0):.1f}"
+                        for c in range(3)))
+                cells.append("<br>".join(sides))
+            root = "pelvis" if "pelvis" in snames else "trunk"
+            pel = seg[:, snames.index(root)]
+            cells.append("/".join(f"{_rms(pel[:, c], mo['RPelvisAngles'][:, c]):.1f}"
+                                  for c in range(3)) + f" ({root})")
+            cells.append(" ".join(
+                f"{s.upper()} "
+                f"{_rms(seg[:, snames.index(f'foot_{s}'), 2], mo[f'{s.upper()}FootProgressAngles'][:, 2]):.1f}"  # noqa: E501
+                for s in "lr"))
+            cells.append(f"{_mm(res, 'before'):.1f} / {_mm(res, 'after'):.1f}")
+            print(f"| {label} | {config} | " + " | ".join(cells) + " |")
+
+
+def functional() -> None:
+    """The functional joint centres: the synthetic star arcs of tests/test_functional.py, and
+    the notes of `--functional self` on the shared walks."""
+    from test_functional import NOISE, _star
+
+    from mocap_fit.model import calibrate
+    from mocap_fit.simulate import body14
+
+    body = body14.make_body(medial=False)
+    model = body.model
+    n = 600
+    t = np.arange(n) / 100.0
+    k = model.names.index(model.root)
+    rots = {j.name: body14.rotvec_to_matrix(
+        _star(t) if j.name.startswith(("hip", "shoulder")) else np.zeros((n, 3)))
+        for j in model.joints}
+    R, r = body14.forward_kinematics(body, np.broadcast_to(body.rest_R[k], (n, 3, 3)).copy(),
+                                     np.broadcast_to(body.rest_r[k], (n, 3)).copy(), rots)
+    labels, x = body14.markers_from_poses(model, R, r)
+    x = x + np.random.default_rng(1).normal(scale=NOISE, size=x.shape)
+    true = {j.name: j.in_parent for j in model.joints}
+    for legs in (body.subject["LeftLegLength"], 0.80):
+        subj = {**body.subject, "LeftLegLength": legs, "RightLegLength": legs}
+        rom = body14.trial_from_markers(dict(zip(labels, np.swapaxes(x, 0, 1), strict=True)),
+                                        100.0, subj)
+        stand = body14.trial_from_markers(body14.standing_markers(medial=False), 100.0, subj)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            kw = dict(mass=model.mass, height=model.height, sex="male")
+            rule, func = calibrate(stand, None, **kw), calibrate(stand, None, functional=rom, **kw)
+        errs = []
+        for jr, jf in zip(rule.joints, func.joints, strict=True):
+            if jr.name.startswith(("hip", "shoulder")):
+                e_rule = 1000 * np.linalg.norm(jr.in_parent - true[jr.name])
+                e_func = 1000 * np.linalg.norm(jf.in_parent - true[jf.name])
+                errs.append(f"{jr.name} rule {e_rule:.1f} -> functional {e_func:.2f} mm")
+        print(f"synthetic star arcs, leg length {legs:.3f} m: " + "; ".join(errs))
+    from mocap_fit.io import load_trial
+
+    for walk in (PYCGM[0], BTK[0]):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = calibrate(load_trial(C3D / walk), "pig_fullbody15", sex="male",
+                          functional="self")
+        print(f"{walk} --functional self: kept {sorted(m.functional)}")
+        for note in m.notes:
+            if note.startswith("functional"):
+                print("   ", note)
+
+
+def proportions() -> None:
+    """The calibrated static models of the shared walks: segment lengths (mm), masses (kg) and
+    the length against de Leva's, scaled by height (tests/test_model.py quotes them)."""
+    from mocap_fit.io import load_trial
+    from mocap_fit.model import calibrate, deleva
+
+    rows = {"head": "head_cerv", "shank": "shank_ajc"}
+    for static in (PYCGM[1], BTK[1]):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = calibrate(load_trial(C3D / static))
+        h = m.height * 1000.0 / deleva.REFERENCE_HEIGHT_MM[m.sex]
+        print(f"{static} (mass {m.mass:.2f} kg, height {m.height:.3f} m, {m.sex}):")
+        for seg in m.segments:
+            ref = deleva.row(rows.get(seg.name.split("_")[0], seg.name.split("_")[0]),
+                             m.sex).length_mm * h
+            print(f"    {seg.name:11s} length {1000 * seg.length:6.1f} mm "
+                  f"({1000 * seg.length / ref:.3f} of de Leva's)  mass {seg.mass:6.3f} kg")
+
+
+def snapshot() -> None:
+    """Rewrite tests/data/calibration_snapshot.json (only for a change meant to move it)."""
+    from snapshots import SNAPSHOT, write_snapshot
+
+    write_snapshot()
+    print(f"wrote {SNAPSHOT}")
+
+
+TABLES = {"real": real_trials, "angles": angles, "functional": functional,
+          "proportions": proportions}
+COMMANDS = {**TABLES, "snapshot": snapshot}
+
+if __name__ == "__main__":
+    for name in sys.argv[1:] or list(TABLES):
+        print(f"## {name}")
+        COMMANDS[name]()
+        print()
