@@ -3,7 +3,7 @@
 Each table of the README names this script beside it; the tests' regression bounds quote the
 same figures. Needs the shared C3D corpus (``../shared/c3d``), read only.
 
-    python bench/readme_tables.py [real|angles|functional|proportions|snapshot ...]
+    python bench/readme_tables.py [real|angles|functional|proportions|powers|snapshot ...]
 """
 
 from __future__ import annotations
@@ -179,6 +179,72 @@ def proportions() -> None:
                   f"({1000 * seg.length / ref:.3f} of de Leva's)  mass {seg.mass:6.3f} kg")
 
 
+def powers() -> None:
+    """Where the joint powers miss Vicon's (the README's "Against Vicon's Plug-in Gait
+    kinetics"): ankle power RMS (W/kg) over each stance on a plate with our ω, with Vicon's ω
+    (its stored tibia and foot frames, differentiated over two frames) times our moment, per
+    shank axis, and with the smoothed trajectories."""
+    from scipy.spatial.transform import Rotation
+    from test_angles import _vicon_frame
+    from test_kinetics import _stance_rms
+
+    from mocap_fit.geometry.quaternion import quat_to_matrix
+
+    def vicon_w(tr, prefix):
+        R = _vicon_frame(tr, prefix)
+        w = np.full((len(R), 3), np.nan)
+        ok = np.isfinite(R).all(axis=(1, 2))
+        both = np.flatnonzero(ok[2:] & ok[:-2]) + 1
+        d = Rotation.from_matrix(R[both + 1]) * Rotation.from_matrix(R[both - 1]).inv()
+        w[both] = d.as_rotvec() * tr.rate / 2.0
+        return w
+
+    for name, (trial, static) in (("btk", BTK), ("pycgm", (PYCGM[0], None))):
+        res = _fit(trial, static, config="pig_fullbody15")
+        kin, tr, prob = res.kinetics(), res.trial, res.problem
+        mo, mass = tr.model_outputs, res.model.mass
+        q = res.after.q
+        fd = Rotation.from_quat(q[2:].reshape(-1, 4)) * Rotation.from_quat(
+            q[:-2].reshape(-1, 4)).inv()
+        w_fd = np.full(res.after.w.shape, np.nan)
+        w_fd[1:-1] = fd.as_rotvec().reshape(q.shape[0] - 2, q.shape[1], 3) * tr.rate / 2.0
+        R = quat_to_matrix(q)
+        for side in "LR":
+            j = kin.joint_names.index(f"ankle_{side.lower()}")
+            ch, pa = prob.child[j], prob.parent[j]
+            rel_v = vicon_w(tr, f"{side}FO") - vicon_w(tr, f"{side}TI")
+            rel = res.after.w[:, ch] - res.after.w[:, pa]
+            M = kin.moment[:, j]
+            foot = prob.names.index(f"foot_{side.lower()}")
+            on = ((kin.external.foot == foot) & kin.external.loaded).any(axis=1)
+            vg = mo[f"{side}GroundReactionForce"]
+            p_v = mo[f"{side}AnklePower"][:, 2]
+            ok = (on & np.isfinite(vg).all(1) & (np.abs(vg).sum(1) > 0) & np.isfinite(p_v)
+                  & np.isfinite(M).all(1) & np.isfinite(rel_v).all(1))
+
+            def rms(x, ok=ok):
+                return float(np.sqrt(np.mean(x[ok] ** 2)))
+
+            ours = np.einsum("fa,fa->f", M, rel) / mass
+            mixed = np.einsum("fa,fa->f", M, rel_v) / mass
+            Rs = R[:, pa]
+            m_l, d_l = (np.einsum("fba,fb->fa", Rs, v) for v in (M, rel - rel_v))
+            axes = " ".join(f"{ax} {rms(m_l[:, i] * d_l[:, i] / mass):.2f} W/kg "
+                            f"(dω {rms(d_l[:, i]):.2f} rad/s)" for i, ax in enumerate("xyz"))
+            dev = np.linalg.norm(res.after.w[:, ch] - w_fd[:, ch], axis=1)[ok].mean()
+            print(f"{name} ankle_{side.lower()}: ours {rms(ours - p_v):.2f}, our M x Vicon's ω "
+                  f"{rms(mixed - p_v):.2f} W/kg; per shank axis M_i dω_i: {axes}; "
+                  f"|ω - two-frame ω| of the foot {dev:.2f} rad/s")
+        for smooth in (6.0, 10.0, "auto"):
+            sm = _fit(trial, static, config="pig_fullbody15", smooth=smooth)
+            figs = " ".join(f"{j} {_stance_rms(sm, j, 'power')[0]:.2f}" for j in
+                            ("ankle_l", "ankle_r", "knee_l", "knee_r", "hip_l", "hip_r"))
+            print(f"    {name} --smooth {smooth}: power RMS {figs}")
+        figs = " ".join(f"{j} {_stance_rms(res, j, 'power')[0]:.2f}" for j in
+                        ("ankle_l", "ankle_r", "knee_l", "knee_r", "hip_l", "hip_r"))
+        print(f"    {name} per-frame fit: power RMS {figs}")
+
+
 def snapshot() -> None:
     """Rewrite tests/data/calibration_snapshot.json (only for a change meant to move it)."""
     from snapshots import SNAPSHOT, write_snapshot
@@ -188,7 +254,7 @@ def snapshot() -> None:
 
 
 TABLES = {"real": real_trials, "angles": angles, "functional": functional,
-          "proportions": proportions}
+          "proportions": proportions, "powers": powers}
 COMMANDS = {**TABLES, "snapshot": snapshot}
 
 if __name__ == "__main__":
