@@ -3,7 +3,7 @@
 Each table of the README names this script beside it; the tests' regression bounds quote the
 same figures. Needs the shared C3D corpus (``../shared/c3d``), read only.
 
-    python bench/readme_tables.py [real|angles|functional|proportions|powers|snapshot ...]
+    python bench/readme_tables.py [SECTION ...]   (sections: see TABLES, and "snapshot")
 """
 
 from __future__ import annotations
@@ -245,6 +245,107 @@ def powers() -> None:
         print(f"    {name} per-frame fit: power RMS {figs}")
 
 
+def gait() -> None:
+    """The README's "Gait events and parameters": the btk walk's events against Vicon's, the
+    spatio-temporal parameters against its ANALYSIS group, Sample_Jump2's take-off and landing,
+    and on the pycgm stairs the marker events against the plates'."""
+    from test_events import VICON_NAMES, _vicon_analysis
+
+    from mocap_fit.fit.events import (
+        compare_events,
+        event_markers,
+        marker_events,
+        trial_events,
+    )
+    from mocap_fit.fit.gait import spatiotemporal
+    from mocap_fit.io import load_trial
+    from mocap_fit.model.config import load_config
+
+    for name, config in ((BTK[0], "pig_fullbody"), ("c3d-org/sample00/Sample_Jump2.c3d",
+                                                   "helen_hayes")):
+        tr = load_trial(C3D / name)
+        ours = trial_events(tr, config=load_config(config))
+        rows = compare_events(tr.events, ours, tr.rate)
+        print(f"{name}: file time (s), ours (s), difference (frames), side, event, our source")
+        for r in rows:
+            print(f"    {r['time_file_s']:.3f} {r['time_ours_s']:.3f} "
+                  f"{r['difference_frames']:+d} {r['side']} {r['event']} {r['source']}")
+    tr = load_trial(C3D / BTK[0])
+    gm = event_markers(tr, config=load_config("pig_fullbody"))
+    vic = _vicon_analysis(C3D / BTK[0])
+    from_file = spatiotemporal(tr.events, gm.heel, gm.toe, tr.rate)
+    ours = spatiotemporal(trial_events(tr, config=load_config("pig_fullbody")), gm.heel,
+                          gm.toe, tr.rate)
+    print("| parameter | Vicon L / R | ours from the file's events L / R | ours, our events, "
+          "mean of all cycles L / R |")
+    for vname, key in VICON_NAMES.items():
+        v = " / ".join(f"{vic[s, vname]:.3f}" for s in ("left", "right"))
+        f = " / ".join(f"{from_file[s]['cycles'][0][key]:.3f}" for s in ("left", "right"))
+        o = " / ".join(f"{ours[s][key]:.3f}" for s in ("left", "right"))
+        print(f"| {vname} | {v} | {f} | {o} |")
+    print(f"    step width (ours) L / R: {ours['left']['step_width_m']:.3f} / "
+          f"{ours['right']['step_width_m']:.3f} m; cycles {ours['left']['n_cycles']} + "
+          f"{ours['right']['n_cycles']}")
+    tr = load_trial(C3D / PYCGM[0])
+    gm = event_markers(tr, config=load_config("pig_fullbody"))
+    plates = [e for e in trial_events(tr, config=load_config("pig_fullbody"))
+              if e.source == "plates"]
+    marks = marker_events(gm, tr.rate)
+    print("pycgm stairs: plate event (frame) -> the marker method's nearest (frames off)")
+    for e in plates:
+        same = [m for m in marks if m.side == e.side and m.kind == e.kind]
+        near = min(same, key=lambda m: abs(m.time - e.time)) if same else None
+        off = "none" if near is None else f"{(near.time - e.time) * tr.rate:+.1f}"
+        print(f"    {e.frame(tr.rate)} {e.side} {e.kind}: {off}")
+
+
+def kinetics() -> None:
+    """The README's kinetics tables: sagittal moments and powers against Vicon's over each
+    stance on a plate, and the residuals before and after (overall and per interval)."""
+    from test_kinetics import VICON_WALKS, _stance_rms
+
+    print("| walk | joint | left | right |")
+    for name, (trial, static) in VICON_WALKS.items():
+        res = _fit(trial, static, config="pig_fullbody15")
+        for j in ("ankle", "knee", "hip"):
+            cells = []
+            for side in "lr":
+                m, n = _stance_rms(res, f"{j}_{side}", "moment")
+                p, _ = _stance_rms(res, f"{j}_{side}", "power")
+                cells.append(f"{m:.3f} / {p:.2f} ({n})")
+            print(f"| {name} | {j} | {cells[0]} | {cells[1]} |")
+    from mocap_fit.pipeline import fit_trial
+
+    trials = {"btk walk, its static": (BTK[0], dict(static=C3D / BTK[1], sex="male")),
+              "pycgm walk, self-calibrated, `pig_fullbody15`": (PYCGM[0], dict(
+                  config="pig_fullbody15", sex="male")),
+              "Sample_Jump2 (`helen_hayes`)": ("c3d-org/sample00/Sample_Jump2.c3d",
+                                               dict(config="helen_hayes"))}
+    print("| trial | frames | before (independent fit) | after |")
+    for name, (t, kw) in trials.items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r = fit_trial(C3D / t, **kw)
+        summ = r.summary()
+        res = summ["residuals"]
+
+        def cell(b):
+            o = b["overall"]
+            return (f"{o['peak_force_n']:.3g} N ({o['peak_force_pct_bw']:.2g} %) / "
+                    f"{o['rms_force_n']:.3g} N / {o['peak_moment_n_m']:.3g} N m / "
+                    f"{o['rms_moment_n_m']:.3g} N m")
+        print(f"| {name} | {res['before']['overall']['frames']} | {cell(res['before'])} | "
+              f"{cell(res['after'])} |")
+        print("    intervals after: " + "; ".join(
+            f"{i['start_s']:.2f}-{i['end_s']:.2f} s: {i['peak_force_n']:.3g} N, "
+            f"{i['peak_moment_n_m']:.3g} N m" for i in res["after"]["intervals"]))
+        c = summ["consistency_cost"]
+        print(f"    consistency cost: marker RMS {1000 * c['marker_rms_m']:.1f} against "
+              f"{1000 * c['marker_rms_unconstrained_m']:.1f} mm unconstrained; angles move "
+              f"{c['joint_angle_max_change_deg']:.1f} deg max, "
+              f"{c['joint_angle_rms_change_deg']:.1f} RMS")
+
+
 def snapshot() -> None:
     """Rewrite tests/data/calibration_snapshot.json (only for a change meant to move it)."""
     from snapshots import SNAPSHOT, write_snapshot
@@ -254,7 +355,8 @@ def snapshot() -> None:
 
 
 TABLES = {"real": real_trials, "angles": angles, "functional": functional,
-          "proportions": proportions, "powers": powers}
+          "proportions": proportions, "powers": powers, "gait": gait,
+          "kinetics": kinetics}
 COMMANDS = {**TABLES, "snapshot": snapshot}
 
 if __name__ == "__main__":

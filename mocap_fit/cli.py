@@ -298,6 +298,24 @@ def format_summary(s: dict, out) -> str:
     fl = [p for p in s.get("phases", []) if p["kind"] == "flight"]
     lines.append("  flight: " + (", ".join(f"{p['start_s']:.3f}-{p['end_s']:.3f} s" for p in fl)
                                  if fl else "none"))
+    ev = s.get("events") or {}
+    if ev.get("detected"):
+        line = f"  events: {ev['detected']} detected"
+        if ev.get("file_events"):
+            line += (f"; {ev['file_events_matched']} of the file's {ev['file_events']} matched, "
+                     f"within {ev['max_difference_frames']} frames")
+        lines.append(line)
+    gait = (s.get("gait") or {}).get("both")
+    if gait and "cadence_steps_min" in gait:
+        g = s["gait"]
+        lines.append(
+            f"  gait: cadence {gait['cadence_steps_min']:.1f} steps/min, speed "
+            f"{gait.get('walking_speed_m_s', float('nan')):.2f} m/s, stride "
+            f"{gait.get('stride_length_m', float('nan')):.2f} m, stance L/R "
+            f"{g['left'].get('stance_pct', float('nan')):.1f}/"
+            f"{g['right'].get('stance_pct', float('nan')):.1f} %, double support "
+            f"{gait.get('double_support_pct', float('nan')):.1f} % "
+            f"({g['left']['n_cycles']} + {g['right']['n_cycles']} cycles)")
     refs = s.get("reference_intervals", [])
     lines.append("  CM/momentum reference: " + (", ".join(
         f"{r['start_s']:.3f}-{r['end_s']:.3f} s ({r['kind']})" for r in refs) if refs else "none")
@@ -457,6 +475,65 @@ def angles(out_dir, force, debug):
 
     for p in recompute_angles(out_dir, force=force):
         click.echo(f"written: {p}")
+
+
+@main.command()
+@click.argument("trial", type=click.Path())
+@config_option
+@click.option("--model", "model_path", type=click.Path(),
+              help="A model.json whose foot and pelvis markers to use.")
+@click.option("--flight", multiple=True, metavar="T0:T1",
+              help="A flight interval in seconds (repeatable), as for a fit.")
+@click.option("--csv", "csv_path", type=click.Path(), help="Also write the events to this CSV "
+              "(time,frame,side,event,source, as a fit's events.csv).")
+@click.option("--force", is_flag=True, help="Replace an existing --csv file.")
+@click.option("--debug", is_flag=True, help="Show tracebacks.")
+@_guard
+def events(trial, config, model_path, flight, csv_path, force, debug):
+    """Detect the gait events (foot strike, foot off) and a jump's take-off and landing of
+    TRIAL, without fitting it, and print them beside the file's own (C3D EVENT group)."""
+    from pathlib import Path
+
+    from mocap_fit.fit.events import compare_events, trial_events
+    from mocap_fit.io import load_trial
+    from mocap_fit.model import BodyModel
+    from mocap_fit.model.config import load_config
+
+    if csv_path:
+        check_output(csv_path, force, [trial])
+    tr = load_trial(trial)
+    model = BodyModel.from_json(model_path) if model_path else None
+    cfg = load_config(config) if config or model is None else None
+    warns = list(tr.warnings)
+    found = trial_events(tr, model, cfg, parse_flight(flight) or None, warns)
+    for w in warns:
+        click.echo(f"warning: {w}", err=True)
+    rate = tr.rate
+    click.echo(f"{'time_s':>8} {'frame':>6}  {'side':<7} {'event':<12} {'source':<8}")
+    for e in found:
+        click.echo(f"{e.time:8.3f} {tr.first_frame + e.frame(rate):6d}  {e.side:<7} "
+                   f"{e.kind:<12} {e.source:<8}")
+    rows = compare_events(tr.events, found, rate)
+    if rows:
+        click.echo(f"\nthe file's events against ours ({len(tr.events)} in the file):")
+        click.echo(f"{'file_s':>8} {'ours_s':>8} {'diff_frames':>11}  {'side':<7} {'event':<12}")
+        for r in rows:
+            ours = "—" if r["time_ours_s"] is None else f"{r['time_ours_s']:.3f}"
+            diff = "—" if r["difference_frames"] is None else f"{r['difference_frames']:+d}"
+            click.echo(f"{r['time_file_s']:8.3f} {ours:>8} {diff:>11}  {r['side']:<7} "
+                       f"{r['event']:<12}")
+        diffs = [abs(r["difference_frames"]) for r in rows if r["difference_frames"] is not None]
+        click.echo(f"{len(diffs)} of {len(rows)} matched" + (f", within {max(diffs)} frames"
+                                                             if diffs else ""))
+    elif not tr.events:
+        click.echo("\n(the file stores no events)")
+    if csv_path:
+        from mocap_fit.io.tables import atomic_write_bytes, table_bytes
+        from mocap_fit.report.tables import arrow_table, events_frame
+
+        atomic_write_bytes(Path(csv_path), table_bytes(arrow_table(
+            events_frame(found + list(tr.events), rate, tr.first_frame))))
+        click.echo(f"written: {csv_path}")
 
 
 @main.command()

@@ -92,6 +92,8 @@ class FitResult:
     step_s: dict = field(default_factory=dict)  # wall time of the main steps, s
     grf_filter: str = "matched"  # the kinetics' GRF filter (mocap_fit.kinetics)
     free_fit: tuple | None = None  # (q, r) of the jointed fit without the CM reference (exact)
+    events: list = field(default_factory=list)  # detected Events (mocap_fit.fit.events)
+    gait_markers: object = None  # the markers the events came from (GaitMarkers)
     _cache: dict = field(default_factory=dict, repr=False, compare=False)  # derived arrays
 
     def determined(self) -> np.ndarray:
@@ -148,7 +150,8 @@ class FitResult:
             self._cache["kinetics"] = compute_kinetics(
                 self.problem, self.trial, self.model, self.before, self.after,
                 phase_kind(self.phases, self.trial.n_frames), self.gravity, self.grf_filter,
-                spans=[(a, b) for a, b, _ in self.reference_intervals])
+                spans=[(a, b) for a, b, _ in self.reference_intervals],
+                contacts=self.foot_stances())
         return self._cache["kinetics"]
 
     def segment_angles(self) -> tuple[list[str], np.ndarray]:
@@ -213,6 +216,8 @@ class FitResult:
             "before": block(self.before), "after": block(self.after),
             "gravity_m_s2": self.gravity,
             "determination": self.determination_summary(),
+            "events": self.events_summary(),
+            "gait": self.gait_summary(),
             **self.kinetics_summary(),
             "consistency_cost": self.consistency_cost(),
             "reference_estimates": self.reference_estimates()[0],
@@ -221,6 +226,57 @@ class FitResult:
             "frames_per_s": self.trial.n_frames / self.runtime_s if self.runtime_s else None,
             "warnings": self.warnings,
         }
+
+    def foot_stances(self) -> np.ndarray | None:
+        """(F, n_feet) each foot segment on a support as the phases had it where the trial is a
+        walk or run (:func:`mocap_fit.fit.events.gait_contacts`), else None (the markers'
+        contact rule decided the phases)."""
+        from mocap_fit.fit.events import foot_sides, gait_contacts
+
+        names = self.problem.names
+        feet = [self.problem.meas[:, s] for s, n in enumerate(names) if n.startswith("foot")]
+        c = gait_contacts(self.trial, feet, self.events, foot_sides(names))
+        return None if c is None else c[0]
+
+    def gait(self) -> dict | None:
+        """Spatio-temporal parameters (:func:`mocap_fit.fit.gait.spatiotemporal`) from the
+        detected events, or None where no side has a complete gait cycle; computed once."""
+        if "gait" not in self._cache:
+            from mocap_fit.fit.gait import spatiotemporal
+
+            gm = self.gait_markers
+            g = None
+            if gm is not None and self.events:
+                g = spatiotemporal(self.events, gm.heel, gm.toe, self.trial.rate)
+                if not (g["left"]["n_cycles"] or g["right"]["n_cycles"]):
+                    g = None
+            self._cache["gait"] = g
+        return self._cache["gait"]
+
+    def gait_summary(self) -> dict | None:
+        """summary.json ``gait``: the per-side and mean parameters without the per-cycle rows
+        (gait.json has them)."""
+        g = self.gait()
+        if g is None:
+            return None
+        return {side: {k: v for k, v in g[side].items() if k != "cycles"}
+                for side in ("left", "right", "both")}
+
+    def events_summary(self) -> dict:
+        """summary.json ``events``: counts by kind and source, and how the detected events
+        compare with the file's own (:func:`mocap_fit.fit.events.compare_events`)."""
+        from mocap_fit.fit.events import compare_events
+
+        counts: dict = {}
+        for e in self.events:
+            key = f"{e.kind} ({e.source})"
+            counts[key] = counts.get(key, 0) + 1
+        cmp = compare_events(self.trial.events, self.events, self.trial.rate)
+        diffs = [r["difference_frames"] for r in cmp if r["difference_frames"] is not None]
+        return {"detected": len(self.events), "by_kind": counts,
+                "file_events": len(self.trial.events),
+                "file_events_matched": len(diffs),
+                "max_difference_frames": max((abs(d) for d in diffs), default=None)}
 
     def reference_estimates(self) -> tuple[dict, list[str]]:
         """The force-plate reference's errors estimated from the trial, and the warnings they
@@ -480,11 +536,17 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     say("independent fit", f"{tr.n_frames} frames")
     g = _gravity(gravity, cfg)
     feet = [prob.meas[:, s] for s, name in enumerate(prob.names) if name.startswith("foot")]
+    # the events and the phases from the same contacts (mocap_fit.fit.events)
+    from mocap_fit.fit.events import contacts_and_events, event_markers, foot_sides
+
+    gm = event_markers(tr, mdl, cfg)
+    sides = foot_sides(prob.names)
+    events, contacts = contacts_and_events(tr, gm, feet, sides, flight, phases, warns)[3:]
     ind = independent_fit(prob)
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore", RuntimeWarning)
         raw = com(prob, ind.r_init)  # the hands of Plug-in Gait have a CM, not a full pose
-    ref = com_reference(tr, raw, prob.total_mass, flight, phases, feet, g)
+    ref = com_reference(tr, raw, prob.total_mass, flight, phases, feet, g, contacts)
     pre = None
     if method == "exact" and ref.valid.any():
         # the exact method fits the reference's initial conditions to the CM of an exactly
@@ -494,7 +556,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         t_pre = _time.perf_counter()
         pre = exact_stage1(prob, None, None, init=ind)
         step_s["reference_prefit"] = _time.perf_counter() - t_pre
-        ref = com_reference(tr, com(prob, pre.r), prob.total_mass, flight, phases, feet, g)
+        ref = com_reference(tr, com(prob, pre.r), prob.total_mass, flight, phases, feet, g,
+                            contacts)
     warns += ref.notes
     und = ~ind.determined
     if und.any():
@@ -596,7 +659,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                     gravity=g, reference_intervals=list(ref.intervals), smoothing=smoothing,
                     orientation_sd=orientation_sd, step_s=step_s, grf_filter=grf_filter,
                     free_fit=None if method == "paper" else
-                    ((pre.q, pre.r) if pre is not None else (s1.q, s1.r)))
+                    ((pre.q, pre.r) if pre is not None else (s1.q, s1.r)),
+                    events=events, gait_markers=gm)
     res.kinetics()  # bad plate data is bad input: found here, before any output is written
     _, notes = res.reference_estimates()
     for note in notes:

@@ -58,6 +58,36 @@ class ForcePlate:
         return self.force_pt[:, 2] >= self.threshold_n
 
 
+EVENT_KINDS = ("Foot Strike", "Foot Off", "Take-Off", "Landing")
+
+
+@dataclass(frozen=True)
+class Event:
+    """One gait or jump event.
+
+    Attributes
+    ----------
+    time : float, s
+        Trial time (0 at the first frame, as in every table).
+    side : str
+        "left", "right" or "general" (a jump's take-off and landing).
+    kind : str
+        One of ``EVENT_KINDS`` for the events mocap-fit detects; a file's own event keeps its
+        label otherwise (Vicon's "General" events, "Start", "End").
+    source : str
+        "plates", "markers" or "file".
+    """
+
+    time: float
+    side: str
+    kind: str
+    source: str
+
+    def frame(self, rate: float) -> int:
+        """The nearest frame index (0-based) at the point rate ``rate``."""
+        return int(round(self.time * rate))
+
+
 @dataclass
 class Trial:
     """A motion-capture trial as mocap-fit sees it.
@@ -88,6 +118,9 @@ class Trial:
     model_outputs : dict
         Non-marker points of processed C3D files (angles, forces, moments, powers, scalars), by
         label, as stored (not converted); shaped (frames, 3).
+    events : list of Event
+        The file's own events (C3D ``EVENT`` group) inside the trial, source "file", in time
+        order.
     warnings : list of str
         What the reader had to say (duplicate labels renamed, units assumed, ...).
     """
@@ -107,6 +140,7 @@ class Trial:
     units_stored: str = "m"
     model_outputs: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)
 
     @property
     def n_frames(self) -> int:

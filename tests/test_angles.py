@@ -322,3 +322,16 @@ def test_angles_command_recomputes_without_refitting(tmp_path):
     assert (out / "segment_angles.csv").read_bytes() == seg_original
     assert (out / "plots" / "joint_angles.png").is_file()
     assert not [p for p in out.iterdir() if p.name.startswith(".angles.")]
+
+
+def test_two_marker_feet_keep_the_roll_priors_residual_inversion(walk_angles):
+    """The two-marker Plug-in Gait foot takes its roll from the shank (the roll prior of
+    mocap_fit.fit.exact1), against the ankle joint's short lever: what is left of ankle inversion
+    is inversely proportional to the prior's weight. Measured on btk (pig_fullbody15): 0.10° and
+    0.26° RMS (L, R); doubling the weight halves them (0.05°, 0.13°). Held within 25 % both ways,
+    so that a change of the prior's weight shows."""
+    res, names, ang, _, _ = walk_angles["btk"]
+    for side, measured in (("l", 0.10), ("r", 0.26)):
+        inv = ang[:, names.index(f"ankle_{side}"), 1]
+        rms = float(np.sqrt(np.nanmean(inv ** 2)))
+        assert 0.75 * measured < rms < 1.25 * measured, (side, rms)

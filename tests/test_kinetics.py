@@ -313,8 +313,7 @@ def test_sagittal_moments_match_vicon(vicon_walks, walk, joint):
 #: about the heel-toe line reach 1-2 rad/s RMS in stance on pycgm), and pycgm's right knee and
 #: hips follow Vicon's moments (0.06-0.13 N m/kg) but not its angular velocities
 POWER_MISSES = {("btk", "ankle_r"): 0.46, ("pycgm", "ankle_l"): 1.05,
-                ("pycgm", "ankle_r"): 0.67, ("pycgm", "knee_r"): 0.55, ("pycgm", "hip_l"): 0.33,
-                ("pycgm", "hip_r"): 0.50}
+                ("pycgm", "ankle_r"): 0.67, ("pycgm", "hip_l"): 0.33, ("pycgm", "hip_r"): 0.50}
 POWER_CASES = [pytest.param(w, j, marks=pytest.mark.xfail(
     strict=True, reason=f"{POWER_MISSES[(w, j)]} W/kg RMS against Vicon (see POWER_MISSES)"))
     if (w, j) in POWER_MISSES else (w, j) for w, j in MOMENT_CASES]
@@ -415,6 +414,8 @@ def test_plate_offsets_from_frames_nobody_stands_on(vicon_walks):
     assert np.linalg.norm(est[1]["offset_n"]) == pytest.approx(12.8, abs=0.05)
     f = np.linalg.norm(res.kinetics().after.force, axis=-1)
     weight = res.model.mass * res.gravity
-    assert len(res.reference_intervals) == 3
+    # two intervals: the walk's first stretch on plate 4 (0.34-0.50 s) is not one, as the left
+    # foot still stands on its step until it comes off at 0.47 s (the events)
+    assert len(res.reference_intervals) == 2
     for a, b, _ in res.reference_intervals:
         assert np.nanmax(f[a:b]) < 0.01 * weight, (a, b, np.nanmax(f[a:b]))

@@ -113,11 +113,18 @@ def test_tennis_serve_flight_found_from_markers():
 
 
 def test_sample_jump2_phases_match_its_plates():
+    """The flight is where the plates, each less its unloaded offset (plate 2 reads 19.5 N with
+    nobody on it), carry less than 50 N in total."""
+    from mocap_fit.fit.reference import plate_offsets
+
     require_shared()
     tr = load_trial(C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d")
     feet = [np.stack([tr.marker(n) for n in (f"{s}HEE", f"{s}ANK")], axis=1) for s in "LR"]
     phases, kind, measured = make_phases(tr, None, "auto", feet)
-    unloaded = plate_totals(tr)[0][:, 2] < 50.0
+    offsets = plate_offsets(tr, kind, feet)
+    assert offsets[1]["offset"][2] == pytest.approx(19.5, abs=0.5)
+    fz = plate_totals(tr)[0][:, 2] - sum(o["offset"][2] for o in offsets if o is not None)
+    unloaded = fz < 50.0
     assert [p.kind for p in phases] == ["contact", "flight", "contact"]
     assert np.array_equal(kind == "flight", unloaded)
     assert measured.all()

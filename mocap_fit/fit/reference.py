@@ -51,7 +51,9 @@ FLOOR_TOL_M = 0.03
 CONTACT_SPEED = 1.0
 STILL_SPEED = 0.15
 STILL_S = 0.1
-MAX_STANDING_HEIGHT_M = 0.12
+LEVEL_SPEED = 0.3  # m/s: a foot marker slower than this ...
+LEVEL_S = 0.15  # ... for this long (s) rests on a support
+LEVEL_MERGE_M = 0.02
 MIN_PHASE_S = 0.03
 MIN_REFERENCE_FRAMES = 5
 PLATE_MARGIN_M = 0.02
@@ -101,37 +103,80 @@ def plate_totals(trial: Trial) -> tuple[np.ndarray, np.ndarray] | None:
     return f, m
 
 
+#: a foot marker stands on a plate only within this height above its surface (m): a foot on the
+#: step above a staircase's plate is not on it, though it is over its outline
+ABOVE_PLATE_M = 0.15
+
+
+def over_plate(x: np.ndarray, plate, margin: float) -> np.ndarray:
+    """(...) markers ``x`` (..., 3) over ``plate``: horizontally within its outline grown by
+    ``margin`` (m; negative: shrunk), and between 5 cm below and ``ABOVE_PLATE_M`` above its
+    surface. NaN markers are not over it."""
+    lo, hi = plate.corners[:, :2].min(axis=0), plate.corners[:, :2].max(axis=0)
+    z0 = float(plate.corners[:, 2].mean())
+    with np.errstate(invalid="ignore"):
+        return ((x[..., 0] >= lo[0] - margin) & (x[..., 0] <= hi[0] + margin)
+                & (x[..., 1] >= lo[1] - margin) & (x[..., 1] <= hi[1] + margin)
+                & (x[..., 2] >= z0 - 0.05) & (x[..., 2] <= z0 + ABOVE_PLATE_M))
+
+
+def support_levels(z: np.ndarray, speed: np.ndarray, rate: float) -> np.ndarray:
+    """The heights (m) at which one foot marker rests on a support: the median height of each
+    stretch of at least ``LEVEL_S`` in which it moves slower than ``LEVEL_SPEED``, merged where
+    within ``LEVEL_MERGE_M`` of each other (a floor, a step of a staircase, a raised platform);
+    a stretch cut short by the trial's first or last frame counts from 3 frames. A marker that
+    never rests falls back on its 2nd-percentile height."""
+    slow = np.isfinite(z) & (speed < LEVEL_SPEED)
+    n = len(z)
+    # a rest cut short by the trial's first or last frame counts from 3 frames
+    levels = sorted(float(np.median(z[a:b])) for a, b in intervals(slow)
+                    if b - a >= max(2, LEVEL_S * rate) or ((a == 0 or b == n) and b - a >= 3))
+    if not levels:
+        ok = np.isfinite(z)
+        return np.array([float(np.percentile(z[ok], 2))]) if ok.any() else np.zeros(0)
+    merged = [levels[0]]
+    for v in levels[1:]:
+        if v - merged[-1] > LEVEL_MERGE_M:
+            merged.append(v)
+    return np.array(merged)
+
+
 def foot_contacts(trial: Trial, feet: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Per foot and frame: on a support (F, n_feet), and every supporting marker over a loaded
-    plate (F, n_feet). ``feet``: the foot segments' marker trajectories, each (F, K, 3)."""
+    plate (F, n_feet). ``feet``: the foot segments' marker trajectories, each (F, K, 3).
+
+    A marker is on a support where it is within ``FLOOR_TOL_M`` above (or below) one of its own
+    support levels (:func:`support_levels`, learned from the trial: shoes, marker bases, a floor
+    that is not at z = 0 and the steps of a staircase do not matter) and slower than
+    ``CONTACT_SPEED``, or where it stays still (below ``STILL_SPEED`` over ``STILL_S``)."""
     n = trial.n_frames
     if not feet:
         return np.zeros((n, 0), dtype=bool), np.zeros((n, 0), dtype=bool)
     plates = trial.force_plates
-    floor = float(np.mean([p.corners[:, 2].mean() for p in plates])) if plates else 0.0
     win = max(1, int(round(STILL_S * trial.rate)))
     on, measured = np.zeros((n, len(feet)), dtype=bool), np.ones((n, len(feet)), dtype=bool)
     for i, x in enumerate(feet):
         z = x[..., 2]
         with np.errstate(invalid="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            if np.isfinite(z).any(axis=0).any():
-                h0 = np.clip(np.nanpercentile(np.where(np.isfinite(z), z, np.nan), 2, axis=0)
-                             - floor, 0.0, MAX_STANDING_HEIGHT_M)
-            else:
-                h0 = np.zeros(z.shape[1])
             speed = np.full(z.shape, np.inf)
             if n > 1:
                 d = np.linalg.norm(np.gradient(x, axis=0), axis=-1) * trial.rate
                 speed = np.where(np.isfinite(d), d, np.inf)
-            low = (z - floor < h0 + FLOOR_TOL_M) & (speed < CONTACT_SPEED)
+            low = np.zeros(z.shape, dtype=bool)
+            for k in range(z.shape[1]):
+                lv = support_levels(z[:, k], speed[:, k], trial.rate)
+                if lv.size:
+                    dz = z[:, k, None] - lv[None, :]
+                    low[:, k] = ((dz < FLOOR_TOL_M) & (dz > -FLOOR_TOL_M)).any(axis=1)
+            low &= speed < CONTACT_SPEED
             pad = np.pad(speed, ((win, win), (0, 0)), mode="edge")
             slid = np.lib.stride_tricks.sliding_window_view(pad, 2 * win + 1, axis=0)
             still = slid.max(axis=-1) < STILL_SPEED
         touch = low | still  # (F, K)
         on[:, i] = touch.any(axis=1)
         over = np.zeros(z.shape, dtype=bool)
-        for p in plates:
+        for p in plates:  # horizontally: a toe over a step's edge hangs over the plate below
             lo, hi = p.corners[:, :2].min(axis=0), p.corners[:, :2].max(axis=0)
             inside = ((x[..., 0] >= lo[0] - PLATE_MARGIN_M) & (x[..., 0] <= hi[0] + PLATE_MARGIN_M)
                       & (x[..., 1] >= lo[1] - PLATE_MARGIN_M)
@@ -166,28 +211,45 @@ def _runs(kind: np.ndarray) -> list[tuple[int, int]]:
 
 
 def make_phases(trial: Trial, flight: list[tuple[float, float]] | None, phases: str,
-                feet: list[np.ndarray] | None = None
+                feet: list[np.ndarray] | None = None,
+                contacts: tuple[np.ndarray, np.ndarray] | None = None
                 ) -> tuple[list[Phase], np.ndarray, np.ndarray]:
     """Phases, a per-frame kind array ("flight", "contact", "none") and the frames where every
-    contact is measured (flight, or every supporting foot over a loaded plate)."""
+    contact is measured (flight, or every supporting foot over a loaded plate).
+
+    ``contacts``: (on a support, measured), each (F, n_feet), where the caller knows the feet's
+    stances better than the markers' heights and speeds do (a walk's foot strikes and foot offs:
+    :func:`mocap_fit.fit.events.contacts_and_events`); else :func:`foot_contacts`."""
     n = trial.n_frames
     t = trial.time
     if phases == "none":
         return [Phase("none", 0, n)], np.full(n, "none", dtype=object), np.zeros(n, dtype=bool)
     totals = plate_totals(trial)
-    on, over = foot_contacts(trial, feet or [])
-    if flight:
-        in_flight = np.zeros(n, dtype=bool)
-        for a, b in flight:
-            in_flight |= (t >= a - 1e-9) & (t <= b + 1e-9)
-    else:
-        unloaded = (totals[0][:, 2] < CONTACT_THRESHOLD_N) if totals is not None else \
-            np.ones(n, dtype=bool)
-        in_flight = unloaded & ~on.any(axis=1) if on.shape[1] else \
-            (unloaded if totals is not None else np.zeros(n, dtype=bool))
-    kind = np.where(in_flight, "flight", "contact").astype(object)
-    if not flight:
-        kind = _min_duration(kind, max(3, int(np.ceil(MIN_PHASE_S * trial.rate))))
+    on, over = contacts if contacts is not None else foot_contacts(trial, feet or [])
+
+    def decide(fz):
+        if flight:
+            in_flight = np.zeros(n, dtype=bool)
+            for a, b in flight:
+                in_flight |= (t >= a - 1e-9) & (t <= b + 1e-9)
+        else:
+            unloaded = (fz < CONTACT_THRESHOLD_N) if fz is not None else np.ones(n, dtype=bool)
+            in_flight = unloaded & ~on.any(axis=1) if on.shape[1] else \
+                (unloaded if fz is not None else np.zeros(n, dtype=bool))
+        k = np.where(in_flight, "flight", "contact").astype(object)
+        if not flight:
+            k = _min_duration(k, max(3, int(np.ceil(MIN_PHASE_S * trial.rate))))
+        return k
+
+    kind = decide(None if totals is None else totals[0][:, 2])
+    if totals is not None:
+        # each plate's offset (what it reads with nobody on it, found from these phases) is no
+        # load: the phases are decided again without it (Sample_Jump2's plate 2 reads 25 N)
+        fz = totals[0][:, 2] - sum(
+            off["offset"][2] for off in plate_offsets(trial, kind, feet)
+            if off is not None and MIN_OFFSET_N < np.linalg.norm(off["offset"]) < MAX_OFFSET_N)
+        totals = (np.column_stack([totals[0][:, :2], fz]), totals[1])
+        kind = decide(fz)
     if totals is not None and on.shape[1]:
         measured_contact = over.all(axis=1) & (totals[0][:, 2] >= CONTACT_THRESHOLD_N)
     elif totals is not None:
@@ -201,12 +263,14 @@ def make_phases(trial: Trial, flight: list[tuple[float, float]] | None, phases: 
 
 def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
                   flight: list[tuple[float, float]] | None = None, phases: str = "auto",
-                  feet: list[np.ndarray] | None = None, gravity: float = G0) -> Reference:
-    """The CM reference trajectory for a trial, given the raw whole-body CM (F, 3)."""
+                  feet: list[np.ndarray] | None = None, gravity: float = G0,
+                  contacts: tuple[np.ndarray, np.ndarray] | None = None) -> Reference:
+    """The CM reference trajectory for a trial, given the raw whole-body CM (F, 3);
+    ``contacts`` as for :func:`make_phases`."""
     n = trial.n_frames
     t = trial.time
     g = gravity_vector(gravity)
-    plist, kind, measured = make_phases(trial, flight, phases, feet)
+    plist, kind, measured = make_phases(trial, flight, phases, feet, contacts)
     com = np.full((n, 3), np.nan)
     vel = np.full((n, 3), np.nan)
     valid = np.zeros(n, dtype=bool)

@@ -18,7 +18,7 @@ from mocap_fit.errors import InputError
 from mocap_fit.io.c3d_raw import RawC3D, read_raw, read_with_c3d_package
 from mocap_fit.io.forceplates import compute_plate, moment_unit_scale
 from mocap_fit.io.vertical import to_z_up
-from mocap_fit.trial import Trial
+from mocap_fit.trial import Event, Trial
 
 LENGTH_UNITS = {"mm": 1e-3, "millimeters": 1e-3, "millimetres": 1e-3, "cm": 1e-2, "m": 1.0,
                 "meters": 1.0, "metres": 1.0}
@@ -253,9 +253,61 @@ def _load_c3d(path: str | Path, vertical: str = "auto") -> Trial:
                   first_frame=int(raw.first_frame), source=path, analog_labels=an_labels,
                   analog_units=an_units, analog_rate=analog_rate, analog=analog,
                   force_plates=plates, subject=_subject(raw), units_stored=unit_name,
-                  model_outputs=model_outputs, warnings=warns)
+                  model_outputs=model_outputs, warnings=warns,
+                  events=_events(raw, warns))
     y_screen = str(raw.get("POINT:Y_SCREEN", "") or "").strip().upper()
     return to_z_up(trial, vertical, y_screen_hint=y_screen)
+
+
+def _events(raw: RawC3D, warns: list[str]) -> list[Event]:
+    """The C3D ``EVENT`` group as :class:`Event` s in trial time.
+
+    ``EVENT:TIMES`` holds (minutes, seconds) per event from the start of the capture, whose
+    frame 1 is at 0 s; the trial starts at frame ``first_frame``, so trial time is
+    60 m + s - (first_frame - 1) / rate. ``CONTEXTS`` gives the side ("Left", "Right") or, in
+    some files (c3d.org's Sample_Jump2), the event itself ("Take-Off", "Landing"); ``LABELS``
+    the kind ("Foot Strike", "Foot Off"). An event outside the trial, or a group whose arrays
+    disagree in size, gives a warning that names it; what is consistent is kept.
+    """
+    ev = raw.params.get("EVENT")
+    if not ev:
+        return []
+    used = int(_num(raw, "EVENT:USED", 0))
+    if used <= 0:
+        return []
+    times = np.asarray(ev.get("TIMES", []), dtype=float).ravel()
+    contexts = [str(c).strip() for c in _strings(ev.get("CONTEXTS", []))]
+    labels = [str(c).strip() for c in _strings(ev.get("LABELS", []))]
+    n = min([used, times.size // 2] + [len(x) for x in (contexts, labels) if x])
+    sizes = {"USED": used, "TIMES": times.size // 2, "CONTEXTS": len(contexts),
+             "LABELS": len(labels)}
+    if len(set(sizes.values()) - {0}) > 1 or not (sizes["CONTEXTS"] or sizes["LABELS"]):
+        warns.append("EVENT group: its arrays disagree in size ("
+                     + ", ".join(f"{k} {v}" for k, v in sizes.items())
+                     + f"): the first {n} events are read")
+    times = times[: 2 * n].reshape(n, 2) if n else np.zeros((0, 2))
+    offset = (raw.first_frame - 1) / raw.point_rate
+    duration = (raw.points.shape[0] - 1) / raw.point_rate
+    out = []
+    for k in range(n):
+        ctx = contexts[k] if k < len(contexts) else ""
+        lab = labels[k] if k < len(labels) else ""
+        side = {"left": "left", "right": "right"}.get(ctx.lower(), "general")
+        kind = _event_kind(lab) or _event_kind(ctx) or lab or ctx
+        t = float(60.0 * times[k, 0] + times[k, 1] - offset)
+        if not (-0.5 / raw.point_rate <= t <= duration + 0.5 / raw.point_rate):
+            warns.append(f"EVENT {k + 1} ({ctx} {lab}".rstrip() + f") at {t + offset:.3f} s of "
+                         f"the capture lies outside the trial ({offset:.3f}-"
+                         f"{offset + duration:.3f} s): not kept")
+            continue
+        out.append(Event(time=min(max(t, 0.0), duration), side=side, kind=kind, source="file"))
+    return sorted(out, key=lambda e: (e.time, e.side, e.kind))
+
+
+def _event_kind(name: str) -> str | None:
+    key = name.lower().replace("-", " ").replace("_", " ").strip()
+    return {"foot strike": "Foot Strike", "foot off": "Foot Off", "take off": "Take-Off",
+            "takeoff": "Take-Off", "landing": "Landing"}.get(key)
 
 
 def _per_channel(value, n: int, default: float) -> np.ndarray:

@@ -76,8 +76,9 @@ def write_c3d(path: str | Path, trial: Trial, plates: list[dict] | None = None,
     ----------
     trial : Trial
         Markers in metres (NaN: missing), rate, ``subject`` (SI; written to PROCESSING in
-        Vicon's units), and analog channels (``analog``, ``analog_labels``, ``analog_units``,
-        ``analog_rate``; an integer multiple of the point rate).
+        Vicon's units), analog channels (``analog``, ``analog_labels``, ``analog_units``,
+        ``analog_rate``; an integer multiple of the point rate) and ``events`` (the C3D
+        ``EVENT`` group, as Vicon Nexus writes it, so that Nexus, Mokka and ezc3d show them).
     plates : list of dicts with ``corners`` (4, 3) m, ``origin`` (3,) m and ``channels`` (six
         1-based analog channel numbers Fx, Fy, Fz, Mx, My, Mz), written as type-2 plates.
     point_units : POINT:UNITS as written (any spelling :func:`length_unit_scale` reads, or a
@@ -128,6 +129,24 @@ def write_c3d(path: str | Path, trial: Trial, plates: list[dict] | None = None,
     proc = p.group("PROCESSING", "Subject parameters")
     for key, val in trial.subject.items():
         p.add(proc, key.upper(), np.float32(val if key == "Bodymass" else val * 1000.0))
+    if trial.events:
+        # EVENT as Vicon Nexus writes it: TIMES (minutes, seconds) from the capture's start,
+        # whose frame 1 is at 0 s (trial time + (first_frame - 1) / rate), CONTEXTS the side
+        evs = sorted(trial.events, key=lambda e: e.time)
+        start = (trial.first_frame - 1) / trial.rate
+        secs = np.array([e.time + start for e in evs])
+        ev = p.group("EVENT", "Events")
+        p.add(ev, "USED", np.int16(len(evs)))
+        p.add(ev, "CONTEXTS", [{"left": "Left", "right": "Right"}.get(e.side, "General")
+                               for e in evs])
+        p.add(ev, "LABELS", [e.kind for e in evs])
+        p.add(ev, "DESCRIPTIONS", [f"detected from the {e.source}" if e.source != "file"
+                                   else "" for e in evs])
+        p.add(ev, "SUBJECTS", [""] * len(evs))
+        p.add(ev, "TIMES", np.stack([np.floor(secs / 60.0), secs % 60.0], axis=1)
+              .astype(np.float32))
+        p.add(ev, "ICON_IDS", np.zeros(len(evs), dtype=np.int16))
+        p.add(ev, "GENERIC_FLAGS", np.zeros(len(evs), dtype=np.int16))
     trial_g = p.group("TRIAL", "Trial parameters")
     p.add(trial_g, "ACTUAL_START_FIELD", np.array([1, 0], dtype=np.int16))
     end = n_frames

@@ -216,7 +216,8 @@ def phase_kind(phases, n_frames: int) -> np.ndarray:
 
 def compute_kinetics(prob: Problem, trial, model, before: State | None, after: State,
                      kind: np.ndarray, gravity: float, grf_filter: str = "matched",
-                     threshold_n: float = THRESHOLD_N, spans=()) -> Kinetics:
+                     threshold_n: float = THRESHOLD_N, spans=(),
+                     contacts: np.ndarray | None = None) -> Kinetics:
     """Joint loads of ``after`` and the residual wrench of ``before`` (if given) and ``after``.
 
     Parameters
@@ -228,6 +229,8 @@ def compute_kinetics(prob: Problem, trial, model, before: State | None, after: S
     kind : (F,) phase per frame ("flight", "contact", "none")
     gravity : local g, m/s²
     grf_filter, threshold_n : see :mod:`mocap_fit.kinetics`
+    contacts : (F, n_feet) each foot on a support, as the fit's phases had it (None: the
+        markers' contact rule); see :func:`mocap_fit.kinetics.external.external_loads`
     spans : [(start, stop)] the referenced intervals, where the fitted momentum is the plates'
         impulse: the CM's acceleration and the plates' matched filter are differentiated on
         either side of their edges on their own, so that the two stay the same operator up to
@@ -243,7 +246,7 @@ def compute_kinetics(prob: Problem, trial, model, before: State | None, after: S
                                                             before.v)))
     cuts = segment_cuts(spans, trial.n_frames, sg_window(trial.rate))
     ext = external_loads(trial, prob.names, prob.meas, after.r, kind, grf_filter, threshold_n,
-                         cuts)
+                         cuts, on=contacts)
     R = after.R
     with np.errstate(invalid="ignore"):
         a, alpha = chain_accelerations(prob, after, trial.rate, R, cuts)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocap_fit.errors import InputError
-from mocap_fit.fit.reference import PLATE_MARGIN_M, foot_contacts, plate_wrenches
+from mocap_fit.fit.reference import PLATE_MARGIN_M, foot_contacts, over_plate, plate_wrenches
 from mocap_fit.fit.stage2 import savgol_pieces, sg_window
 from mocap_fit.io.forceplates import THRESHOLD_N, cumtrapz
 from mocap_fit.runs import intervals
@@ -119,8 +119,8 @@ def plate_cop(force: np.ndarray, moment: np.ndarray, height: np.ndarray) -> np.n
 
 def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarray,
                    kind: np.ndarray, grf_filter: str = "matched",
-                   threshold_n: float = THRESHOLD_N, cuts: list[int] | None = None
-                   ) -> ExternalLoads:
+                   threshold_n: float = THRESHOLD_N, cuts: list[int] | None = None,
+                   on: np.ndarray | None = None) -> ExternalLoads:
     """The plates' wrenches at the frames and the segments they act on.
 
     Parameters
@@ -134,6 +134,9 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
     threshold_n : vertical force (N) below which a plate carries nothing at a frame
     cuts : frames where the matched filter is applied on either side on its own (the CM's
         acceleration is: :func:`mocap_fit.kinetics.dynamics.chain_accelerations`)
+    on : (F, n_feet) each foot on a support, as the fit's phases had it (a walk's stances from
+        its events: :func:`mocap_fit.fit.events.stance_contacts`); None: the markers' contact
+        rule (:func:`mocap_fit.fit.reference.foot_contacts`)
     """
     check_grf_filter(grf_filter)
     n_f, n_s = r.shape[:2]
@@ -148,7 +151,7 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
         e = np.zeros((n_f, 0, 3))
         ext = ExternalLoads(e, e, e, np.zeros((n_f, 0), bool), np.zeros((n_f, 0), int),
                             seg_force, seg_moment, known, grf_filter, threshold_n, notes)
-        _unmeasured_feet(trial, names, meas, feet, ext, kind)
+        _unmeasured_feet(trial, names, meas, feet, ext, kind, on)
         return ext
     f, m, analog = _frame_wrench(trial, kind, grf_filter, cuts or [],
                                  [meas[:, s] for s in feet])
@@ -184,10 +187,9 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
         lk = np.flatnonzero(loaded[:, k])
         if lk.size == 0:
             continue
-        lo, hi = plates[k].corners[:, :2].min(axis=0), plates[k].corners[:, :2].max(axis=0)
-        x = meas[lk][:, feet, :, :2]  # (n, feet, K, 2)
+        x = meas[lk][:, feet]  # (n, feet, K, 3)
         with np.errstate(invalid="ignore", divide="ignore"):
-            inside = ((x >= lo - OVER_MARGIN_M) & (x <= hi + OVER_MARGIN_M)).all(axis=-1)
+            inside = over_plate(x, plates[k], OVER_MARGIN_M)
             over = np.nan_to_num(inside.sum(-1) / np.isfinite(x).all(axis=-1).sum(-1))
         d = np.linalg.norm(r[lk][:, feet, :2] - cop[lk, k, None, :2], axis=-1)  # (n, feet)
         d = np.where(np.isfinite(d), d, np.inf)
@@ -211,34 +213,30 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
         foot[lk, k] = near
     for k in range(n_p):
         for s in feet:
-            on = foot[:, k] == s
-            seg_force[on, s] += f[on, k]
-            seg_moment[on, s] += m[on, k]
+            mine = foot[:, k] == s
+            seg_force[mine, s] += f[mine, k]
+            seg_moment[mine, s] += m[mine, k]
     ext = ExternalLoads(f, m, cop, loaded, foot, seg_force, seg_moment, known, grf_filter,
                         threshold_n, notes, analog)
-    _unmeasured_feet(trial, names, meas, feet, ext, kind)
+    _unmeasured_feet(trial, names, meas, feet, ext, kind, on)
     return ext
 
 
-def _unmeasured_feet(trial: Trial, names, meas, feet, ext: ExternalLoads, kind) -> None:
+def _unmeasured_feet(trial: Trial, names, meas, feet, ext: ExternalLoads, kind,
+                     on: np.ndarray | None = None) -> None:
     """Mark as unknown a foot on a support (the fit's contact rule) that no plate's load is
     attributed to, or that stands on a plate whose load goes to the other foot (a marker at least
     ``PLATE_MARGIN_M`` inside it); note where."""
     if not feet:
         return
-    with np.errstate(invalid="ignore"):
-        on, _ = foot_contacts(trial, [meas[:, s] for s in feet])
+    if on is None:
+        with np.errstate(invalid="ignore"):
+            on, _ = foot_contacts(trial, [meas[:, s] for s in feet])
     carried = np.stack([(ext.foot == s).any(axis=1) for s in feet], axis=1)  # (F, n_feet)
     unknown = on & ~carried & (kind != "flight")[:, None]
     for k, p in enumerate(trial.force_plates):
-        lo, hi = p.corners[:, :2].min(axis=0), p.corners[:, :2].max(axis=0)
         for i, s in enumerate(feet):
-            x = meas[:, s]
-            with np.errstate(invalid="ignore"):  # a marker well inside the plate
-                inside = ((x[..., 0] >= lo[0] + PLATE_MARGIN_M)
-                          & (x[..., 0] <= hi[0] - PLATE_MARGIN_M)
-                          & (x[..., 1] >= lo[1] + PLATE_MARGIN_M)
-                          & (x[..., 1] <= hi[1] - PLATE_MARGIN_M)).any(axis=1)
+            inside = over_plate(meas[:, s], p, -PLATE_MARGIN_M).any(axis=1)  # well inside it
             other = ext.foot[:, k]
             shared = on[:, i] & inside & ext.loaded[:, k] & (other >= 0) & (other != s)
             if shared.any():

@@ -21,7 +21,7 @@ from mocap_fit.model.body import BodyModel
 
 KINETIC_PLOTS = ("joint_moments.png", "joint_powers.png", "residuals.png")
 TABLES = ("kinematics", "joints", "momentum", "determination", "markers_fit", "angles",
-          "segment_angles", "joint_loads", "residuals")
+          "segment_angles", "joint_loads", "residuals", "events", "cycles")
 
 
 @dataclass
@@ -199,6 +199,18 @@ def _trial_path(res: LoadedResult) -> Path:
                                                    "kinetics need its force plates)")
 
 
+def saved_events(res: LoadedResult) -> list:
+    """The detected events of a loaded fit (its ``events`` table, without the file's own)."""
+    from mocap_fit.trial import Event
+
+    tab = res.tables.get("events")
+    if tab is None:
+        return []
+    return [Event(float(t), str(side), str(kind), str(src))
+            for t, side, kind, src in zip(tab["time"], tab["side"], tab["event"], tab["source"],
+                                          strict=True) if str(src) != "file"]
+
+
 def saved_kinetics(res: LoadedResult):
     """The kinetics of a loaded fit: the fitted state from its tables, the plates from its
     trial, and the before state from the independent fit run again (it is deterministic).
@@ -225,10 +237,16 @@ def saved_kinetics(res: LoadedResult):
     phases = [Phase(p["kind"], *frames(p)) for p in s.get("phases", [])]
     spans = [frames(i) for i in s.get("reference_intervals", [])]
     opts = s.get("kinetics") or {}
+    from mocap_fit.fit.events import foot_sides, gait_contacts
+
+    stances = gait_contacts(trial, [prob.meas[:, k] for k, n in enumerate(prob.names)
+                                    if n.startswith("foot")], saved_events(res),
+                            foot_sides(prob.names))
     kin = compute_kinetics(prob, trial, res.model, before, res.after,
                            phase_kind(phases, trial.n_frames), s.get("gravity_m_s2", 9.80665),
                            grf_filter=opts.get("grf_filter", "matched"),
-                           threshold_n=opts.get("threshold_n", 20.0), spans=spans)
+                           threshold_n=opts.get("threshold_n", 20.0), spans=spans,
+                           contacts=None if stances is None else stances[0])
     return trial, prob, kin
 
 

@@ -16,7 +16,9 @@
   and powers (W/kg) of ankle, knee and hip per side, each foot's stance on a plate shaded, with
   Vicon's own Plug-in Gait curves overlaid where the trial stores them;
 - ``residuals.png``: the residual force and moment before and after, log scale, with OpenSim
-  RRA's guideline bands.
+  RRA's guideline bands;
+- ``cycles.png``: hip, knee and ankle flexion and sagittal moment over the gait cycle, mean ± SD
+  per side (only where the trial has a complete gait cycle).
 
 Every time plot shades the phases (flight blue, contact orange). Residuals are drawn on log scales
 with a floor at 1e-16 (rounding level), so that the "after" curves of the exact method, at rounding
@@ -485,6 +487,57 @@ def _empty(path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def plot_cycles(res, path: Path) -> bool:
+    """The gait report's picture: hip, knee and ankle flexion (top) and their sagittal moments
+    (bottom, N m/kg, where the kinetics measure the stance) over 0-100 % of the gait cycle, mean
+    ± SD of each side's complete cycles (left red, right blue), the mean foot off marked.
+    False (nothing written) without a complete cycle."""
+    from mocap_fit.fit.gait import N_POINTS, cycles, normalise_cycles
+
+    names, ang = res.joint_angles()
+    kin = res.kinetics()
+    rate = res.trial.rate
+    pct = np.arange(N_POINTS)
+    sides = {s: cycles(res.events, s) for s in ("left", "right")}
+    if not any(sides.values()):
+        return False
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7), constrained_layout=True, squeeze=False)
+    colours = {"left": "#d62728", "right": "#1f77b4"}
+    for col, joint in enumerate(("hip", "knee", "ankle")):
+        for side, cyc in sides.items():
+            name = f"{joint}_{side[0]}"
+            if not cyc or name not in names:
+                continue
+            j = names.index(name)
+            spans = [(c["start"], c["end"]) for c in cyc]
+            for row, series in enumerate((ang[:, j, 0], kin.normalised[:, j, 0])):
+                curves = normalise_cycles(series, rate, spans)  # (C, N)
+                ok = np.isfinite(curves).all(axis=1)
+                if not ok.any():
+                    continue
+                m, sd = curves[ok].mean(axis=0), curves[ok].std(axis=0)
+                ax = axes[row][col]
+                ax.plot(pct, m, color=colours[side], lw=1.5,
+                        label=f"{side} ({int(ok.sum())} cycles)")
+                ax.fill_between(pct, m - sd, m + sd, color=colours[side], alpha=0.2, lw=0)
+                off = np.mean([100.0 * (c["off"] - c["start"]) / (c["end"] - c["start"])
+                               for c in cyc])
+                ax.axvline(off, color=colours[side], lw=0.8, ls="--")
+        axes[0][col].set_title(f"{joint} flexion (deg)", fontsize=10)
+        axes[1][col].set_title(f"{joint} flexion moment (N m/kg, Plug-in Gait sign)",
+                               fontsize=10)
+        for row in range(2):
+            axes[row][col].grid(True, alpha=0.3)
+            axes[row][col].set_xlim(0, 100)
+            axes[row][col].axhline(0.0, color="k", lw=0.5)
+        axes[1][col].set_xlabel("% of gait cycle (dashed: foot off)")
+    axes[0][2].legend(fontsize=8)
+    fig.suptitle(_title(res, "gait cycles: mean ± SD"), fontsize=12)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
 def result_phases(res) -> list[tuple[str, float, float]]:
     """The phases of a fit as (kind, t0, t1) in seconds."""
     t = res.time
@@ -504,5 +557,6 @@ def write_plots(res, folder: Path) -> None:
         plot_determination(res, folder / "determination.png")
     plot_joint_angles(res.time, *res.joint_angles(), result_phases(res),
                       folder / "joint_angles.png", _title(res, "joint angles (ISB, degrees)"))
+    plot_cycles(res, folder / "cycles.png")
     kinetic_plots(res.time, res.kinetics(), res.model, res.trial, result_phases(res), folder,
                   Path(str(res.trial.source)).name if res.trial.source else "trial")

@@ -86,6 +86,17 @@ def output_stem(res) -> str:
     return Path(str(res.trial.source)).stem if res.trial.source else "trial"
 
 
+def gait_document(res) -> dict:
+    """The content of gait.json: the spatio-temporal parameters per side (each complete cycle
+    and their mean) and of both sides, with their definitions' source, and the events they come
+    from compared with the file's own."""
+    from mocap_fit.fit.events import compare_events
+
+    return {"definitions": "mocap_fit.fit.gait (Vicon Nexus's gait cycle parameters)",
+            **res.gait(),
+            "file_events": compare_events(res.trial.events, res.events, res.trial.rate)}
+
+
 def save_result(res, out_dir: Path, rrd: bool = True, plots: bool = True,
                 force: bool = False, fmt: str = "csv", trc_up: str = "z") -> Path:
     from mocap_fit.report.tables import FORMATS
@@ -124,6 +135,10 @@ def save_result(res, out_dir: Path, rrd: bool = True, plots: bool = True,
             from mocap_fit.report.rrd import write_rrd
 
             write_rrd(res, tmp / f"{stem}.rrd")
+        gait = res.gait()
+        if gait is not None:
+            (tmp / "gait.json").write_text(json.dumps(_clean(gait_document(res)), indent=2,
+                                                      default=_json_default) + "\n")
         summary = _clean(res.summary())
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default)
                                           + "\n")

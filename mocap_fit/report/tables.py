@@ -30,6 +30,13 @@ on, the same columns and values), both through pyarrow. :func:`mocap_fit.load_re
   proximal segment on the distal one at the joint centre, lab frame, N and N m; the moment per
   body mass in Plug-in Gait's axes and signs; the joint power per body mass: see
   :mod:`mocap_fit.kinetics`)
+- ``events.csv``: time,frame,side,event,source (foot strikes and foot offs per side, a jump's
+  take-off and landing; source plates, markers or file: the detected events and the file's own
+  C3D ``EVENT`` group, see :mod:`mocap_fit.fit.events`)
+- ``cycles.csv``: side,cycle,start_s,end_s,percent,joint,flexion_deg,adduction_deg,
+  internal_rotation_deg,flexion_moment_n_m_kg,adduction_moment_n_m_kg,rotation_moment_n_m_kg,
+  power_w_kg (each side's joints at 0-100 % of each complete gait cycle, 101 points; written
+  where the trial has one; see :mod:`mocap_fit.fit.gait`)
 - ``residuals.csv``: frame,time,Fx_before,Fy_before,Fz_before,Mx_before,My_before,Mz_before,
   Fx_after,...,Mz_after (the residual wrench, N and N m about the whole-body CM, lab frame; empty
   where not every contact is measured)
@@ -192,6 +199,71 @@ def residuals_frame(frames, time, kin) -> Columns:
     return {c: data[c] for c in RESIDUAL_COLUMNS}
 
 
+EVENT_COLUMNS = ["time", "frame", "side", "event", "source"]
+CYCLE_COLUMNS = ["side", "cycle", "start_s", "end_s", "percent", "joint", "flexion_deg",
+                 "adduction_deg", "internal_rotation_deg", "flexion_moment_n_m_kg",
+                 "adduction_moment_n_m_kg", "rotation_moment_n_m_kg", "power_w_kg"]
+
+
+def _names(values: list[str]) -> Names:
+    names = sorted(set(values))
+    return Names(names, np.array([names.index(v) for v in values], dtype=np.int32))
+
+
+def events_frame(events, rate: float, first_frame: int) -> Columns:
+    """The table of ``events``: the detected events and the file's own, in time order."""
+    events = sorted(events, key=lambda e: (e.time, e.source, e.side, e.kind))
+    return {"time": np.array([e.time for e in events], dtype=float),
+            "frame": np.array([first_frame + e.frame(rate) for e in events], dtype=np.int64),
+            "side": _names([e.side for e in events]), "event": _names([e.kind for e in events]),
+            "source": _names([e.source for e in events])}
+
+
+def cycles_frame(res) -> Columns | None:
+    """The table of ``cycles``: joint angles and (where measured) moments and powers of each
+    side's joints at 0-100 % of each of its complete gait cycles (101 rows per joint and cycle);
+    None without a complete cycle."""
+    from mocap_fit.fit.gait import N_POINTS, cycles, normalise_cycles
+
+    if not res.events:
+        return None
+    names, ang = res.joint_angles()
+    kin = res.kinetics()
+    loads = np.concatenate([kin.normalised, kin.power[..., None]], axis=-1)  # (F, J, 4)
+    rate = res.trial.rate
+    pct = np.arange(N_POINTS, dtype=float)
+    cols: dict[str, list] = {c: [] for c in CYCLE_COLUMNS}
+    for side, suffix in (("left", "_l"), ("right", "_r")):
+        spans = [(c["start"], c["end"]) for c in cycles(res.events, side)]
+        joints = [j for j, n in enumerate(names) if n.endswith(suffix)]
+        if not spans or not joints:
+            continue
+        a = normalise_cycles(ang[:, joints], rate, spans)  # (C, N, J', 3)
+        m = normalise_cycles(loads[:, joints], rate, spans)
+        for c, (t0, t1) in enumerate(spans):
+            for k, j in enumerate(joints):
+                cols["side"] += [side] * N_POINTS
+                cols["cycle"].append(np.full(N_POINTS, c + 1))
+                cols["start_s"].append(np.full(N_POINTS, t0))
+                cols["end_s"].append(np.full(N_POINTS, t1))
+                cols["percent"].append(pct)
+                cols["joint"] += [names[j]] * N_POINTS
+                for i, col in enumerate(CYCLE_COLUMNS[6:9]):
+                    cols[col].append(a[c, :, k, i])
+                for i, col in enumerate(CYCLE_COLUMNS[9:]):
+                    cols[col].append(m[c, :, k, i])
+    if not cols["side"]:
+        return None
+    out: Columns = {}
+    for c in CYCLE_COLUMNS:
+        if c in ("side", "joint"):
+            out[c] = _names(cols[c])
+        else:
+            out[c] = np.concatenate(cols[c])
+    out["cycle"] = out["cycle"].astype(np.int64)
+    return out
+
+
 def arrow_table(columns: Columns):
     """The pyarrow table of ``columns`` (NaN as null: an empty CSV field)."""
     import pyarrow as pa
@@ -265,6 +337,11 @@ def write_tables(res, out: Path, stem: str, fmt: str = "csv", residuals=None,
                                 "joint_loads", fmt))
         jobs.append(pool.submit(write_table, residuals_frame(res.frames, res.time, kin), out,
                                 "residuals", fmt))
+        jobs.append(pool.submit(write_table, events_frame(
+            list(res.events) + list(tr.events), tr.rate, tr.first_frame), out, "events", fmt))
+        cyc = cycles_frame(res)
+        if cyc is not None:
+            jobs.append(pool.submit(write_table, cyc, out, "cycles", fmt))
         labels, pos = res.fitted_markers()
         jc = res.joint_centres(res.after)
         trc_labels = labels + [f"{j}_centre" for j in res.problem.joint_names]

@@ -76,6 +76,21 @@ def _plates_to_analog(plates, n_frames: int, ratio: int):
     return np.column_stack(cols), labels, units, specs
 
 
+def simulated_events(phase: np.ndarray, rate: float) -> list:
+    """The true take-offs and landings of a simulation (``phase``: 1 in flight, 0 in contact):
+    take-off at the first frame in flight, landing at the first frame in contact after it."""
+    from mocap_fit.runs import intervals
+    from mocap_fit.trial import Event
+
+    out = []
+    for a, b in intervals(phase == 1):
+        if a > 0:
+            out.append(Event(a / rate, "general", "Take-Off", "file"))
+        if b < len(phase):
+            out.append(Event(b / rate, "general", "Landing", "file"))
+    return out
+
+
 def simulate(kind: str, out: str | Path, seed: int = 0, force: bool = False) -> dict:
     """Write a synthetic trial ``out`` (.c3d) with its ground truth beside it."""
     from mocap_fit.io.c3d_writer import write_c3d
@@ -127,6 +142,8 @@ def simulate(kind: str, out: str | Path, seed: int = 0, force: bool = False) -> 
             trial.analog, trial.analog_labels, trial.analog_units = analog, alabels, aunits
             trial.analog_rate = rate * ratio
             plates = specs
+    if truth is not None and hasattr(truth, "phase") and kind != "planar3":
+        trial.events = simulated_events(np.asarray(truth.phase), trial.rate)
     write_c3d(out, trial, plates=plates)
     model.to_json(model_path)
     if truth is not None:
