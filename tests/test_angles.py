@@ -174,19 +174,19 @@ def _rms(ours, vicon, remove_offset=False):
 
 KNEES = [("btk", "l"), ("btk", "r"), ("pycgm", "l"),
          pytest.param("pycgm", "r", marks=pytest.mark.xfail(
-             strict=True, reason="7.2° RMS: Vicon's right-knee adduction spans 64° on this "
+             strict=True, reason="7.0° RMS: Vicon's right-knee adduction spans 64° on this "
                                  "trial (flexion leaking into it); see the README's table"))]
 
 
 # RMS (°) against Vicon as `make tables` prints them (the README's angle table, pig_fullbody15
 # rows: btk with its static, pycgm self-calibrated); regression bounds 25 % above, beside the
 # acceptance bound of 5°
-MEASURED_RMS = {("btk", "knee", "l"): 2.2, ("btk", "knee", "r"): 4.0,
-                ("pycgm", "knee", "l"): 3.4, ("pycgm", "knee", "r"): 7.1,
-                ("btk", "ankle", "l"): 1.6, ("btk", "ankle", "r"): 1.8,
-                ("pycgm", "ankle", "l"): 4.5, ("pycgm", "ankle", "r"): 4.6,
-                ("btk", "hip", "l"): 3.1, ("btk", "hip", "r"): 4.1,
-                ("pycgm", "hip", "l"): 2.2, ("pycgm", "hip", "r"): 3.1}
+MEASURED_RMS = {("btk", "knee", "l"): 1.9, ("btk", "knee", "r"): 3.9,
+                ("pycgm", "knee", "l"): 3.2, ("pycgm", "knee", "r"): 7.0,
+                ("btk", "ankle", "l"): 1.4, ("btk", "ankle", "r"): 1.6,
+                ("pycgm", "ankle", "l"): 4.5, ("pycgm", "ankle", "r"): 4.5,
+                ("btk", "hip", "l"): 3.0, ("btk", "hip", "r"): 4.0,
+                ("pycgm", "hip", "l"): 2.1, ("pycgm", "hip", "r"): 2.9}
 
 
 @pytest.mark.parametrize("walk,side", KNEES)
@@ -200,7 +200,7 @@ def test_knee_flexion_matches_vicon(walk_angles, walk, side):
 
 def test_pycgm_right_knee_stays_where_it_is(walk_angles):
     """The pycgm right knee misses the 5° acceptance bound (the xfail above); its regression
-    bound still holds it near today's 7.1°."""
+    bound still holds it near today's 7.0°."""
     res, names, ang, _, _ = walk_angles["pycgm"]
     vicon = res.trial.model_outputs["RKneeAngles"][:, 0]
     assert _rms(ang[:, names.index("knee_r"), 0], vicon) < 1.25 * MEASURED_RMS["pycgm", "knee", "r"]

@@ -254,8 +254,8 @@ def test_real_plug_in_gait_trial(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["frames"] == 323 and s["after"]["joint_gap_max_m"] < 1e-9
     assert s["before"]["joint_gap_max_m"] > 1e-3
-    # 21.3 mm (`make tables`, the real-trial table): regression bound 25 % above it
-    assert s["after"]["marker_rms_m"] < 0.0213 * 1.25
+    # 21.1 mm (`make tables`, the real-trial table): regression bound 25 % above it
+    assert s["after"]["marker_rms_m"] < 0.0211 * 1.25
     assert s["after"]["P_max_m"] < 1e-9  # the plates' reference met inside its intervals
 
 

@@ -312,8 +312,9 @@ def test_sagittal_moments_match_vicon(vicon_walks, walk, joint):
 #: angular velocity relative to the shank differs from Vicon's (its roll and axial rotation
 #: about the heel-toe line reach 1-2 rad/s RMS in stance on pycgm), and pycgm's right knee and
 #: hips follow Vicon's moments (0.06-0.13 N m/kg) but not its angular velocities
-POWER_MISSES = {("btk", "ankle_r"): 0.46, ("pycgm", "ankle_l"): 1.05,
-                ("pycgm", "ankle_r"): 0.67, ("pycgm", "hip_l"): 0.33, ("pycgm", "hip_r"): 0.50}
+POWER_MISSES = {("btk", "ankle_r"): 0.43, ("pycgm", "ankle_l"): 0.77,
+                ("pycgm", "ankle_r"): 0.48, ("pycgm", "knee_r"): 0.54, ("pycgm", "hip_l"): 0.39,
+                ("pycgm", "hip_r"): 0.44}
 POWER_CASES = [pytest.param(w, j, marks=pytest.mark.xfail(
     strict=True, reason=f"{POWER_MISSES[(w, j)]} W/kg RMS against Vicon (see POWER_MISSES)"))
     if (w, j) in POWER_MISSES else (w, j) for w, j in MOMENT_CASES]

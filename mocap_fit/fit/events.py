@@ -247,7 +247,7 @@ def plate_events(trial: Trial, gm: GaitMarkers, kind: np.ndarray,
         for a, b in intervals(loaded):
             frame_a = int(min(n - 1, round(a / ratio)))
             span = slice(frame_a, min(n, frame_a + max(1, int(round(ATTRIBUTE_S * trial.rate)))))
-            side = _nearest_foot(gm, p.cop_pt[span], span)
+            side = _nearest_foot(gm, p.cop_pt[span], span, p)
             if side is None:
                 continue
             if a > 0:
@@ -270,18 +270,25 @@ def _hysteresis(fz: np.ndarray, on_n: float, off_n: float) -> np.ndarray:
     return loaded
 
 
-def _nearest_foot(gm: GaitMarkers, cop: np.ndarray, span: slice) -> str | None:
-    """The side whose foot markers lie nearest (horizontally) the COP over ``span``."""
-    best, best_d = None, np.inf
+def _nearest_foot(gm: GaitMarkers, cop: np.ndarray, span: slice, plate=None) -> str | None:
+    """The side whose foot stands on the plate over ``span`` (a marker over its outline, within
+    5 cm, at its height: :func:`mocap_fit.fit.reference.over_plate`) nearest (horizontally) the
+    COP; without such a foot, the foot nearest the COP within 0.3 m."""
+    from mocap_fit.fit.reference import over_plate
+
+    best, best_d, best_over = None, np.inf, False
     with _quiet():
         c = np.nanmean(cop, axis=0)
         if not np.isfinite(c).all():
             return None
         for side, x in gm.feet.items():
             d = np.nanmin(np.linalg.norm(x[span, :, :2] - c[None, None, :2], axis=-1))
-            if np.isfinite(d) and d < best_d:
-                best, best_d = side, d
-    return best if best_d < 0.3 else None
+            over = plate is not None and bool(over_plate(x[span], plate, 0.05).any())
+            if not np.isfinite(d):
+                continue
+            if (over and not best_over) or (over == best_over and d < best_d):
+                best, best_d, best_over = side, d, over
+    return best if best_over or best_d < 0.3 else None
 
 
 def phase_events(kind: np.ndarray, rate: float, source: str) -> list[Event]:

@@ -103,21 +103,24 @@ def plate_totals(trial: Trial) -> tuple[np.ndarray, np.ndarray] | None:
     return f, m
 
 
-#: a foot marker stands on a plate only within this height above its surface (m): a foot on the
-#: step above a staircase's plate is not on it, though it is over its outline
+#: a foot stands on a plate only if its lowest marker is within this height above the plate's
+#: surface (m): a foot on the step above a staircase's plate is not on it, though it is over its
+#: outline
 ABOVE_PLATE_M = 0.15
 
 
 def over_plate(x: np.ndarray, plate, margin: float) -> np.ndarray:
-    """(...) markers ``x`` (..., 3) over ``plate``: horizontally within its outline grown by
-    ``margin`` (m; negative: shrunk), and between 5 cm below and ``ABOVE_PLATE_M`` above its
-    surface. NaN markers are not over it."""
+    """(..., K) a foot's markers ``x`` (..., K, 3) over ``plate``: horizontally within its outline
+    grown by ``margin`` (m; negative: shrunk), the foot's lowest marker at most ``ABOVE_PLATE_M``
+    above its surface. NaN markers are not over it."""
     lo, hi = plate.corners[:, :2].min(axis=0), plate.corners[:, :2].max(axis=0)
     z0 = float(plate.corners[:, 2].mean())
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        low = np.nanmin(x[..., 2], axis=-1, keepdims=True)
         return ((x[..., 0] >= lo[0] - margin) & (x[..., 0] <= hi[0] + margin)
                 & (x[..., 1] >= lo[1] - margin) & (x[..., 1] <= hi[1] + margin)
-                & (x[..., 2] >= z0 - 0.05) & (x[..., 2] <= z0 + ABOVE_PLATE_M))
+                & (low <= z0 + ABOVE_PLATE_M))
 
 
 def support_levels(z: np.ndarray, speed: np.ndarray, rate: float) -> np.ndarray:
