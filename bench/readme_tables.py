@@ -65,16 +65,11 @@ def real_trials() -> None:
             print(f"    {name}: segments with steps over 20°, max (count): {over}")
 
 
-def _rms(ours, vicon, remove_offset=False):
-    ok = np.isfinite(ours) & np.isfinite(vicon) & (vicon != 0)
-    d = ours[ok] - vicon[ok]
-    if remove_offset:
-        d = d - d.mean()
-    return float(np.sqrt(np.mean(d ** 2)))
-
-
 def angles() -> None:
-    """The angle table: RMS differences (°) from Vicon's stored Plug-in Gait angles."""
+    """The angle table: RMS differences (°) from Vicon's stored Plug-in Gait angles (the angle
+    tests' RMS, ``tests/test_angles.py``)."""
+    from test_angles import _rms
+
     print("| trial, calibration | config | hip flex/add/rot | knee flex/add/rot | ankle flex "
           "(offset removed)/inv/rot | pelvis tilt/obl/rot | foot progression | marker RMS "
           "before/after (mm) |")

@@ -484,12 +484,16 @@ def angles(out_dir, force, debug):
               help="A model.json whose foot and pelvis markers to use.")
 @click.option("--flight", multiple=True, metavar="T0:T1",
               help="A flight interval in seconds (repeatable), as for a fit.")
+@click.option("--plate-threshold", "plate_threshold", default="20:10", show_default=True,
+              metavar="ON:OFF", help="A plate's vertical force (N, its unloaded offset "
+              "removed) at which a foot strike starts a contact, and below which a foot off "
+              "ends it.")
 @click.option("--csv", "csv_path", type=click.Path(), help="Also write the events to this CSV "
               "(time,frame,side,event,source, as a fit's events.csv).")
 @click.option("--force", is_flag=True, help="Replace an existing --csv file.")
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
-def events(trial, config, model_path, flight, csv_path, force, debug):
+def events(trial, config, model_path, flight, plate_threshold, csv_path, force, debug):
     """Detect the gait events (foot strike, foot off) and a jump's take-off and landing of
     TRIAL, without fitting it, and print them beside the file's own (C3D EVENT group)."""
     from pathlib import Path
@@ -504,8 +508,16 @@ def events(trial, config, model_path, flight, csv_path, force, debug):
     tr = load_trial(trial)
     model = BodyModel.from_json(model_path) if model_path else None
     cfg = load_config(config) if config or model is None else None
+    on, sep, off = plate_threshold.partition(":")
+    try:
+        plate_n = (float(on), float(off) if sep else float(on) / 2.0)
+        if not (plate_n[0] > 0 and 0 < plate_n[1] <= plate_n[0]):
+            raise ValueError
+    except ValueError:
+        raise InputError("--plate-threshold", f"expected ON:OFF in N with 0 < OFF <= ON, not "
+                                              f"{plate_threshold!r}") from None
     warns = list(tr.warnings)
-    found = trial_events(tr, model, cfg, parse_flight(flight) or None, warns)
+    found = trial_events(tr, model, cfg, parse_flight(flight) or None, warns, plate_n)
     for w in warns:
         click.echo(f"warning: {w}", err=True)
     rate = tr.rate

@@ -294,6 +294,11 @@ def test_events_command(tmp_path):
     assert again.exit_code == 2 and "already exists" in again.output
     jump = CliRunner().invoke(main, ["events", str(C3D_DIR / JUMP2), "--config", "helen_hayes"])
     assert jump.exit_code == 0 and "2 of 2 matched, within 1 frames" in jump.output
+    # the plates' thresholds are an option: 40 N on, 20 N off still times the btk walk's events
+    firm = CliRunner().invoke(main, ["events", str(C3D_DIR / BTK), "--plate-threshold", "40:20"])
+    assert firm.exit_code == 0 and "12 of 12 matched, within 2 frames" in firm.output
+    bad = CliRunner().invoke(main, ["events", str(C3D_DIR / BTK), "--plate-threshold", "5:9"])
+    assert bad.exit_code == 2 and "--plate-threshold" in bad.output
 
 
 def test_simulated_jump_writes_its_events_to_c3d(tmp_path):

@@ -306,12 +306,13 @@ def phase_events(kind: np.ndarray, rate: float, source: str) -> list[Event]:
 
 def detect_events(trial: Trial, gm: GaitMarkers, kind: np.ndarray,
                   feet_list: list[np.ndarray] | None = None,
-                  warns: list[str] | None = None) -> list[Event]:
+                  warns: list[str] | None = None,
+                  plate_n: tuple[float, float] = (PLATE_ON_N, PLATE_OFF_N)) -> list[Event]:
     """Every event of the trial (plates first, markers elsewhere, take-off and landing from the
-    phases), in time order."""
+    phases), in time order. ``plate_n``: a plate's (on, off) thresholds, N."""
     from mocap_fit.fit.reference import foot_contacts
 
-    plates = plate_events(trial, gm, kind, feet_list)
+    plates = plate_events(trial, gm, kind, feet_list, *plate_n)
     sides = [s for s in ("left", "right") if s in gm.feet]
     on_m = foot_contacts(trial, [gm.feet[s] for s in sides])[0]
     on = {s: on_m[:, i] for i, s in enumerate(sides)}
@@ -381,7 +382,8 @@ def gait_contacts(trial: Trial, feet: list[np.ndarray], events: list[Event], sid
 
 def contacts_and_events(trial: Trial, gm: GaitMarkers, feet: list[np.ndarray],
                         sides: list[str], flight=None, phases: str = "auto",
-                        warns: list[str] | None = None):
+                        warns: list[str] | None = None,
+                        plate_n: tuple[float, float] = (PLATE_ON_N, PLATE_OFF_N)):
     """The phases and the events from the same contacts: the foot markers' contacts decide the
     phases first (:func:`mocap_fit.fit.reference.make_phases`); where every foot has marker
     events (a walk or a run), the feet's stances join in (:func:`gait_contacts`) and decide them
@@ -392,8 +394,8 @@ def contacts_and_events(trial: Trial, gm: GaitMarkers, feet: list[np.ndarray],
     plist, kind, measured = make_phases(trial, flight, phases, feet)
     if phases == "none":  # no reference: the events are still the trial's
         auto = make_phases(trial, flight, "auto", feet)[1]
-        return plist, kind, measured, detect_events(trial, gm, auto, feet, warns), None
-    events = detect_events(trial, gm, kind, feet, warns)
+        return plist, kind, measured, detect_events(trial, gm, auto, feet, warns, plate_n), None
+    events = detect_events(trial, gm, kind, feet, warns, plate_n)
     contacts = gait_contacts(trial, feet, events, sides)
     if contacts is not None:
         plist, kind, measured = make_phases(trial, flight, phases, feet, contacts)
@@ -466,13 +468,15 @@ def kind_from_phases(phases, n_frames: int) -> np.ndarray:
 
 
 def trial_events(trial: Trial, model=None, config=None, flight=None,
-                 warns: list[str] | None = None) -> list[Event]:
+                 warns: list[str] | None = None,
+                 plate_n: tuple[float, float] = (PLATE_ON_N, PLATE_OFF_N)) -> list[Event]:
     """Detect the events of a trial without fitting it (``mocap-fit events``): the phases from
-    the same foot contacts as a fit's (:func:`mocap_fit.fit.reference.make_phases`)."""
+    the same foot contacts as a fit's (:func:`mocap_fit.fit.reference.make_phases`);
+    ``plate_n``: a plate's (on, off) thresholds for foot strike and foot off, N."""
     gm = event_markers(trial, model, config)
     sides = [s for s in ("left", "right") if s in gm.feet]
     return contacts_and_events(trial, gm, [gm.feet[s] for s in sides], sides, flight,
-                               warns=warns)[3]
+                               warns=warns, plate_n=plate_n)[3]
 
 
 def compare_events(file_events: list[Event], detected: list[Event], rate: float,
