@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test lint demo bench bench-peers tables clean
+.PHONY: install test lint demo bench bench-peers tables check-outputs clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)"; exit 2; }
@@ -44,6 +44,9 @@ bench-peers: $(VENV)/.bench-installed
 
 tables: $(STAMP)
 	$(BIN)/python bench/readme_tables.py
+
+check-outputs: $(STAMP)
+	$(BIN)/python bench/check_outputs.py out/check/$$(git rev-parse --short HEAD).json $(if $(AGAINST),--against $(AGAINST))
 
 clean:
 	rm -rf $(VENV) build *.egg-info

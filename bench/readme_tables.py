@@ -1,7 +1,7 @@
 """Print every figure of the README's real-trial, angle and functional tables (`make tables`).
 
 Each table of the README names this script beside it; the tests' regression bounds quote the
-same figures. Needs the shared C3D corpus (``../shared/c3d``), read only.
+same figures. Reads the test corpus (``tests/data/c3d``).
 
     python bench/readme_tables.py [SECTION ...]   (sections: see TABLES, and "snapshot")
 """
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-C3D = ROOT.parent / "shared" / "c3d"
+C3D = ROOT / "tests" / "data" / "c3d"
 sys.path.insert(0, str(ROOT / "tests"))
 
 TENNIS = "kineticstoolkit/kinematics_tennis_serve.c3d"
@@ -41,7 +41,7 @@ def _mm(res, which):
 
 
 def real_trials() -> None:
-    """The real-trial table: continuity (the figures of ../shared/tools/continuity.py) and fit."""
+    """The real-trial table: continuity (frame-to-frame rotation and |ω|) and the fit."""
     from mocap_fit.fit.exact1 import step_angles
 
     print("| trial | steps > 20° | max step (°) | max |ω| (rad/s) | marker RMS before / after "

@@ -1,7 +1,7 @@
 """Benchmark (not a test): the trajectory smoother (``--smooth auto``, issue 17) against the
-exact stage 1 on the real trials of ``../shared/c3d``, inside the whole fit.
+exact stage 1 on the real trials of ``tests/data/c3d``, inside the whole fit.
 
-Run by ``make bench`` (skipped without ../shared). Each trial is fitted ``--repeat`` times in
+Run by ``make bench`` (skipped without the test corpus). Each trial is fitted ``--repeat`` times in
 one process (one BLAS thread, set by ``common``) with ``smooth="auto"``; the table gives the
 fastest stage 1 and the fastest smoother of those runs (``FitResult.step_s``) and their ratio.
 Issue 17's target is a smoother at most twice the exact stage 1. Where stage 1 converges in few
@@ -20,7 +20,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from common import machine  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-C3D = ROOT.parent / "shared" / "c3d"
+C3D = ROOT / "tests" / "data" / "c3d"
 sys.path.insert(0, str(ROOT / "tests"))
 from test_real_trials import TENNIS_SUBJECT  # noqa: E402
 
@@ -39,7 +39,7 @@ def main(argv=None) -> None:
     ap.add_argument("--repeat", type=int, default=8)
     args = ap.parse_args(argv)
     if not (C3D / "MANIFEST.md").exists():
-        print(f"skipped: the shared C3D corpus is missing at {C3D}")
+        print(f"skipped: the test C3D corpus is missing at {C3D}")
         return
     from mocap_fit import jit
     from mocap_fit.pipeline import fit_trial

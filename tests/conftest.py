@@ -1,4 +1,5 @@
-"""Shared test fixtures: the public C3D corpus in ../shared/c3d (read only)."""
+"""Shared test fixtures: the public C3D corpus in tests/data/c3d (read only; its MANIFEST.md
+says where each file comes from, licenses/ their terms) and the docs the tests check against."""
 
 from __future__ import annotations
 
@@ -8,12 +9,12 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
-C3D_DIR = SHARED / "c3d"
+C3D_DIR = ROOT / "tests" / "data" / "c3d"
+DOCS = ROOT / "docs"
 
 
 def manifest_rows() -> list[dict]:
-    """Rows of ../shared/c3d/MANIFEST.md as dicts."""
+    """Rows of tests/data/c3d/MANIFEST.md as dicts."""
     text = (C3D_DIR / "MANIFEST.md").read_text()
     rows = []
     for line in text.splitlines():
@@ -34,6 +35,6 @@ def manifest_rows() -> list[dict]:
     return rows
 
 
-def require_shared() -> None:
+def require_corpus() -> None:
     if not (C3D_DIR / "MANIFEST.md").exists():
-        pytest.fail(f"the shared C3D corpus is missing at {C3D_DIR}")
+        pytest.fail(f"the test C3D corpus is missing at {C3D_DIR}")

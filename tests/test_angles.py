@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import C3D_DIR, ROOT, require_shared
+from conftest import C3D_DIR, ROOT, require_corpus
 from scipy.spatial.transform import Rotation
 
 from mocap_fit.fit.angles import MIRROR, cardan, joint_angles, segment_angles
@@ -130,7 +130,7 @@ def test_our_decomposition_reproduces_vicon_on_vicons_frames(name):
     coordinate systems and signs give Vicon's hip and knee angles."""
     from mocap_fit.io import load_trial
 
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / name)
     for side in "LR":
         for prox, dist, key, sign in (("PEL", f"{side}FE", f"{side}HipAngles", 1.0),
@@ -153,7 +153,7 @@ WALKS = {"pycgm": ("pycgm/Movement_trial.c3d", None),  # its static's markers we
 def walk_angles():
     from mocap_fit.pipeline import fit_trial
 
-    require_shared()
+    require_corpus()
     out = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import C3D_DIR, require_shared
+from conftest import C3D_DIR, require_corpus
 
 from mocap_fit.fit.events import (
     compare_events,
@@ -45,7 +45,7 @@ def test_file_events_are_read_in_trial_time():
     """EVENT:TIMES are (minutes, seconds) of the capture, whose frame 1 is at 0 s: the btk walk
     starts at frame 148, so its first event (1.53 s) is at 0.06 s of the trial; Sample_Jump2's
     events name their kind in CONTEXTS, with empty LABELS."""
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / BTK)
     assert tr.first_frame == 148 and len(tr.events) == 12
     first = tr.events[0]
@@ -63,7 +63,7 @@ def test_walk_events_match_the_files_within_two_frames(name):
     """Every foot event the file stores is matched by one of ours of the same side and kind
     within 2 frames, and none of ours lacks a file event inside the stretch the file annotates
     (btk: 12 events, at most 2 frames apart; pycgm stores none)."""
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / name)
     ours = _events(tr, name)
     rows = compare_events(tr.events, ours, tr.rate)
@@ -84,7 +84,7 @@ def test_pycgm_plates_time_its_stair_steps():
     """pycgm's walk goes down a staircase of four plates (their surfaces at 0, 0.19, 0.39 and
     0.58 m): each foot strike and foot off a plate measures comes from the plates, at the
     analog rate, and no flight is found."""
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / PYCGM)
     ours = _events(tr, PYCGM)
     plates = [(e.frame(tr.rate), e.side, e.kind) for e in ours if e.source == "plates"]
@@ -96,7 +96,7 @@ def test_pycgm_plates_time_its_stair_steps():
 
 
 def test_sample_jump2_take_off_and_landing_within_one_frame():
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / JUMP2)
     ours = _events(tr, JUMP2)
     rows = compare_events(tr.events, ours, tr.rate)
@@ -139,7 +139,7 @@ def test_walks_survive_shoes_floors_and_missing_plates(name, how):
     frames (from the markers where there are no plates)."""
     from mocap_fit.fit.events import contacts_and_events, event_markers
 
-    require_shared()
+    require_corpus()
     tr = _edited(load_trial(C3D_DIR / name), how)
     gm = event_markers(tr, config=load_config(CONFIG[name]))
     sides = ["left", "right"]
@@ -175,7 +175,7 @@ def test_spatiotemporal_definitions_reproduce_vicons():
     in the btk walk's ANALYSIS group, for its first complete cycle of each side, to its float32
     rounding; from our detected events, the means over every complete cycle stay within what
     two frames (0.02 s) move them."""
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / BTK)
     vic = _vicon_analysis(C3D_DIR / BTK)
     gm = event_markers(tr, config=load_config("pig_fullbody"))
@@ -202,7 +202,7 @@ def test_cycles_need_the_opposite_foot():
     """A cycle is complete only with the opposite foot off, the opposite strike and its own foot
     off inside it, in that order (Vicon's first right cycle of the btk walk lacks the left foot
     off)."""
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / BTK)
     right = cycles(tr.events, "right")
     assert [(round(c["start"], 2), round(c["end"], 2)) for c in right] == [(1.07, 2.10),
@@ -225,7 +225,7 @@ def test_normalised_cycles_resample_linearly():
 def btk_fit(tmp_path_factory):
     from mocap_fit.pipeline import fit_trial
 
-    require_shared()
+    require_corpus()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = fit_trial(C3D_DIR / BTK, static=C3D_DIR / "btk/PiG_Calibration-FlatFoot-Full.c3d",
@@ -283,7 +283,7 @@ def test_walk_residuals_are_measured_where_the_fit_is_referenced(btk_fit):
 def test_events_command(tmp_path):
     from mocap_fit.cli import main
 
-    require_shared()
+    require_corpus()
     res = CliRunner().invoke(main, ["events", str(C3D_DIR / BTK), "--csv",
                                     str(tmp_path / "e.csv")])
     assert res.exit_code == 0, res.output
@@ -327,7 +327,7 @@ def test_bad_event_groups_warn_and_name_it(tmp_path, monkeypatch):
     by the events."""
     from mocap_fit.io import c3d_reader
 
-    require_shared()
+    require_corpus()
     path = C3D_DIR / BTK
     real = c3d_reader.read_raw_c3d
 
@@ -366,7 +366,7 @@ def test_bad_event_groups_warn_and_name_it(tmp_path, monkeypatch):
 
 
 def test_progression_of_a_walk():
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / BTK)
     gm = event_markers(tr, config=load_config("pig_fullbody"))
     dirn, speed = progression(gm.pelvis, tr.rate)

@@ -149,12 +149,12 @@ def test_calibrate_functional_corrects_a_wrong_hip_rule():
 def test_a_walk_does_not_determine_functional_hips(walk):
     """A walk's hips flex in one plane: their centres are rejected (too uncertain) and the rules
     kept. (The arms' swing can pass: btk's right shoulder does, 18 mm from the rule's.)"""
-    from conftest import C3D_DIR, require_shared
+    from conftest import C3D_DIR, require_corpus
 
     from mocap_fit.io import load_trial
     from mocap_fit.model import calibrate
 
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / walk)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -1,4 +1,4 @@
-"""C3D reading against the public corpus in ../shared/c3d (MANIFEST.md)."""
+"""C3D reading against the public corpus in tests/data/c3d (MANIFEST.md)."""
 
 from __future__ import annotations
 

@@ -13,7 +13,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import C3D_DIR, ROOT, require_shared
+from conftest import C3D_DIR, ROOT, require_corpus
 
 from mocap_fit import jit
 from mocap_fit.fit import kernels
@@ -198,7 +198,7 @@ def test_whole_fit_same_with_either_backend(monkeypatch, case):
         kw = dict(trial=ROOT / "sample_trials/jump.c3d", static=ROOT / "sample_trials/static.c3d",
                   sex="male")
     else:
-        require_shared()
+        require_corpus()
         kw = (dict(trial=C3D_DIR / "btk/PiG_Motion-FlatFoot-Full.c3d",
                    static=C3D_DIR / "btk/PiG_Calibration-FlatFoot-Full.c3d", sex="male")
               if case == "btk" else

@@ -7,7 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import C3D_DIR, ROOT, require_shared
+from conftest import C3D_DIR, ROOT, require_corpus
 
 from mocap_fit.fit.kinematics import com
 from mocap_fit.fit.reference import gravity_vector
@@ -122,7 +122,7 @@ def test_residual_force_is_rounding_up_to_the_reference_edges_on_a_walk():
     from mocap_fit.fit.stage2 import savgol_pieces, segment_cuts
     from mocap_fit.pipeline import fit_trial
 
-    require_shared()
+    require_corpus()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = fit_trial(C3D_DIR / "btk/PiG_Motion-FlatFoot-Full.c3d",
@@ -263,7 +263,7 @@ VICON_WALKS = {  # the angle tests' set-up: pycgm's static had its markers moved
 def vicon_walks():
     from mocap_fit.pipeline import fit_trial
 
-    require_shared()
+    require_corpus()
     out = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -382,7 +382,7 @@ def test_type4_plate_without_calibration_is_bad_input(tmp_path):
     from mocap_fit.io import load_trial
     from mocap_fit.io.c3d_raw import read_raw
 
-    require_shared()
+    require_corpus()
     src = C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d"
     raw = read_raw(src, src.read_bytes())
     assert int(np.asarray(raw.params["FORCE_PLATFORM"]["TYPE"]).ravel()[0]) == 4

@@ -8,7 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import C3D_DIR, require_shared
+from conftest import C3D_DIR, require_corpus
 
 from mocap_fit.errors import InputError
 from mocap_fit.io import load_trial
@@ -42,7 +42,7 @@ def test_shipped_configurations():
 def test_helen_hayes_fits_sample_jump2_with_its_flight():
     """No subject data in the file: the mass from the plates' impulse against the markers' CM,
     the plates' 25 N offset removed; the flight found; the CM follows the plates exactly."""
-    require_shared()
+    require_corpus()
     res = _fit(C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d", config="helen_hayes", sex="male")
     assert len(res.problem.names) == 12
     assert sum(s.mass for s in res.model.segments) == pytest.approx(res.model.mass)
@@ -96,7 +96,7 @@ def _lower_body(trial):
 
 @pytest.mark.parametrize("walk", ["btk", "pycgm"])
 def test_pig_lowerbody_on_a_lower_body_walk(walk):
-    require_shared()
+    require_corpus()
     t, s = WALKS[walk]
     trial = _lower_body(load_trial(C3D_DIR / t))
     static = None if s is None else _lower_body(load_trial(C3D_DIR / s))
@@ -117,7 +117,7 @@ def test_pig_lowerbody_on_a_lower_body_walk(walk):
 
 def test_pig_fullbody15_hips_relative_to_the_pelvis():
     """With a pelvis of its own the hip angles are Plug-in Gait's (btk walk, its static)."""
-    require_shared()
+    require_corpus()
     t, s = WALKS["btk"]
     res = _fit(C3D_DIR / t, static=C3D_DIR / s, config="pig_fullbody15", sex="male")
     assert res.model.root == "pelvis"
@@ -244,7 +244,7 @@ def test_inspect_names_the_configurations_a_trial_satisfies():
 
     from mocap_fit.inspect import configurations, format_text, summarize
 
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d")
     cfgs = configurations(tr)
     assert cfgs[0] == {"name": "helen_hayes", "missing": []}
@@ -258,7 +258,7 @@ def test_inspect_names_the_configurations_a_trial_satisfies():
 
 
 def test_a_config_that_does_not_match_names_the_closest_one():
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d")
     with pytest.raises(InputError) as exc:
         _fit(tr, mass=60.0)

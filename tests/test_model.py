@@ -7,7 +7,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import C3D_DIR, SHARED, require_shared
+from conftest import C3D_DIR, DOCS, require_corpus
 from snapshots import CASES, calibration_figures, case_key, read_snapshot
 
 from mocap_fit.errors import InputError
@@ -34,8 +34,8 @@ def _pairs(cell):
     return f, m
 
 
-def test_deleva_table_matches_shared_doc():
-    text = (SHARED / "docs" / "deleva.md").read_text()
+def test_deleva_table_matches_the_doc():
+    text = (DOCS / "deleva.md").read_text()
     main, alt = text.split("Alternative endpoints")
     n_checked = 0
     for line in main.splitlines():
@@ -272,7 +272,7 @@ def test_calibration_stays_pinned(config, trial, kwargs):
     taken (`python bench/readme_tables.py snapshot`): lengths and joint centres within 0.5 mm,
     masses within 0.1 %. The plausibility bounds above (±20-25 % of de Leva's lengths) would not
     see a joint-centre rule moved by a centimetre; this does."""
-    require_shared()
+    require_corpus()
     want = read_snapshot()[case_key(config, trial)]
     got = calibration_figures(config, trial, kwargs)
     assert got["mass_kg"] == pytest.approx(want["mass_kg"], rel=1e-3)

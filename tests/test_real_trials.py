@@ -7,7 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import C3D_DIR, require_shared
+from conftest import C3D_DIR, require_corpus
 
 from mocap_fit.fit.exact1 import step_angles
 from mocap_fit.fit.reference import make_phases, plate_totals
@@ -24,7 +24,7 @@ TENNIS_SUBJECT = {"LeftLegLength": 0.9, "RightLegLength": 0.9, "LeftKneeWidth": 
 
 @pytest.fixture(scope="module")
 def walks():
-    require_shared()
+    require_corpus()
     out = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -90,7 +90,7 @@ def test_btk_arms_posture_independent_lengths(walks):
 
 
 def test_tennis_serve_flight_found_from_markers():
-    require_shared()
+    require_corpus()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = fit_trial(C3D_DIR / "kineticstoolkit/kinematics_tennis_serve.c3d", mass=75.0,
@@ -117,7 +117,7 @@ def test_sample_jump2_phases_match_its_plates():
     nobody on it), carry less than 50 N in total."""
     from mocap_fit.fit.reference import plate_offsets
 
-    require_shared()
+    require_corpus()
     tr = load_trial(C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d")
     feet = [np.stack([tr.marker(n) for n in (f"{s}HEE", f"{s}ANK")], axis=1) for s in "LR"]
     phases, kind, measured = make_phases(tr, None, "auto", feet)
@@ -160,7 +160,7 @@ def test_smoother_converges_on_real_trials(name):
     now the walks converge in 3 iterations and the serve in 8, each with one factorisation
     and no warning (measured with `fit_trial(..., smooth="auto").smoothing`); the bound
     sits 25 % above, rounded down."""
-    require_shared()
+    require_corpus()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if name == "tennis":

@@ -46,7 +46,7 @@ def load_trial(path: str | Path, vertical: str = "auto") -> Trial:
     Examples
     --------
     >>> from mocap_fit.io import load_trial
-    >>> trial = load_trial("../shared/c3d/pycgm/Static_trial.c3d")  # doctest: +SKIP
+    >>> trial = load_trial("tests/data/c3d/pycgm/Static_trial.c3d")  # doctest: +SKIP
     >>> trial.markers.shape  # (frames, markers, 3), metres  # doctest: +SKIP
     """
     path = Path(path)

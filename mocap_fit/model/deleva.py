@@ -1,7 +1,7 @@
 """De Leva (1996) segment inertia parameters and the 14-segment body of Lee et al. (2011).
 
 Source: P. de Leva, J. Biomech. 29(9), 1223-1230 (1996), Table 4, as transcribed in
-``../shared/docs/deleva.md`` (tests check every number against that file).
+``docs/deleva.md`` (tests check every number against that file).
 
 Conventions: lengths in mm as in the paper (``length_mm``: mean segment length of the reference
 subjects, female 1735 mm / 61.9 kg, male 1741 mm / 73.0 kg); ``mass`` in % of body mass; ``cm`` in
