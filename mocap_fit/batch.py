@@ -132,17 +132,23 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
         out_path.mkdir(parents=True, exist_ok=True)
     opts = dict(options or {})
     deps = [Path(p) for p in (static, model) if p]
-    if static:
+    if static and str(opts.get("functional")) == "self":
+        # as for a fit, "self" is each fitted trial: every job calibrates from the static with
+        # its own trial as the range of motion
+        opts["static"] = str(static)
+    elif static:
         from mocap_fit.io import load_trial
         from mocap_fit.model import calibrate
 
-        cal = {k: opts.get(k) for k in ("config", "mass", "height", "sex", "subject")}
+        cal = {k: opts.get(k) for k in ("config", "mass", "height", "sex", "subject",
+                                         "functional")}
         opts["model"] = calibrate(load_trial(static), cal.pop("config"), **cal)
     elif model:
         opts["model"] = str(model)
-    for k in ("config", "mass", "height", "sex", "subject"):
-        if static or model:
-            opts.pop(k, None)
+    if "static" not in opts:
+        for k in ("config", "mass", "height", "sex", "subject", "functional"):
+            if static or model:
+                opts.pop(k, None)
     all_jobs = [Job(t, o, opts) for t, o in zip(trials, out_dirs(trials, out_path), strict=True)]
     rows: list[dict] = []
     todo = []

@@ -417,11 +417,17 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
 @height_option
 @sex_option
 @subject_option
+@functional_option
 @click.option("--method", type=click.Choice(["exact", "paper"]), default="exact",
               show_default=True)
+@click.option("--flight", multiple=True, metavar="T0:T1",
+              help="A flight interval in seconds (repeatable), the same for every trial; default "
+                   "'auto' (each trial's own, from its plates and markers).")
 @click.option("--phases", type=click.Choice(["auto", "none"]), default="auto", show_default=True)
 @click.option("--gravity", type=float, default=None, metavar="G",
               help="Local g, m/s² (default: the configuration's, else 9.80665).")
+@click.option("--metric", type=click.Choice(["identity", "kinetic"]), default="identity",
+              show_default=True, help="Stage-2 metric of the exact method.")
 @smooth_option
 @grf_filter_option
 @click.option("--out", "out_dir", type=click.Path(), help="Folder for the outputs and "
@@ -433,12 +439,14 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
 @click.option("--no-plots", is_flag=True, help="Do not write plots.")
 @format_option
 @trc_up_option
+@click.option("--view", is_flag=True, help="Open the Rerun viewer on every recording written.")
+@click.option("--strict", is_flag=True, help="Exit with code 1 when a trial had warnings.")
 @click.option("--quiet", is_flag=True, help="Print nothing but errors.")
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
-def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, method, phases,
-          gravity, smooth, grf_filter, out_dir, force, scheduler, no_rrd, no_plots, table_format,
-          trc_up, quiet, debug):
+def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, functional,
+          method, flight, phases, gravity, metric, smooth, grf_filter, out_dir, force, scheduler,
+          no_rrd, no_plots, table_format, trc_up, view, strict, quiet, debug):
     """Fit every trial in INPUTS (files, folders or globs); one bad trial never stops the rest.
 
     Exit code 1 when any trial failed."""
@@ -448,8 +456,9 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
     if model_path and static:
         raise InputError("--model", "give --model or --static, not both")
     options = {"config": config, "mass": mass, "height": height, "sex": sex,
-               "subject": parse_subject(subject), "method": method, "phases": phases,
-               "gravity": gravity, "smooth": check_smooth(smooth, method),
+               "subject": parse_subject(subject), "functional": functional, "method": method,
+               "flight": parse_flight(flight) or None, "phases": phases, "gravity": gravity,
+               "metric": metric, "smooth": check_smooth(smooth, method),
                "grf_filter": grf_filter,
                "rrd": not no_rrd, "plots": not no_plots, "fmt": table_format,
                "trc_up": trc_up}
@@ -460,7 +469,16 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
     for r in rows:
         if r["status"] == "error":
             click.echo(f"mocap-fit: {r['error']}", err=True)
+    if view and not no_rrd:
+        import subprocess
+        from pathlib import Path
+
+        rrds = [str(p) for r in rows if r["status"] == "ok" for p in Path(r["out"]).glob("*.rrd")]
+        if rrds:
+            subprocess.Popen([sys.executable, "-m", "rerun", *rrds])
     if any(r["status"] == "error" for r in rows):
+        sys.exit(1)
+    if strict and any(r.get("warnings") for r in rows if r["status"] == "ok"):
         sys.exit(1)
 
 

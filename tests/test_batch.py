@@ -11,6 +11,8 @@ from click.testing import CliRunner
 from mocap_fit.batch import run_batch
 from mocap_fit.cli import main
 
+SAMPLES = __import__("pathlib").Path(__file__).resolve().parents[1] / "sample_trials"
+
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
@@ -101,3 +103,33 @@ def test_parallel_batch_loads_the_kernels_once_before_its_workers(study, tmp_pat
     run_batch(files[:1], out=tmp_path / "ser", jobs=1, model=d / "base_model.json",
               options={"rrd": False, "plots": False}, progress=False)
     assert calls == [1]
+
+
+def test_batch_takes_every_fit_option():
+    """`mocap-fit batch --help` lists every option of `mocap-fit fit --help` (issue 28)."""
+    fit = {o for p in main.commands["fit"].params for o in p.opts}
+    batch = {o for p in main.commands["batch"].params for o in p.opts}
+    assert fit - {"trial"} <= batch, sorted(fit - batch)
+    help_text = CliRunner().invoke(main, ["batch", "--help"]).output
+    for opt in sorted(fit - {"trial"}):
+        assert opt in help_text, opt
+
+
+def test_batch_flight_metric_and_strict(tmp_path):
+    """--flight and --metric reach every trial's fit; --strict exits 1 on warnings."""
+    import json
+
+    cli = main
+    for name in ("a.c3d", "b.c3d"):
+        shutil.copy(SAMPLES / "flight.c3d", tmp_path / name)
+    args = ["batch", str(tmp_path / "*.c3d"), "--model", str(SAMPLES / "flight_model.json"),
+            "-j", "1", "--no-rrd", "--no-plots", "--out", str(tmp_path / "out"),
+            "--flight", "0:0.8", "--metric", "kinetic", "--quiet"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    for name in ("a", "b"):
+        s = json.loads((tmp_path / "out" / f"{name}.mocapfit" / "summary.json").read_text())
+        assert [p["kind"] for p in s["phases"]] == ["flight"]
+        assert s["after"]["joint_gap_max_m"] < 1e-9
+    strict = CliRunner().invoke(cli, args + ["--force", "--strict"])
+    assert strict.exit_code == 1  # the sample's Plug-in Gait hands warn (undetermined frames)
