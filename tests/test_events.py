@@ -256,6 +256,12 @@ def test_fit_writes_events_gait_and_cycles(btk_fit):
     assert {"knee_l", "ankle_r"} <= set(cyc.joint)
     knee = cyc[(cyc.joint == "knee_l") & (cyc.cycle == 1)]
     assert 50 < knee.flexion_deg.max() < 75  # swing-phase knee flexion of a walk
+    # the moments where the plates measure the stance (and in swing): the push-off's plantarflexor
+    # moment of a walk, 1.2-1.6 N m/kg, and no moment at all in a stance off the plates
+    ankle = cyc[cyc.joint == "ankle_l"].groupby("cycle").flexion_moment_n_m_kg
+    peaks = ankle.max()
+    assert peaks.notna().any() and 1.0 < peaks.max() < 1.8, peaks
+    assert cyc.flexion_moment_n_m_kg.isna().any()
     assert (out / "plots" / "cycles.png").is_file()
     s = json.loads((out / "summary.json").read_text())
     assert [p["kind"] for p in s["phases"]] == ["contact"]

@@ -124,25 +124,30 @@ def spatiotemporal(events: list[Event], heel: dict[str, np.ndarray],
     return out
 
 
-def normalise_cycles(values: np.ndarray, rate: float, spans: list[tuple[float, float]]
-                     ) -> np.ndarray:
+def normalise_cycles(values: np.ndarray, rate: float, spans: list[tuple[float, float]],
+                     partial: bool = False) -> np.ndarray:
     """Curves (F, ...) resampled at 0-100 % of each cycle (C, N_POINTS, ...), linear between
-    frames; NaN where a frame in the cycle is missing."""
+    frames. A cycle with a missing frame is NaN throughout, unless ``partial`` (the joint moments,
+    known only where the plates measure a stance): then only the points between a missing frame
+    and its neighbours are NaN."""
     n = len(values)
     t = np.arange(n) / rate
     flat = values.reshape(n, -1)
     out = np.full((len(spans), N_POINTS, flat.shape[1]), np.nan)
     for c, (a, b) in enumerate(spans):
         tq = a + (b - a) * np.linspace(0.0, 1.0, N_POINTS)
+        lo, hi = int(np.floor(a * rate)), min(n, int(np.ceil(b * rate)) + 1)
         for j in range(flat.shape[1]):
             y = flat[:, j]
             ok = np.isfinite(y)
             if ok.sum() < 2:
                 continue
-            r = np.interp(tq, t[ok], y[ok])
-            # a cycle that spans a gap is not interpolated across it
-            lo, hi = int(np.floor(a * rate)), min(n, int(np.ceil(b * rate)) + 1)
-            if not ok[lo:hi].all():
-                r[:] = np.nan
+            if partial:
+                r = np.interp(tq, t, np.where(ok, y, 0.0))
+                r[np.interp(tq, t, ok.astype(float)) < 1.0 - 1e-9] = np.nan
+            else:
+                r = np.interp(tq, t[ok], y[ok])
+                if not ok[lo:hi].all():  # a cycle that spans a gap is not interpolated across it
+                    r[:] = np.nan
             out[c, :, j] = r
     return out.reshape((len(spans), N_POINTS) + values.shape[1:])

@@ -27,6 +27,7 @@ error, stay visible below the "before" ones.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import matplotlib
@@ -489,8 +490,9 @@ def _empty(path: Path, title: str) -> None:
 
 def plot_cycles(res, path: Path) -> bool:
     """The gait report's picture: hip, knee and ankle flexion (top) and their sagittal moments
-    (bottom, N m/kg, where the kinetics measure the stance) over 0-100 % of the gait cycle, mean
-    ± SD of each side's complete cycles (left red, right blue), the mean foot off marked.
+    (bottom, N m/kg, where a plate measures the stance: each point over the cycles that have it)
+    over 0-100 % of the gait cycle, mean ± SD of each side's complete cycles (left red, right
+    blue), the mean foot off marked.
     False (nothing written) without a complete cycle."""
     from mocap_fit.fit.gait import N_POINTS, cycles, normalise_cycles
 
@@ -511,14 +513,18 @@ def plot_cycles(res, path: Path) -> bool:
             j = names.index(name)
             spans = [(c["start"], c["end"]) for c in cyc]
             for row, series in enumerate((ang[:, j, 0], kin.normalised[:, j, 0])):
-                curves = normalise_cycles(series, rate, spans)  # (C, N)
-                ok = np.isfinite(curves).all(axis=1)
-                if not ok.any():
+                # the moments are known where a plate measures the stance: each point's mean and
+                # SD over the cycles that have it
+                curves = normalise_cycles(series, rate, spans, partial=row == 1)  # (C, N)
+                have = np.isfinite(curves).sum(axis=0)
+                if not have.any():
                     continue
-                m, sd = curves[ok].mean(axis=0), curves[ok].std(axis=0)
+                with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    m, sd = np.nanmean(curves, axis=0), np.nanstd(curves, axis=0)
                 ax = axes[row][col]
                 ax.plot(pct, m, color=colours[side], lw=1.5,
-                        label=f"{side} ({int(ok.sum())} cycles)")
+                        label=f"{side} ({int(have.max())} cycles)")
                 ax.fill_between(pct, m - sd, m + sd, color=colours[side], alpha=0.2, lw=0)
                 off = np.mean([100.0 * (c["off"] - c["start"]) / (c["end"] - c["start"])
                                for c in cyc])

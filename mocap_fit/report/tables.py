@@ -239,7 +239,7 @@ def cycles_frame(res) -> Columns | None:
         if not spans or not joints:
             continue
         a = normalise_cycles(ang[:, joints], rate, spans)  # (C, N, J', 3)
-        m = normalise_cycles(loads[:, joints], rate, spans)
+        m = normalise_cycles(loads[:, joints], rate, spans, partial=True)
         for c, (t0, t1) in enumerate(spans):
             for k, j in enumerate(joints):
                 cols["side"] += [side] * N_POINTS
