@@ -32,6 +32,8 @@ the plate events of the pycgm walk (``tests/test_events.py``); they are module c
 
 from __future__ import annotations
 
+import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,7 +88,6 @@ def gait_markers(trial: Trial, feet: dict[str, list], heel_toe: dict[str, tuple[
     """Collect the event markers of ``trial``: ``feet`` side -> the foot segment's marker names
     (alias lists allowed), ``heel_toe`` side -> (heel, toe) names (the foot segment's origin and
     end), ``pelvis`` -> marker names whose centroid stands for the pelvis."""
-    n = trial.n_frames
     heel, toe, fx, labels = {}, {}, {}, {}
     for side, names in feet.items():
         present = _present(trial, names)
@@ -106,19 +107,15 @@ def gait_markers(trial: Trial, feet: dict[str, list], heel_toe: dict[str, tuple[
             centre = np.nanmean(np.stack([trial.marker(m) for m in pel], axis=1), axis=1)
     if centre is not None and not np.isfinite(centre).any():
         centre = None
-    return GaitMarkers(heel=heel, toe=toe, feet=fx, pelvis=centre if n else None, labels=labels)
+    return GaitMarkers(heel=heel, toe=toe, feet=fx, pelvis=centre, labels=labels)
 
 
-class _quiet:
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
+@contextmanager
+def _quiet():
+    """numpy's warnings on all-NaN slices silenced (a foot marker missing for a while)."""
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *exc):
-        self._w.__exit__(*exc)
+        yield
 
 
 def progression(pelvis: np.ndarray, rate: float) -> tuple[np.ndarray, float]:
