@@ -379,3 +379,18 @@ def test_progression_of_a_walk():
     assert speed == pytest.approx(1.16, abs=0.03)
     assert np.allclose(np.linalg.norm(dirn, axis=1), 1.0)
     assert (dirn[:, 0] > 0.95).all()  # the btk subject walks along +x
+
+
+def test_plate_hysteresis_against_a_loop():
+    """The vectorised hysteresis equals the sample-by-sample rule: on at ON, off below OFF."""
+    from mocap_fit.fit.events import _hysteresis
+
+    rng = np.random.default_rng(7)
+    fz = 30.0 + 28.0 * np.sin(np.arange(5000) / 80.0) + rng.normal(scale=4.0, size=5000)
+    for on, off in ((20.0, 10.0), (30.0, 30.0), (5.0, 1.0)):
+        state, want = bool(fz[0] >= on), np.zeros(len(fz), dtype=bool)
+        for i, f in enumerate(fz):
+            state = (f >= off) if state else (f >= on)
+            want[i] = state
+        assert np.array_equal(_hysteresis(fz, on, off), want)
+        assert 0.05 < want.mean() < 0.95

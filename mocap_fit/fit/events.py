@@ -169,8 +169,9 @@ def marker_events(gm: GaitMarkers, rate: float, warns: list[str] | None = None,
         speed3 = np.linalg.norm(vel, axis=1)
         levels = support_levels(heel[:, 2], np.where(np.isfinite(speed3), speed3, np.inf), rate)
         last = -min_gap
-        for k in range(1, len(sag)):
-            if not (sag[k - 1] >= thr > sag[k]) or k - last < min_gap:
+        crossings = np.flatnonzero((sag[:-1] >= thr) & (sag[1:] < thr)) + 1
+        for k in crossings:
+            if k - last < min_gap:
                 continue
             if not (levels.size and np.abs(heel[k, 2] - levels).min() < STRIKE_HEIGHT_M):
                 continue  # the heel is not at one of its support levels
@@ -257,14 +258,13 @@ def plate_events(trial: Trial, gm: GaitMarkers, kind: np.ndarray,
 
 
 def _hysteresis(fz: np.ndarray, on_n: float, off_n: float) -> np.ndarray:
-    """Loaded from where ``fz`` reaches ``on_n`` until it falls below ``off_n``."""
-    loaded = np.zeros(len(fz), dtype=bool)
-    state = bool(fz[0] >= on_n) if len(fz) else False
-    up, down = fz >= on_n, fz < off_n
-    for i in range(len(fz)):
-        state = (not down[i]) if state else bool(up[i])
-        loaded[i] = state
-    return loaded
+    """Loaded from where ``fz`` reaches ``on_n`` until it falls below ``off_n``: the state of the
+    last sample outside the band between them (unloaded before the first)."""
+    fz = np.asarray(fz, dtype=float)
+    code = np.where(fz >= on_n, 1, np.where(fz < off_n, 0, -1))
+    last = np.where(code >= 0, np.arange(len(fz)), 0)
+    np.maximum.accumulate(last, out=last)
+    return code[last] == 1 if len(fz) else np.zeros(0, dtype=bool)
 
 
 def _nearest_foot(gm: GaitMarkers, cop: np.ndarray, span: slice, plate=None) -> str | None:
