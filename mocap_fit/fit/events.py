@@ -215,7 +215,7 @@ def plate_events(trial: Trial, gm: GaitMarkers, kind: np.ndarray,
                  feet_list: list[np.ndarray] | None = None,
                  on_n: float = PLATE_ON_N, off_n: float = PLATE_OFF_N) -> list[Event]:
     """Foot strike and foot off where a plate measures one foot (see the module docstring)."""
-    from mocap_fit.fit.reference import MAX_OFFSET_N, MIN_OFFSET_N, plate_offsets
+    from mocap_fit.fit.reference import plate_offsets, removable_offset
 
     plates = trial.force_plates
     if not plates or not gm.feet:
@@ -225,7 +225,7 @@ def plate_events(trial: Trial, gm: GaitMarkers, kind: np.ndarray,
     out: list[Event] = []
     for p, off in zip(plates, offsets, strict=True):
         fz = np.nan_to_num(p.force[:, 2].copy())
-        if off is not None and MIN_OFFSET_N < np.linalg.norm(off["offset"]) < MAX_OFFSET_N:
+        if removable_offset(off):
             fz -= off["offset"][2]
         ratio = p.analog_rate / trial.rate
         m = min(len(fz), int(round((n - 1) * ratio)) + 1)
@@ -304,15 +304,18 @@ def phase_events(kind: np.ndarray, rate: float, source: str) -> list[Event]:
 def detect_events(trial: Trial, gm: GaitMarkers, kind: np.ndarray,
                   feet_list: list[np.ndarray] | None = None,
                   warns: list[str] | None = None,
-                  plate_n: tuple[float, float] = (PLATE_ON_N, PLATE_OFF_N)) -> list[Event]:
+                  plate_n: tuple[float, float] = (PLATE_ON_N, PLATE_OFF_N),
+                  on: dict[str, np.ndarray] | None = None) -> list[Event]:
     """Every event of the trial (plates first, markers elsewhere, take-off and landing from the
-    phases), in time order. ``plate_n``: a plate's (on, off) thresholds, N."""
+    phases), in time order. ``plate_n``: a plate's (on, off) thresholds, N; ``on``: side -> (F,)
+    the foot on a support by the markers' rule, where the caller has it (else computed)."""
     from mocap_fit.fit.reference import foot_contacts
 
     plates = plate_events(trial, gm, kind, feet_list, *plate_n)
-    sides = [s for s in ("left", "right") if s in gm.feet]
-    on_m = foot_contacts(trial, [gm.feet[s] for s in sides])[0]
-    on = {s: on_m[:, i] for i, s in enumerate(sides)}
+    if on is None:
+        sides = [s for s in ("left", "right") if s in gm.feet]
+        on_m = foot_contacts(trial, [gm.feet[s] for s in sides])[0]
+        on = {s: on_m[:, i] for i, s in enumerate(sides)}
     marks = [e for e in marker_events(gm, trial.rate, warns, on)
              if not any(p.side == e.side and p.kind == e.kind and abs(p.time - e.time) < MERGE_S
                         for p in plates)]
@@ -360,20 +363,22 @@ def stance_contacts(events: list[Event], sides: list[str], n: int, rate: float
     return on, measured
 
 
-def gait_contacts(trial: Trial, feet: list[np.ndarray], events: list[Event], sides: list[str]
+def gait_contacts(trial: Trial, feet: list[np.ndarray], events: list[Event], sides: list[str],
+                  marker: tuple[np.ndarray, np.ndarray] | None = None
                   ) -> tuple[np.ndarray, np.ndarray] | None:
     """The feet's contacts of a walk or run (None for other trials): a foot is on a support in
     its stance (:func:`stance_contacts`) or where its markers rest on one
     (:func:`mocap_fit.fit.reference.foot_contacts`), and measured only where both say so. The
     union keeps a walk free of flights; the intersection keeps the force reference off the frames
     where either finds a foot on an unmeasured support (the toe still low just after a foot off,
-    a marker event a frame or two off the true one)."""
+    a marker event a frame or two off the true one). ``marker``: the markers' contacts of
+    ``feet`` where the caller has them."""
     from mocap_fit.fit.reference import foot_contacts
 
     stance = stance_contacts(events, sides, trial.n_frames, trial.rate)
     if stance is None:
         return None
-    on_m, meas_m = foot_contacts(trial, feet)
+    on_m, meas_m = marker if marker is not None else foot_contacts(trial, feet)
     return stance[0] | on_m, stance[1] & meas_m
 
 
@@ -386,14 +391,17 @@ def contacts_and_events(trial: Trial, gm: GaitMarkers, feet: list[np.ndarray],
     events (a walk or a run), the feet's stances join in (:func:`gait_contacts`) and decide them
     again, so that a walk has no flight and a run has its flights between a foot off and the
     other foot's strike. Returns (phases, kind, measured, events, contacts or None)."""
-    from mocap_fit.fit.reference import make_phases
+    from mocap_fit.fit.reference import foot_contacts, make_phases
 
-    plist, kind, measured = make_phases(trial, flight, phases, feet)
+    marker = foot_contacts(trial, feet)  # computed once: the phases, the events and the stances
+    on = {s: marker[0][:, i] for i, s in enumerate(sides)}
+    plist, kind, measured = make_phases(trial, flight, phases, feet, marker)
     if phases == "none":  # no reference: the events are still the trial's
-        auto = make_phases(trial, flight, "auto", feet)[1]
-        return plist, kind, measured, detect_events(trial, gm, auto, feet, warns, plate_n), None
-    events = detect_events(trial, gm, kind, feet, warns, plate_n)
-    contacts = gait_contacts(trial, feet, events, sides)
+        auto = make_phases(trial, flight, "auto", feet, marker)[1]
+        return plist, kind, measured, detect_events(trial, gm, auto, feet, warns, plate_n,
+                                                    on), None
+    events = detect_events(trial, gm, kind, feet, warns, plate_n, on)
+    contacts = gait_contacts(trial, feet, events, sides, marker)
     if contacts is not None:
         plist, kind, measured = make_phases(trial, flight, phases, feet, contacts)
         events = [e for e in events if e.kind not in ("Take-Off", "Landing")]
@@ -454,14 +462,6 @@ def event_markers(trial: Trial, model=None, config=None) -> GaitMarkers:
         named = [n for n in flat if any(k in n.upper() for k in _PELVIS_NAMES)]
         pelvis = named or flat
     return gait_markers(trial, feet, heel_toe, pelvis)
-
-
-def kind_from_phases(phases, n_frames: int) -> np.ndarray:
-    """The per-frame kind array ("flight", "contact", "none") of a list of phases."""
-    kind = np.full(n_frames, "contact", dtype=object)
-    for p in phases:
-        kind[p.start:p.stop] = p.kind
-    return kind
 
 
 def trial_events(trial: Trial, model=None, config=None, flight=None,

@@ -249,8 +249,7 @@ def make_phases(trial: Trial, flight: list[tuple[float, float]] | None, phases: 
         # each plate's offset (what it reads with nobody on it, found from these phases) is no
         # load: the phases are decided again without it (Sample_Jump2's plate 2 reads 25 N)
         fz = totals[0][:, 2] - sum(
-            off["offset"][2] for off in plate_offsets(trial, kind, feet)
-            if off is not None and MIN_OFFSET_N < np.linalg.norm(off["offset"]) < MAX_OFFSET_N)
+            off["offset"][2] for off in plate_offsets(trial, kind, feet) if removable_offset(off))
         totals = (np.column_stack([totals[0][:, :2], fz]), totals[1])
         kind = decide(fz)
     if totals is not None and on.shape[1]:
@@ -353,6 +352,12 @@ def idle_frames(trial: Trial, kind: np.ndarray, feet: list[np.ndarray] | None) -
     return out
 
 
+def removable_offset(off: dict | None) -> bool:
+    """A plate's offset (:func:`plate_offsets`) that is removed from its force: between
+    ``MIN_OFFSET_N`` and ``MAX_OFFSET_N`` (an unzeroed plate, not noise or a load)."""
+    return off is not None and MIN_OFFSET_N < np.linalg.norm(off["offset"]) < MAX_OFFSET_N
+
+
 def plate_offsets(trial: Trial, kind: np.ndarray, feet: list[np.ndarray] | None
                   ) -> list[dict | None]:
     """Per plate, what it reads while nobody stands on it (:func:`idle_frames`, samples under
@@ -407,7 +412,7 @@ def plate_wrenches(trial: Trial, kind: np.ndarray, notes: list[str] | None = Non
     # not "measured" (plate_totals is NaN there), so no reference interval spans them
     f = np.nan_to_num(np.stack([p.force[:m] for p in plates]))
     for k, (p, off) in enumerate(zip(plates, plate_offsets(trial, kind, feet), strict=True)):
-        if off is not None and MIN_OFFSET_N < np.linalg.norm(off["offset"]) < MAX_OFFSET_N:
+        if removable_offset(off):
             f[k] -= off["offset"]
             if notes is not None:
                 notes.append(f"force plate {p.index} reads {np.linalg.norm(off['offset']):.1f} N "
