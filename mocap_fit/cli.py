@@ -176,10 +176,11 @@ grf_filter_option = click.option(
     help="Kinetics: matched gives the plates' forces the kinematics' filter (Bisseling & Hof "
          "2006); none leaves them unfiltered (one frame's impulse).")
 smooth_option = click.option(
-    "--smooth", default="none", show_default=True, metavar="none|auto|F",
+    "--smooth", default=None, metavar="none|auto|F",
     help="Exact method only: fit the whole trajectory at once with a roughness penalty "
-         "(a cut-off F in Hz, or 'auto' per segment by generalised cross-validation); 'none' "
-         "fits each frame on its own.")
+         "(a cut-off F in Hz, or 'auto' per segment by generalised cross-validation; the "
+         "default with --method exact), its angular momentum conserved in flight; 'none' "
+         "fits each frame on its own (the default with --method paper).")
 
 
 functional_option = click.option(
@@ -295,6 +296,13 @@ def format_summary(s: dict, out) -> str:
             ("RMS residual M", "rms_moment_n_m", "N m"))]
         if not ra["frames"]:
             lines.append("  residuals: no frame in which every contact is measured")
+    dc = s.get("dynamic_consistency") or {}
+    if dc.get("omega_integration_max_deg") is not None and dc.get("dL_dt_max_n") is not None:
+        lines.append(f"  dynamics: ω integrates to the orientations within "
+                     f"{dc['omega_integration_max_deg']:.2f}° over {dc['window_s']:g} s "
+                     f"({dc['omega_integration_segment']}); max |dL/dt| "
+                     f"{dc['dL_dt_max_body_weights']:.2f} body weights at "
+                     f"{dc['dL_dt_at_s']:.2f} s")
     fl = [p for p in s.get("phases", []) if p["kind"] == "flight"]
     lines.append("  flight: " + (", ".join(f"{p['start_s']:.3f}-{p['end_s']:.3f} s" for p in fl)
                                  if fl else "none"))

@@ -220,6 +220,7 @@ class FitResult:
             "gait": self.gait_summary(),
             **self.kinetics_summary(),
             "consistency_cost": self.consistency_cost(),
+            "dynamic_consistency": self.dynamic_consistency(),
             "reference_estimates": self.reference_estimates()[0],
             "smoothing": self.smoothing,
             "iterations": self.iterations, "runtime_s": self.runtime_s, "step_s": self.step_s,
@@ -288,6 +289,17 @@ class FitResult:
                 self.problem, self.trial, self.model, self.free_fit, self.after.q,
                 self.kinetics(), self.gravity)
         return self._cache["estimates"]
+
+    def dynamic_consistency(self) -> dict:
+        """summary.json ``dynamic_consistency`` of the fitted motion: ω integrated over 0.1 s
+        against the orientation change, and the largest |dL/dt|
+        (:func:`mocap_fit.fit.consistency.consistency_summary`)."""
+        from mocap_fit.fit.consistency import consistency_summary
+
+        a = self.after
+        return consistency_summary(a.q, a.w, linear_momentum(self.problem, a.v),
+                                   self.trial.rate, self.problem.total_mass, self.gravity,
+                                   self.problem.names, self.time)
 
     def consistency_cost(self) -> dict | None:
         """What the physical consistency cost (summary.json ``consistency_cost``): the marker RMS
@@ -378,11 +390,14 @@ def blended_cm_target(ref_com: np.ndarray, valid: np.ndarray, free_com: np.ndarr
                       ) -> tuple[np.ndarray, np.ndarray]:
     """The CM stage 1 holds: the reference where it applies; elsewhere the unconstrained
     jointed fit's CM plus the reference's offset from it, interpolated between referenced
-    intervals and faded out (cosine, ``BLEND_S`` s) beyond the outermost ones. Without it the
-    body would jump at an interval's ends by the offset (up to the 3 cm the reference may depart
-    from the markers). (The velocities' own continuity at the edges is stage 2's:
-    :func:`mocap_fit.fit.stage2.continued_reference`.) Returns the target (F, 3) and where it is
-    held (F,)."""
+    intervals and faded out (cosine, ``BLEND_S`` s) beyond the outermost ones, and joined C¹ to
+    each interval's edge (:func:`mocap_fit.fit.blend.join_edges`, over 0.1 s). Without the offset
+    the body would jump at an interval's ends by it (up to the 3 cm the reference may depart
+    from the markers); without the join its velocity would step there by the difference
+    between the reference's velocity and the unconstrained fit's (the trajectory fit
+    differentiates the CM it holds). Returns the target (F, 3) and where it is held (F,)."""
+    from mocap_fit.fit.blend import join_edges
+
     n = len(valid)
     idx = np.arange(n)
     good = np.flatnonzero(valid & np.isfinite(free_com).all(axis=1))
@@ -394,7 +409,11 @@ def blended_cm_target(ref_com: np.ndarray, valid: np.ndarray, free_com: np.ndarr
     span = BLEND_S * rate
     w = np.where(dist < span, 0.5 * (1.0 + np.cos(np.pi * dist / span)), 0.0)
     on = (w > 0) & np.isfinite(free_com).all(axis=1)
-    target = np.where(valid[:, None], ref_com, free_com + w[:, None] * b)
+    use = np.zeros(n, dtype=bool)
+    use[good] = True
+    corr = np.where(use[:, None], ref_com - free_com, 0.0)
+    b = join_edges(w[:, None] * b, corr, use, rate)
+    target = np.where(valid[:, None], ref_com, free_com + b)
     return target, on | valid
 
 
@@ -441,6 +460,21 @@ def rule_joint_centres(trial: Trial, model: BodyModel, cfg, subject: dict | None
         return joint_centres(trial, cfg, [j.name for j in model.joints], sub, model.sex)
 
 
+def conserved_pairs(ref, valid_p: np.ndarray) -> np.ndarray:
+    """The frames t where the fitted trajectory conserves its angular momentum from t to t + 1:
+    both in one flight phase of a referenced interval (the smoother's term,
+    :func:`mocap_fit.fit.momentum_term.flight_pairs`)."""
+    from mocap_fit.fit.momentum_term import flight_pairs
+
+    n_f = len(ref.valid)
+    flight = np.zeros(n_f, dtype=bool)
+    phase = np.full(n_f, -1)
+    for k, p in enumerate(ref.phases):
+        phase[p.start:p.stop] = k
+        flight[p.start:p.stop] = p.kind == "flight"
+    return flight_pairs(flight & ref.valid, phase, np.asarray(valid_p, dtype=bool))
+
+
 def before_state(prob: Problem, ind, rate: float) -> State:
     """The "before" state: the independent fit ``ind``, differentiated as the fit is. A segment
     with one valid marker (a Plug-in Gait hand) keeps its reference's orientation and its
@@ -458,7 +492,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
               method: str = "exact", flight: list[tuple[float, float]] | None = None,
               phases: str = "auto", metric: str = "identity", gravity: float | None = None,
               schedule: Schedule | None = None, velocity_schedule: VelocitySchedule | None = None,
-              progress=None, functional=None, smooth="none", grf_filter: str = "matched"
+              progress=None, functional=None, smooth=None, grf_filter: str = "matched"
               ) -> FitResult:
     """Fit a trial: the independent fit, stage 1 and stage 2.
 
@@ -477,7 +511,9 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     functional : a range-of-motion trial (path or Trial), or "self" (this trial), for functional
         hips, shoulders and knees in the calibration (:mod:`mocap_fit.model.functional`)
     smooth : "none" (each frame on its own, then Savitzky-Golay), "auto" or a cut-off in Hz:
-        the exact method's trajectory smoother (:mod:`mocap_fit.fit.smooth`)
+        the exact method's trajectory smoother (:mod:`mocap_fit.fit.smooth`), with the
+        angular momentum conserved in flight; None: "auto" for the exact method, "none" for
+        the paper's
     grf_filter : "matched" (the plates' forces get the kinematics' filter, Bisseling & Hof
         2006) or "none": the kinetics' GRF (:mod:`mocap_fit.kinetics`)
 
@@ -613,7 +649,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
 
         t_smooth = _time.perf_counter()
         sm = smooth_stage1(prob, q1, np.where(on[:, None], target, np.nan) if on.any()
-                           else None, on if on.any() else None, cutoff=smooth)
+                           else None, on if on.any() else None, cutoff=smooth,
+                           h_pairs=conserved_pairs(ref, on), cm_held=ref.valid)
         step_s["smoother"] = _time.perf_counter() - t_smooth
         q1, r1, R1 = sm.q, sm.r, quat_to_matrix(sm.q)
         det = determination(prob, R1, r1)

@@ -71,9 +71,18 @@ def test_csv_cells(jump):
     head = (d / "csv" / "kinematics.csv").read_text().splitlines()[:2]
     assert head[0] == "frame,time,segment,qx,qy,qz,qw,x,y,z,wx,wy,wz,vx,vy,vz"
     assert head[1].startswith("1,0,trunk,")
-    mom = (d / "csv" / "momentum.csv").read_text().splitlines()
-    assert any(",," in line for line in mom[1:])  # frames without a reference: empty cells
-    assert "nan" not in (d / "csv" / "momentum.csv").read_text().lower()
+    # the jump's reference spans the whole trial: a fit without one writes empty cells there
+    from mocap_fit.pipeline import fit_trial
+
+    free = fit_trial(SAMPLES / "flight.c3d", model=SAMPLES / "flight_model.json",
+                     phases="none", smooth="none")
+    free.save(d / "free", rrd=False, plots=False)
+    text = (d / "free" / "momentum.csv").read_text()
+    rows = [line.split(",") for line in text.splitlines()]
+    ref = [i for i, c in enumerate(rows[0]) if "ref" in c]  # com_ref_*, Lref_*, Href_*
+    assert len(ref) == 9 and all(r[i] == "" for r in rows[1:] for i in ref)
+    assert all(r[rows[0].index("Lx")] != "" for r in rows[1:])
+    assert "nan" not in text.lower()
     tr = load_trial(d / "csv" / "markers_fit.csv")
     labels, pos = res.fitted_markers()
     assert tr.labels == labels

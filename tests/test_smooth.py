@@ -128,7 +128,7 @@ def flight():
     span = [(0.0, float(truth.time[-1]))]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        per_frame = fit_trial(trial, model=model, flight=span)
+        per_frame = fit_trial(trial, model=model, flight=span, smooth="none")
         smoothed = fit_trial(trial, model=model, flight=span, smooth="auto")
     return truth, per_frame, smoothed
 
@@ -438,16 +438,34 @@ def test_smoothed_velocities_are_second_order_at_the_ends():
 
 
 @pytest.mark.skipif(jit.backend("numba") != "numba", reason="numba not importable")
-def test_smoother_kernels_equal_reference_with_and_without_the_cm_reference():
-    """The sample jump: the CM reference applies in all frames but one, so the compiled marker
-    passes run on the two kinds of frame separately (and the block factor on their blocks)."""
+@pytest.mark.parametrize("momentum", [False, True])
+def test_smoother_kernels_equal_reference_with_and_without_the_cm_reference(momentum):
+    """The sample jump with the CM reference taken off one frame, so that the compiled marker
+    passes run on the two kinds of frame separately (and the block factor on their blocks);
+    with ``momentum`` also the angular momentum term of its flight, whose matrix the compiled
+    block Cholesky (kernels.band4_factor) and LAPACK's banded one factor."""
+    from mocap_fit.fit.momentum_term import flight_pairs
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = fit_trial(SAMPLE / "jump.c3d", model=SAMPLE / "jump_model.json")
-    assert 0 < (~res.ref_valid).sum() < len(res.ref_valid)
-    ref = np.where(res.ref_valid[:, None], res.ref_com, np.nan)
-    a = smooth_stage1(res.problem, res.after.q, ref, res.ref_valid, 8.0, backend="numba")
-    b = smooth_stage1(res.problem, res.after.q, ref, res.ref_valid, 8.0, backend="numpy")
+        res = fit_trial(SAMPLE / "jump.c3d", model=SAMPLE / "jump_model.json", smooth="none")
+    valid = res.ref_valid.copy()
+    valid[205] = False
+    assert 0 < (~valid).sum() < len(valid)
+    ref = np.where(valid[:, None], res.ref_com, np.nan)
+    pairs = None
+    if momentum:
+        flight = np.zeros(len(valid), dtype=bool)
+        phase = np.zeros(len(valid), dtype=int)
+        for k, p in enumerate(res.phases):
+            flight[p.start:p.stop] = p.kind == "flight"
+            phase[p.start:p.stop] = k
+        pairs = flight_pairs(flight & valid, phase, valid)
+        assert len(pairs) > 90  # the jump's flight, 0.53 s at 200 Hz
+    a = smooth_stage1(res.problem, res.after.q, ref, valid, 8.0, backend="numba",
+                      h_pairs=pairs)
+    b = smooth_stage1(res.problem, res.after.q, ref, valid, 8.0, backend="numpy",
+                      h_pairs=pairs)
     d = 2 * np.linalg.norm(a.q - b.q * np.sign(np.sum(a.q * b.q, -1, keepdims=True)), axis=-1)
     assert a.iterations == b.iterations
     assert d.max() < 1e-9
@@ -471,7 +489,7 @@ def test_newton_blocks_are_the_hessian(flight, cm_reference):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             per_frame = fit_trial(SAMPLE / "flight.c3d", model=SAMPLE / "flight_model.json",
-                                  phases="none")
+                                  phases="none", smooth="none")
         assert not per_frame.ref_valid.any()
     prob, amat, a_tilde, _, roll_rows, roll_w, _ = stage1_setup(per_frame.problem)
     ref = (np.where(per_frame.ref_valid[:, None], per_frame.ref_com, np.nan) if cm_reference

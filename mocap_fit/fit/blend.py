@@ -97,3 +97,40 @@ def continue_c1(corr: np.ndarray, valid: np.ndarray, rate: float, fade_s: float 
                         + (-2 * t**3 + 3 * t**2) * vs + (t**3 - t**2) * h * rs)
             on[b:c] = True
     return out, on
+
+
+#: how long, beyond an interval's edge, :func:`join_edges` takes to join a curve (s)
+JOIN_S = 0.1
+
+
+def join_edges(base: np.ndarray, corr: np.ndarray, valid: np.ndarray, rate: float,
+               join_s: float = JOIN_S) -> np.ndarray:
+    """``base`` (F, ...), equal to ``corr`` where ``valid``, made C¹ at every edge of the valid
+    intervals: within ``join_s`` beyond an edge (at most half the gap to the next interval) it
+    is replaced by (1 − s) ℓ + s base, ℓ the edge's line (value and rate of ``corr``'s last
+    (first) ``EDGE_FRAMES`` frames) and s = 3x² − 2x³ of the distance x (0 at the edge, 1 at the
+    window's end), so that value and rate are continuous at both ends of the window. ``base``
+    is continuous but may have a kink at the edges (a linear interpolation, a fade)."""
+    out = np.array(base, dtype=float, copy=True)
+    n = len(valid)
+    runs = intervals(valid)
+    shape = (-1, *([1] * (corr.ndim - 1)))
+    for k, (a, b) in enumerate(runs):
+        lo = runs[k - 1][1] if k > 0 else 0
+        hi = runs[k + 1][0] if k + 1 < len(runs) else n
+        w_before = a - lo if k == 0 else (a - lo) // 2
+        w_after = hi - b if k + 1 == len(runs) else (hi - b) // 2
+        span = max(join_s * rate, 1.0)
+        for side, room in ((-1, w_before), (1, w_after)):
+            m = int(min(room, np.ceil(span)))
+            if m <= 0:
+                continue
+            v, r = _start(corr, a, b) if side < 0 else _end(corr, a, b)
+            edge = a if side < 0 else b - 1
+            d = np.arange(1, m + 1, dtype=float)
+            idx = (edge + side * d).astype(int)
+            x = np.clip(d / span, 0.0, 1.0)
+            s = (3 * x**2 - 2 * x**3).reshape(shape)
+            line = v + (side * r) * d.reshape(shape)
+            out[idx] = (1 - s) * line + s * out[idx]
+    return out

@@ -1791,11 +1791,127 @@ def inverse_block_traces(h):
     return out
 
 
+@njit(cache=True, fastmath=REASSOCIATE)
+def band4_factor(blk):
+    """In place, the block Cholesky factor of a symmetric positive definite matrix that is
+    block-banded over frames with blocks n x n up to three frames apart: blk (F, 4, n, n),
+    blk[t, k] = A_{t, t+k} (k = 0 the whole diagonal block; zero where t + k ≥ F). The smoother's
+    normal matrix with the angular momentum term (:func:`mocap_fit.fit.smooth._normal_blocks`),
+    whose Gauss-Newton blocks couple frames t − 1 .. t + 2; the reference is LAPACK's banded
+    Cholesky of the same matrix (scipy's cholesky_banded, whose blocked algorithm gives results
+    that depend on the number of BLAS threads; this one does not).
+
+    Right-looking over frames, with the Schur complement of frames t .. t + 3 in a dense window
+    W (4n x 4n): L_t = chol(W_00), X_t = L_t⁻¹ W_0,1:4, W_1:4,1:4 −= X_tᵀ X_t, then the window
+    moves one frame on. blk[t, 0] becomes L_t⁻¹ (lower triangular) and blk[t, 1:4] the n x n
+    blocks of X_t, so that A = UᵀU with U_tt = L_tᵀ, U_t,t+k = X_t's k-th block. Returns False
+    (blk spent) if A is not positive definite."""
+    n_f, n = blk.shape[0], blk.shape[2]
+    m = 3 * n
+    w = np.zeros((4 * n, 4 * n))
+    x = np.empty((n, m))
+    lo = np.empty((n, n))
+    inv = np.empty((n, n))
+    s = np.empty((n, n))
+    for a in range(3):  # frames 0 .. 2 of the first window; frame 3 enters in the loop
+        for b in range(a, 3):
+            if b < n_f:
+                w[a * n:(a + 1) * n, b * n:(b + 1) * n] = blk[a, b - a]
+                if b > a:
+                    w[b * n:(b + 1) * n, a * n:(a + 1) * n] = blk[a, b - a].T
+    for t in range(n_f):
+        if t + 3 < n_f:  # frame t + 3 enters: its blocks with t .. t + 3, not yet updated
+            for a in range(4):
+                w[a * n:(a + 1) * n, 3 * n:4 * n] = blk[t + a, 3 - a]
+                if a < 3:
+                    w[3 * n:4 * n, a * n:(a + 1) * n] = blk[t + a, 3 - a].T
+        s[:] = w[:n, :n]
+        if not _chol_inverse(s, lo, inv):
+            return False
+        # x = L⁻¹ W_0,1:4 and W_1:4,1:4 −= xᵀx in plain loops: BLAS would split these products
+        # over its threads, and the result would depend on their number
+        # (only as wide as frame t's coupling reaches: outside the momentum term's frames the
+        # blocks three frames on are zero, and the products shrink by half)
+        me = 0
+        for kb in range(3, 0, -1):
+            for i in range(n):
+                for j in range(kb * n, (kb + 1) * n):
+                    if w[i, j] != 0.0:
+                        me = kb * n
+                        break
+                if me:
+                    break
+            if me:
+                break
+        x[:] = 0.0
+        for i in range(n):
+            for k in range(i + 1):
+                c = inv[i, k]
+                for j in range(me):
+                    x[i, j] += c * w[k, n + j]
+        for k in range(n):
+            for i in range(me):
+                c = x[k, i]
+                for j in range(i, me):
+                    w[n + i, n + j] -= c * x[k, j]
+        for i in range(me):
+            for j in range(i):
+                w[n + i, n + j] = w[n + j, n + i]
+        blk[t, 0] = inv
+        for k in range(3):
+            blk[t, k + 1] = x[:, k * n:(k + 1) * n]
+        # the window moves one frame on
+        w[:3 * n, :3 * n] = w[n:, n:].copy()
+        w[3 * n:, :] = 0.0
+        w[:, 3 * n:] = 0.0
+    return True
+
+
+@njit(cache=True, fastmath=REASSOCIATE)
+def band4_solve(blk, b):
+    """x (F, n) solving A x = b (F, n) with the factor of :func:`band4_factor`: forwards
+    z_t = L_t⁻¹ (b_t − Σ_k X_{t−k,k}ᵀ z_{t−k}), backwards
+    x_t = L_t⁻ᵀ (z_t − Σ_k X_{t,k} x_{t+k})."""
+    n_f, n = b.shape[0], b.shape[1]
+    z = np.empty((n_f, n))
+    x = np.empty((n_f, n))
+    v = np.empty(n)
+    for t in range(n_f):  # plain loops, as in band4_factor
+        v[:] = b[t]
+        for k in range(1, 4):
+            if t - k >= 0:
+                for i in range(n):
+                    c = z[t - k, i]
+                    for j in range(n):
+                        v[j] -= c * blk[t - k, k, i, j]
+        for i in range(n):
+            acc = 0.0
+            for j in range(i + 1):
+                acc += blk[t, 0, i, j] * v[j]
+            z[t, i] = acc
+    for t in range(n_f - 1, -1, -1):
+        v[:] = z[t]
+        for k in range(1, 4):
+            if t + k < n_f:
+                for i in range(n):
+                    acc = 0.0
+                    for j in range(n):
+                        acc += blk[t, k, i, j] * x[t + k, j]
+                    v[i] -= acc
+        x[t] = 0.0
+        for i in range(n):  # L⁻ᵀ v
+            c = v[i]
+            for j in range(i + 1):
+                x[t, j] += blk[t, 0, i, j] * c
+    return x
+
+
 # The entry points run with SIGTERM and SIGINT deferred (mocap_fit.jit.signals_deferred): a Python
 # signal handler must not run inside numba's own C code. (No kernel calls another entry point.)
 ENTRY_POINTS = ("gauss_newton", "q_method", "segment_wahba", "stage2_exact", "determination",
                 "normal_equations", "penta_factor", "penta_solve", "scalar_smoothers",
-                "left_rotate", "roughness", "inverse_block_traces")
+                "left_rotate", "roughness", "inverse_block_traces", "band4_factor",
+                "band4_solve")
 for _name in ENTRY_POINTS:
     globals()[_name] = deferring_signals(globals()[_name])
 del _name

@@ -259,8 +259,28 @@ def make_phases(trial: Trial, flight: list[tuple[float, float]] | None, phases: 
     else:
         measured_contact = np.zeros(n, dtype=bool)
     measured = (kind == "flight") | ((kind == "contact") & measured_contact)
+    finite = (np.isfinite(totals[0]).all(axis=1) if totals is not None
+              else np.ones(n, dtype=bool))
+    measured = _bridge_short_gaps(measured, kind, finite,
+                                  max(3, int(np.ceil(MIN_PHASE_S * trial.rate))))
     out = [Phase(str(kind[a]), a, b) for a, b in _runs(kind)]
     return out, kind, measured
+
+
+def _bridge_short_gaps(measured: np.ndarray, kind: np.ndarray, finite: np.ndarray,
+                      max_len: int) -> np.ndarray:
+    """``measured`` with its gaps shorter than ``max_len`` frames filled where they lie inside
+    one contact phase and the plates read there (``finite``): a foot that leaves a plate's
+    outline for a frame or two (a heel marker over the plate's edge) would otherwise split one
+    stance into two reference intervals, each with its own integration constants, whose CMs
+    then step against each other across the gap. The plates still measure those frames; at
+    most their impulse misses a frame's load. Missing plate samples are never bridged."""
+    out = measured.copy()
+    for a, b in intervals(~measured):
+        if (0 < a and b < len(measured) and b - a < max_len and finite[a:b].all()
+                and (kind[a - 1:b + 1] == "contact").all()):
+            out[a:b] = True
+    return out
 
 
 def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,

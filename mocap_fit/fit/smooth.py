@@ -96,6 +96,7 @@ from mocap_fit.fit.exact1 import (
     rotvec_quat,
     stage1_setup,
 )
+from mocap_fit.fit.momentum_term import difference_terms, momentum_and_jacobian
 from mocap_fit.fit.problem import Problem
 from mocap_fit.geometry.quaternion import (
     canonical_sign,
@@ -114,6 +115,12 @@ GRADIENT, GAUSS_NEWTON, NEWTON, DIAGONAL = 1, 2, 3, 4
 # frames' (0.016° in the smoothed orientations; with 100 0.9 % and 0.010°). Each frame costs
 # about 37 µs, 40-70 % of an exact stage 1's frame on bench-peers' and the real trials
 INFORMATION_FRAMES = 50
+# the weight of the angular momentum term in flight, ½ w Σ |H(t + 1) − H(t)|², m² per
+# (kg m²/s)²: see smooth_stage1
+H_WEIGHT = 1.0
+MAX_ITER = 30  # the smoother's iterations at most (three times as many with the momentum term)
+# smooth_free_cm's weight of the frames the CM reference holds (the others weigh 1)
+HELD_WEIGHT = 1e9
 
 
 @dataclass
@@ -206,7 +213,7 @@ def gcv_cutoff(z: np.ndarray, rate: float, grid=CUTOFF_GRID_HZ):
 
 
 def _factor(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float,
-            compiled: bool, storage=np.float32):
+            compiled: bool, storage=np.float32, momentum: tuple | None = None):
     """A solver of the smoother's damped normal equations H x = b (b, x: (F, n)), or None if H
     is not positive definite: the compiled block LDLᵀ
     (:func:`mocap_fit.fit.kernels.penta_factor`) or, as its reference, LAPACK's banded
@@ -214,8 +221,17 @@ def _factor(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float,
     in ``storage``: float32 by default, in hred's own memory (hred is then spent), so that the
     smoother needs no array for it and its solves read half the bytes; the solves agree with
     float64 storage to about 1e-6 (``tests/test_smooth.py``), and they only drive the steps:
-    the gradient, and so the solution, stay float64."""
+    the gradient, and so the solution, stay float64. With ``momentum`` (see
+    :func:`_banded_normal`) the blocks between frames are dense and span four frames, which the
+    block LDLᵀ does not take: the compiled block Cholesky of :func:`_normal_blocks`
+    (:func:`mocap_fit.fit.kernels.band4_factor`) or LAPACK's banded one factors it."""
     n_f, n, _ = hred.shape
+    if compiled and momentum is not None:
+        kernels = jit.kernels()
+        blk = _normal_blocks(hred, jac, lam, never, mu_lm, momentum)
+        if not kernels.band4_factor(blk):
+            return None
+        return lambda b: kernels.band4_solve(blk, np.ascontiguousarray(b, dtype=float))
     if compiled:
         kernels = jit.kernels()
         ca = np.ascontiguousarray
@@ -233,24 +249,26 @@ def _factor(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float,
     from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
 
     try:
-        factor = cholesky_banded(_banded_normal(hred, jac, lam, never, mu_lm), overwrite_ab=True,
-                                 check_finite=False)
+        factor = cholesky_banded(_banded_normal(hred, jac, lam, never, mu_lm, momentum),
+                                 overwrite_ab=True, check_finite=False)
     except LinAlgError:
         return None
     return lambda b: cho_solve_banded((factor, False), b.ravel(),
                                       check_finite=False).reshape(n_f, n)
 
 
-def _banded_normal(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float
-                   ) -> np.ndarray:
+def _banded_normal(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float,
+                   momentum: tuple | None = None) -> np.ndarray:
     """The smoother's normal matrix in upper banded storage (u + 1, F·n), u = 2n + 2, Fortran-
     ordered so that LAPACK factors it in place: the frames' reduced marker blocks hred (F, n, n),
     the roughness blocks of :func:`_prior_blocks` and Marquardt damping mu_lm |diag| (+ 1e-12
-    of its mean) on the diagonal."""
+    of its mean) on the diagonal. With ``momentum`` = (pairs (P,), Jacobians (P, 3, 4, n),
+    weight) also the angular momentum's Gauss-Newton blocks w GᵀG
+    (:mod:`mocap_fit.fit.momentum_term`), which couple frames t − 1 .. t + 2: u = 4n − 1."""
     n_f, n, _ = hred.shape
     n_s = n // 3
     p00, p01, p02 = _prior_blocks(jac, lam[None, :, None, None], never)
-    u = 2 * n + 2
+    u = 2 * n + 2 if momentum is None else 4 * n - 1
     d0 = hred.copy()
     for s in range(n_s):
         d0[:, 3 * s:3 * s + 3, 3 * s:3 * s + 3] += p00[:, s]
@@ -258,6 +276,17 @@ def _banded_normal(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: 
     t = np.arange(n_f)[:, None]
     i, j = np.triu_indices(n)
     ab[(u + i - j)[None, :], t * n + j[None, :]] = d0[:, i, j]
+    if momentum is not None:
+        pairs, gm, weight = momentum
+        first = (pairs - 1)[:, None, None] * n
+        ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+        for ka in range(4):
+            for kb in range(ka, 4):
+                blk = weight * np.einsum("pci,pcj->pij", gm[:, :, ka], gm[:, :, kb])
+                rows = first + ka * n + ii[None]
+                cols = first + kb * n + jj[None]
+                keep = (rows <= cols) if ka == kb else np.ones(rows.shape, dtype=bool)
+                ab[(u + rows - cols)[keep], cols[keep]] += blk[keep]
     dg = ab[u]
     ab[u] = dg + mu_lm * np.abs(dg) + 1e-12 * np.abs(dg).mean() + 1e-30
     a, b = (x.ravel() for x in np.meshgrid(np.arange(3), np.arange(3), indexing="ij"))
@@ -268,6 +297,30 @@ def _banded_normal(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: 
         cc = (tt + k) * n + 3 * seg[None, :, None] + b[None, None, :]
         ab[u + rr - cc, cc] += blocks.reshape(len(blocks), n_s, 9)
     return ab
+
+
+def _normal_blocks(hred, jac: tuple, lam: np.ndarray, never: np.ndarray, mu_lm: float,
+                   momentum: tuple) -> np.ndarray:
+    """The matrix of :func:`_banded_normal` with ``momentum``, as blocks (F, 4, n, n):
+    [t, k] = A_{t, t+k} (k = 0 the whole diagonal block), the input of
+    :func:`mocap_fit.fit.kernels.band4_factor`."""
+    n_f, n, _ = hred.shape
+    n_s = n // 3
+    p00, p01, p02 = _prior_blocks(jac, lam[None, :, None, None], never)
+    blk = np.zeros((n_f, 4, n, n))
+    blk[:, 0] = hred
+    seg = np.arange(n_s)
+    for k, blocks in ((0, p00), (1, p01), (2, p02)):
+        view = blk[:len(blocks), k].reshape(len(blocks), n_s, 3, n_s, 3)
+        view[:, seg, :, seg, :] += np.swapaxes(blocks, 0, 1)
+    pairs, gm, weight = momentum
+    for ka in range(4):
+        for kb in range(ka, 4):
+            blk[pairs - 1 + ka, kb - ka] += weight * np.einsum("pci,pcj->pij", gm[:, :, ka],
+                                                               gm[:, :, kb])
+    d = np.einsum("fii->fi", blk[:, 0])  # a view: the damping as in _banded_normal
+    d += mu_lm * np.abs(d) + 1e-12 * np.abs(d).mean() + 1e-30
+    return blk
 
 
 def _scalar_bands(h: np.ndarray, lam: float) -> np.ndarray:
@@ -324,6 +377,31 @@ def presmooth(phi: np.ndarray, h: np.ndarray, lam: np.ndarray, never: np.ndarray
             continue
         delta[:, s] = sol - phi[:, s]
     return delta
+
+
+def smooth_free_cm(r: np.ndarray, masses: np.ndarray, held: np.ndarray, rate: float
+                   ) -> np.ndarray:
+    """The CMs r (F, S, 3) shifted rigidly, frame by frame, so that the whole-body CM c(t) is
+    smoothed where the CM reference does not hold it (``held`` (F,)): there the root
+    translation is each frame's own least-squares fit to the markers (or, within 0.25 s of a
+    referenced interval, that of the per-frame fit plus the reference's offset), whose noise
+    the CM velocity (the central difference) would carry into L and dL/dt. The scalar smoother
+    (diag(h) + λ D2ᵀD2) ĉ = diag(h) c per axis, with h = 1 and ``HELD_WEIGHT`` where held
+    (those frames then keep c to rounding, and stay exactly as they were), and λ from the
+    cut-off that generalised cross-validation chooses for c (:func:`gcv_cutoff`). The joints
+    stay connected (every segment moves by the same vector)."""
+    from scipy.linalg import solveh_banded
+
+    held = np.asarray(held, dtype=bool)
+    n_f = r.shape[0]
+    if held.all() or n_f < 3 or not np.isfinite(r).all():
+        return r
+    c = np.einsum("s,fsa->fa", masses, r) / masses.sum()
+    lam = float(penalty_for_cutoff(gcv_cutoff(c, rate), rate, 1.0))
+    h = np.where(held, HELD_WEIGHT, 1.0)
+    cs = solveh_banded(_scalar_bands(h, lam), h[:, None] * c, check_finite=False)
+    cs[held] = c[held]
+    return r + (cs - c)[:, None]
 
 
 def _penta_inverse_diagonal(h: np.ndarray, lam: float) -> np.ndarray:
@@ -390,7 +468,11 @@ def marginal_information(hm: np.ndarray, compiled: bool = False) -> np.ndarray:
 
 def check_smooth(value, method: str) -> str | float:
     """``--smooth`` checked before any work: ``none``, ``auto`` or a cut-off in Hz, and only with
-    the exact method."""
+    the exact method. None (not given) is the method's default: ``auto`` for the exact method
+    (the trajectory fit, whose velocities are the derivatives of its positions and whose
+    angular momentum is conserved in flight, issue 26), ``none`` for the paper's."""
+    if value is None:
+        return "auto" if method == "exact" else "none"
     smooth = parse_smooth(value)
     if smooth != "none" and method != "exact":
         raise InputError("--smooth", "the smoother is a method of --method exact, not of "
@@ -463,8 +545,10 @@ def _roughness(q: np.ndarray, lam: np.ndarray):
 
 def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                   ref_valid: np.ndarray | None, cutoff: str | float = "auto",
-                  max_iter: int = 30, tol: float = 1e-7, backend: str | None = None
-                  ) -> SmoothResult:
+                  max_iter: int | None = None, tol: float = 1e-7,
+                  backend: str | None = None,
+                  h_pairs: np.ndarray | None = None, h_weight: float | None = None,
+                  cm_held: np.ndarray | None = None) -> SmoothResult:
     """The smoothed trajectory (see the module docstring) from the per-frame solution q0.
 
     Parameters
@@ -473,6 +557,14 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     q0 : (F, S, 4) the exact stage 1's orientations (the starting point)
     ref_com, ref_valid : the CM reference (F, 3) and where it applies (F,); None: nowhere
     cutoff : ``"auto"`` (per segment, by GCV) or a cut-off in Hz for every segment
+    h_pairs : frames t (P,) where the angular momentum is conserved from t to t + 1 (in flight;
+        :func:`mocap_fit.fit.momentum_term.flight_pairs`), or None
+    h_weight : the weight w of that term, ½ w Σ |H(t + 1) − H(t)|² (m² per (kg m²/s)²);
+        default :data:`H_WEIGHT`
+    max_iter : the iterations at most; default :data:`MAX_ITER`, three times as many with the
+        momentum term
+    cm_held : (F,) the frames whose whole-body CM :func:`smooth_free_cm` keeps as the fit put it
+        (the CM reference's own frames); default: ``ref_valid``
     """
     from scipy.linalg import LinAlgError
 
@@ -582,6 +674,26 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         a, e, cost, jac, grad = _roughness(q, lam)
         return a, e, cost, jac if with_jac else None, grad
 
+    pairs = None if h_pairs is None or len(h_pairs) == 0 else np.asarray(h_pairs, dtype=int)
+    wh = H_WEIGHT if h_weight is None else float(h_weight)
+    if pairs is not None:
+        lo_f, hi_f = int(pairs.min()) - 1, int(pairs.max()) + 3  # the frames the pairs touch
+
+    def momentum(q: np.ndarray, a: np.ndarray):
+        """The angular momentum term at q with increments a: its cost, gradient (F, n) and
+        Jacobians (P, 3, 4, n) (momentum_term.difference_terms); 0, 0, None without pairs."""
+        if pairs is None:
+            return 0.0, 0.0, None
+        sub = a[lo_f:hi_f - 1]
+        h, jac = momentum_and_jacobian(prob, q[lo_f:hi_f], sub, jl_inv(sub), a_tilde, rate)
+        e, gm = difference_terms(h, jac, pairs - lo_f)
+        if never.size:
+            gm[..., fixed_cols] = 0.0
+        grad = np.zeros((n_f, n))
+        for k in range(4):  # the pairs are distinct frames: no index repeats within one k
+            grad[pairs - 1 + k] += wh * np.einsum("pcn,pc->pn", gm[:, :, k], e)
+        return 0.5 * wh * float(np.einsum("pc,pc->", e, e)), grad, gm
+
     def rotate(q: np.ndarray, delta: np.ndarray) -> np.ndarray:
         if compiled:
             return kernels.left_rotate(ca(q), ca(delta))
@@ -590,16 +702,19 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # the start: the per-frame solution smoothed segment by segment, kept if it lowers the cost
     # (the roughness cost at the per-frame solution, ½ Σ λ |e|², from its increments a0)
     e0 = a0[1:] - a0[:-1]
-    total0 = float(cost_m.sum()) + 0.5 * float(np.einsum("s,fsa,fsa->", lam, e0, e0))
+    total0 = (float(cost_m.sum()) + 0.5 * float(np.einsum("s,fsa,fsa->", lam, e0, e0))
+              + momentum(q, a0)[0])
     q_start = rotate(q, presmooth(phi, h_frames, lam, never, compiled))
     cm_s, hm_s, gm_s, _ = markers(q_start, NEWTON)
     a, _, cost_p, jac, g_p = prior(q_start, True)
-    if float(cm_s.sum()) + cost_p < total0:
+    cost_h, g_h, jac_h = momentum(q_start, a)
+    if float(cm_s.sum()) + cost_p + cost_h < total0:
         q, cost_m, hm, g_m = q_start, cm_s, hm_s, gm_s
     else:  # rare: the per-frame solution itself, with its Newton matrix
         a, _, cost_p, jac, g_p = prior(q, True)
+        cost_h, g_h, jac_h = momentum(q, a)
         hm = None
-    total = float(cost_m.sum()) + cost_p
+    total = float(cost_m.sum()) + cost_p + cost_h
     r = None
     mu_lm = 1e-6
     its = 0
@@ -608,8 +723,15 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # point if a chord step fails or the steps shrink by less than half
     factor, last_size, last_fresh, converged, size = None, np.inf, True, False, np.inf
     last_shrink, last_chord = 0.0, False
+    # with the momentum term Gauss-Newton converges linearly even with a fresh factor (the
+    # term's own curvature is left out), so chord steps, which cost a solve, go on until they
+    # shrink by less than a tenth, three times as many are allowed by default, and the distance
+    # left is estimated from their ratio up to 0.95
+    stall, tail_max = (0.5, 0.5) if pairs is None else (0.9, 0.95)
+    if max_iter is None:
+        max_iter = MAX_ITER if pairs is None else 3 * MAX_ITER
     for its in range(1, max_iter + 1):  # noqa: B007
-        g = g_m + g_p.reshape(n_f, n)
+        g = g_m + g_p.reshape(n_f, n) + g_h
         if never.size:
             g[:, fixed_cols] = 0.0
         fresh = factor is None  # a factor of the matrix at this very point
@@ -623,7 +745,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                     hm[:, fixed_cols, :] = 0.0
                     hm[:, :, fixed_cols] = 0.0
                     hm[:, fixed_cols, fixed_cols] = 1.0
-                factor = _factor(hm, jac, lam, never, mu_lm, compiled)
+                factor = _factor(hm, jac, lam, never, mu_lm, compiled,
+                                 momentum=None if pairs is None else (pairs, jac_h, wh))
                 if compiled:  # the compiled factor is written over the marker blocks
                     hm = None
                 if factor is None:
@@ -637,7 +760,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             q_new = rotate(q, delta)
             cm_new, _, gm_new, r_new = markers(q_new, GRADIENT)
             a_new, _, cp_new, _, gp_new = prior(q_new)
-            new_total = float(cm_new.sum()) + cp_new
+            ch_new, gh_new, jh_new = momentum(q_new, a_new)
+            new_total = float(cm_new.sum()) + cp_new + ch_new
             if new_total <= total * (1 + 1e-12) + 1e-30:
                 break
             factor = None
@@ -650,6 +774,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         if delta is None:
             break
         q, a, jac, g_p, total = q_new, a_new, None, gp_new, new_total
+        g_h, jac_h = gh_new, jh_new
         cost_m, g_m, r = cm_new, gm_new, r_new
         hm = None  # the marker blocks of the new point are assembled only if it is factored
         size = np.abs(delta).max()
@@ -659,12 +784,12 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         # of the step; else the step itself
         chord = not fresh and not last_fresh
         rho = max(shrink, last_shrink) if chord and last_chord else shrink
-        left = size * rho / (1.0 - rho) if chord and rho < 0.5 else size
+        left = size * rho / (1.0 - rho) if chord and rho < tail_max else size
         if left <= tol:
             converged = True
             break
         last_size, last_fresh, last_shrink, last_chord = size, fresh, shrink, chord
-        if shrink > 0.5:  # the chord steps stall: a Newton step again
+        if shrink > stall:  # the chord steps stall: a Newton step again
             factor = None
             mu_lm = max(mu_lm / 10.0, 1e-9)
     if r is None:
@@ -672,6 +797,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
 
         r = positions(prob, q, ref_com if ref_com is not None else np.zeros((n_f, 3)), valid_p,
                       amat, a_tilde)
+    r = smooth_free_cm(r, prob.masses, valid_p if cm_held is None else cm_held, rate)
     dt = 1.0 / rate  # a: the increments of the final q, from its roughness term
     w = np.empty((n_f, n_s, 3))
     w[1:-1] = (a[:-1] + a[1:]) / (2.0 * dt)

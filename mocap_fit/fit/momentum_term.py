@@ -1,0 +1,108 @@
+"""The angular momentum of a trajectory, as a term of the trajectory smoother (issue 26).
+
+In flight the external moment about the whole-body CM is zero, so H is constant: dH/dt = 0
+(method.md section 2, "Angular momentum"). Stage 2 used to meet H* by editing each frame's ω, and
+the exported ω then no longer integrated to the exported orientations. Here H is a function of
+the orientations themselves: with the smoother's own velocities (``mocap_fit.fit.smooth``,
+"Velocities") at an interior frame t,
+
+    ω_i(t) = (a_i(t − 1) + a_i(t)) / (2 Δt),   a_i(t) = log(R_i(t + 1) R_i(t)ᵀ),
+    ρ_i(t) = r_i(t) − r_c(t) = Σ_j Ã_ij (R_p L_pj − R_c L_cj)(t)        (P = 0: the chain with
+    ρ̇_i(t) = (ρ_i(t + 1) − ρ_i(t − 1)) / (2 Δt)                          its root eliminated)
+    H(t) = Σ_i m_i ρ_i(t) × ρ̇_i(t) + R_i J_i R_iᵀ ω_i(t),
+
+and the term is ½ w Σ_t |H(t + 1) − H(t)|² over consecutive frames of one flight phase: the
+discrete dH/dt = 0, with no H* to estimate (the constant is the trajectory's own). Its Jacobians,
+for the lab-frame increments R_i <- exp([δ_i]×) R_i of frames t − 1, t and t + 1, are
+
+    ∂H(t)/∂δ_k(t − 1) = −Σ_i m_i [ρ_i(t)]× D_ik(t − 1) / (2 Δt) − I_k(t) J_r⁻¹(a_k(t − 1)) / (2 Δt)
+    ∂H(t)/∂δ_k(t)     = −Σ_i m_i [ρ̇_i(t)]× D_ik(t) + I_k [ω_k]× − [I_k ω_k]×
+                        + I_k (J_l⁻¹(a_k(t − 1)) − J_r⁻¹(a_k(t))) / (2 Δt)
+    ∂H(t)/∂δ_k(t + 1) = Σ_i m_i [ρ_i(t)]× D_ik(t + 1) / (2 Δt) + I_k(t) J_l⁻¹(a_k(t)) / (2 Δt)
+
+with I_k = R_k J_k R_kᵀ, ρ from the chain and D_ik = ∂ρ_i/∂δ_k = Σ_j Ã_ij (−[R_p L_pj]×
+1[k = p_j] + [R_c L_cj]× 1[k = c_j]). ``tests/test_momentum_term.py`` holds them to finite
+differences.
+
+Conventions: arrays are (frames, segments, ...); quaternions xyzw; SI units (H in kg m²/s).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mocap_fit.fit.problem import Problem
+from mocap_fit.geometry.quaternion import quat_to_matrix, skew
+
+
+def _orbital_blocks(prob: Problem, y: np.ndarray, up: np.ndarray, uc: np.ndarray) -> np.ndarray:
+    """Σ_i m_i [x_i]× D_ik (F, S, 3, 3) from y_j = Σ_i m_i Ã_ij x_i (F, J, 3) and the joints'
+    rotated lever arms u_p = R_p L_pj, u_c = R_c L_cj (F, J, 3) of D's frame: each joint adds
+    −[y_j]×[u_p]× to its parent's block and [y_j]×[u_c]× to its child's (Σ_i [m_i x_i]× Ã_ij
+    = [y_j]×, so D itself (F, S, S, 3, 3) is never formed)."""
+    n_s = prob.n_segments
+    out = np.zeros(y.shape[:1] + (n_s, 3, 3))
+    sy = skew(y)
+    np.add.at(out, (slice(None), prob.parent), -(sy @ skew(up)))
+    np.add.at(out, (slice(None), prob.child), sy @ skew(uc))
+    return out
+
+
+def momentum_and_jacobian(prob: Problem, q: np.ndarray, a: np.ndarray, jl: np.ndarray,
+                          a_tilde: np.ndarray, rate: float
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """H(t) (F − 2, 3), kg m²/s, at the interior frames t = 1 .. F − 2 (module docstring), and
+    its Jacobians (F − 2, 3, 3, 3S) with respect to the increments of frames t − 1, t and t + 1
+    (the second axis), from the orientations q (F, S, 4), their increments a (F − 1, S, 3) and
+    J_l⁻¹(a) (F − 1, S, 3, 3)."""
+    dt = 1.0 / rate
+    n_f, n_s = q.shape[:2]
+    R = quat_to_matrix(q)
+    up = np.einsum("fjab,jb->fja", R[:, prob.parent], prob.l_parent)
+    uc = np.einsum("fjab,jb->fja", R[:, prob.child], prob.l_child)
+    rho = np.einsum("ij,fja->fia", a_tilde, up - uc)  # r_i − r_c with P = 0
+    m = prob.masses
+    ma = m[:, None] * a_tilde  # m_i Ã_ij
+    inertia = np.matmul(np.matmul(R, prob.inertia), np.swapaxes(R, -1, -2))  # (F, S, 3, 3)
+    w = (a[:-1] + a[1:]) / (2.0 * dt)  # (F − 2, S, 3)
+    rho_c = rho[1:-1]
+    rhod = (rho[2:] - rho[:-2]) / (2.0 * dt)
+    ic = inertia[1:-1]
+    iw = np.einsum("fsab,fsb->fsa", ic, w)
+    h = np.einsum("s,fsa->fa", m, np.cross(rho_c, rhod)) + iw.sum(axis=1)
+    jr = np.swapaxes(jl, -1, -2)
+    y_c = np.einsum("ij,fia->fja", ma, rho_c)
+    y_d = np.einsum("ij,fia->fja", ma, rhod)
+    orbit_m = -_orbital_blocks(prob, y_c, up[:-2], uc[:-2]) / (2.0 * dt)
+    orbit_0 = -_orbital_blocks(prob, y_d, up[1:-1], uc[1:-1])
+    orbit_p = _orbital_blocks(prob, y_c, up[2:], uc[2:]) / (2.0 * dt)
+    spin_m = -ic @ jr[:-1] / (2.0 * dt)
+    spin_0 = ic @ skew(w) - skew(iw) + ic @ (jl[:-1] - jr[1:]) / (2.0 * dt)
+    spin_p = ic @ jl[1:] / (2.0 * dt)
+    jac = np.empty((n_f - 2, 3, 3, 3 * n_s))
+    for k, blk in enumerate((orbit_m + spin_m, orbit_0 + spin_0, orbit_p + spin_p)):
+        jac[:, k] = np.swapaxes(blk, 1, 2).reshape(n_f - 2, 3, 3 * n_s)
+    return h, jac
+
+
+def flight_pairs(h_mask: np.ndarray, phase_id: np.ndarray, valid_p: np.ndarray) -> np.ndarray:
+    """The frames t (P,) whose difference H(t + 1) − H(t) enters the term: t and t + 1 in one
+    flight phase (``h_mask`` (F,) True there, ``phase_id`` (F,) the phase of each frame), every
+    frame from t − 1 to t + 2 in the trial and under the CM reference (``valid_p``)."""
+    n_f = len(h_mask)
+    t = np.arange(1, n_f - 2)
+    ok = (h_mask[t] & h_mask[t + 1] & (phase_id[t] == phase_id[t + 1])
+          & valid_p[t - 1] & valid_p[t] & valid_p[t + 1] & valid_p[t + 2])
+    return t[ok]
+
+
+def difference_terms(h: np.ndarray, jac: np.ndarray, pairs: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """e_p = H(t + 1) − H(t) (P, 3) for the pairs t (frame indices, H and jac indexed from
+    frame 1) and their Jacobians (P, 3, 4, 3S) with respect to frames t − 1 .. t + 2."""
+    i = pairs - 1  # row of frame t in h and jac
+    e = h[i + 1] - h[i]
+    g = np.zeros((len(pairs), 3, 4, jac.shape[-1]))
+    g[:, :, 0:3] -= np.swapaxes(jac[i], 1, 2)
+    g[:, :, 1:4] += np.swapaxes(jac[i + 1], 1, 2)
+    return e, g

@@ -1,0 +1,115 @@
+"""Issue 26's acceptance on the shared trials and the bundled samples: ω integrates to the
+orientation change, no momentum jumps, |dL/dt| follows the plates and gravity.
+
+The figures are those of ``summary.json``'s ``dynamic_consistency``
+(:mod:`mocap_fit.fit.consistency`; on the trials below it gives what
+``../shared/tools/consistency.py`` gives, taken over every window start instead of every half
+window)."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import C3D_DIR, require_corpus
+
+from mocap_fit.fit.consistency import momentum_rate
+from mocap_fit.fit.kinematics import com, linear_momentum
+from mocap_fit.fit.stage2 import savgol_runs, sg_window
+from mocap_fit.pipeline import fit_trial
+
+SAMPLE = Path(__file__).resolve().parents[1] / "sample_trials"
+G = 9.80665
+TENNIS_SUBJECT = {"LeftLegLength": 0.9, "RightLegLength": 0.9, "LeftKneeWidth": 0.1,
+                  "RightKneeWidth": 0.1, "LeftAnkleWidth": 0.07, "RightAnkleWidth": 0.07,
+                  "LeftElbowWidth": 0.07, "RightElbowWidth": 0.07, "LeftWristWidth": 0.05,
+                  "RightWristWidth": 0.05}
+TRIALS = {
+    "pycgm": lambda: fit_trial(C3D_DIR / "pycgm/Movement_trial.c3d",
+                               static=C3D_DIR / "pycgm/Static_trial.c3d", sex="male"),
+    "btk": lambda: fit_trial(C3D_DIR / "btk/PiG_Motion-FlatFoot-Full.c3d",
+                             static=C3D_DIR / "btk/PiG_Calibration-FlatFoot-Full.c3d",
+                             sex="male"),
+    "Sample_Jump2": lambda: fit_trial(C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d",
+                                      config="helen_hayes"),
+    "flight sample": lambda: fit_trial(SAMPLE / "flight.c3d",
+                                       model=SAMPLE / "flight_model.json"),
+    "jump sample": lambda: fit_trial(SAMPLE / "jump.c3d", model=SAMPLE / "jump_model.json"),
+}
+_FITS: dict = {}
+
+
+def _fit(name):
+    if name not in _FITS:
+        if name not in ("flight sample", "jump sample"):
+            require_corpus()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            _FITS[name] = TRIALS[name]()
+    return _FITS[name]
+
+
+#: measured (summary.json dynamic_consistency, omega_integration_max_deg): pycgm 0.85 (foot_l),
+#: btk 0.70 (shank_r), Sample_Jump2 0.51, the samples 0.14 / 0.15; before issue 26's trajectory
+#: term and with the per-frame fit still the default: 1.06, 0.82, 2.56, 6.15, 8.32
+@pytest.mark.parametrize("name", list(TRIALS))
+def test_omega_integrates_to_the_orientation_change(name):
+    """Every segment's ω integrated over any 0.1 s window gives that window's orientation
+    change within 1°."""
+    dc = _fit(name).summary()["dynamic_consistency"]
+    assert dc["omega_integration_max_deg"] <= 1.0, dc
+
+
+@pytest.mark.xfail(strict=True, reason="50 Hz: the serving hand turns up to 43 rad/s, 49° a "
+                   "frame, and the 0.1 s windows' trapezoid misses its orientation change by "
+                   "16.6°; ω as the trapezoid's exact inverse alternates by 25 rad/s (measured "
+                   "this session), so no smooth ω meets 1° at this rate")
+def test_tennis_serve_omega_integrates_to_the_orientation_change():
+    require_corpus()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(C3D_DIR / "kineticstoolkit/kinematics_tennis_serve.c3d", mass=75.0,
+                        height=1.8, sex="male", subject=TENNIS_SUBJECT)
+    assert res.summary()["dynamic_consistency"]["omega_integration_max_deg"] <= 1.0
+
+
+@pytest.mark.parametrize("name", ["pycgm", "btk"])
+def test_no_momentum_jump_in_the_walks(name):
+    """|dL/dt| ≤ 0.8 body weights in every frame of the walks (btk 0.78 at its first frame;
+    it reached 1.2 at the plate reference's start before issue 26), except where the markers'
+    own CM (the fit without the reference, the same differentiator) accelerates faster than
+    0.8 g: pycgm's last 0.07 s, where the file's markers stop the walker from 0.8 m/s within
+    0.1 s (up to 1.8 g). There the fit follows the markers, and that stretch is short."""
+    res = _fit(name)
+    rate, mass = res.trial.rate, res.problem.total_mass
+    dl = momentum_rate(linear_momentum(res.problem, res.after.v), rate) / (mass * G)
+    free_com = com(res.problem, res.free_fit[1])
+    acc = np.linalg.norm(savgol_runs(free_com, sg_window(rate), 1.0 / rate, 2), axis=1) / G
+    fast = (acc[:-1] > 0.8) | (acc[1:] > 0.8)
+    assert fast.sum() <= 0.1 * rate
+    assert dl[~fast].max() <= 0.8, (float(dl[~fast].max()), int(np.argmax(np.where(fast, 0, dl))))
+
+
+@pytest.mark.parametrize("name", ["Sample_Jump2", "jump sample"])
+def test_dl_dt_follows_the_plates_and_gravity(name):
+    """Wherever the plates measure every contact, the fit's |dL/dt| is the plates' mean force
+    over the frame plus the weight (the reference's impulse, M Δv*/Δt) to 1 % of body weight;
+    in flight it is the weight to 1 %."""
+    res = _fit(name)
+    rate, mass = res.trial.rate, res.problem.total_mass
+    L = linear_momentum(res.problem, res.after.v)
+    both = res.ref_valid[1:] & res.ref_valid[:-1]
+    assert both.sum() > 0.5 * len(both)
+    d_fit = np.diff(L, axis=0) * rate
+    d_ref = np.diff(res.ref_L, axis=0) * rate
+    assert np.linalg.norm(d_fit - d_ref, axis=1)[both].max() < 0.01 * mass * G
+    flight = np.zeros(len(L), dtype=bool)
+    for p in res.phases:
+        if p.kind == "flight":
+            flight[p.start + 1:p.stop - 1] = True
+    inside = flight[1:] & flight[:-1] & both
+    assert inside.sum() > 20
+    gravity = np.array([0.0, 0.0, -mass * G])
+    assert np.linalg.norm(d_fit[inside] - gravity, axis=1).max() < 0.01 * mass * G
