@@ -160,8 +160,9 @@ def test_smoother_converges_on_real_trials(name):
     now the walks converge in 3 iterations, each with one factorisation and no warning
     (measured with `fit_trial(..., smooth="auto").smoothing`); the bound sits 25 % above,
     rounded down. The serve took 8 until its five flights conserved their angular momentum in
-    the smoother (issue 26): that term's Gauss-Newton steps converge linearly, and it now takes
-    21 (the walks, without flights, still guard the Hessian blocks)."""
+    the smoother (issue 26): that term's Gauss-Newton steps converge linearly, Anderson-
+    accelerated, and it now takes 26 (the walks, without flights, still guard the Hessian
+    blocks)."""
     require_corpus()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -173,6 +174,6 @@ def test_smoother_converges_on_real_trials(name):
             res = fit_trial(C3D_DIR / trial, static=C3D_DIR / static, sex="male",
                             smooth="auto")
     assert res.smoothing["converged"]
-    measured = {"pycgm": 3, "btk": 3, "tennis": 21}[name]
+    measured = {"pycgm": 3, "btk": 3, "tennis": 26}[name]
     assert res.smoothing["iterations"] <= int(MARGIN * measured), res.smoothing["iterations"]
     assert not [w for w in res.warnings if "smoother" in w]

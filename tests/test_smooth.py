@@ -644,3 +644,30 @@ def test_a_start_that_raises_the_cost_is_not_used(flight, monkeypatch):
                            axis=-1)
     assert d.max() < 1e-8
     assert res.cost == pytest.approx(good.cost, rel=1e-12)
+
+
+@pytest.mark.parametrize("cutoff", ["auto", 6.0])
+def test_smoother_with_the_momentum_term_stops_within_its_tolerance(cutoff):
+    """With the angular momentum term of the jump's flight (Anderson-accelerated chord steps,
+    the stop at 20 times the last step): within tol = 1e-7 rad of the minimum, here one
+    converged to 1e-12 (measured 4.6e-10 and 2.6e-11 rad on the jump, 3.1e-10 and 5.1e-9 on the
+    flight sample), and the tighter run takes more steps."""
+    from mocap_fit.fit.momentum_term import flight_pairs
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(SAMPLE / "jump.c3d", model=SAMPLE / "jump_model.json", smooth="none")
+    valid = res.ref_valid
+    flight = np.zeros(len(valid), dtype=bool)
+    phase = np.zeros(len(valid), dtype=int)
+    for k, p in enumerate(res.phases):
+        flight[p.start:p.stop] = p.kind == "flight"
+        phase[p.start:p.stop] = k
+    pairs = flight_pairs(flight & valid, phase, valid)
+    ref = np.where(valid[:, None], res.ref_com, np.nan)
+    args = (res.problem, res.after.q, ref, valid, cutoff)
+    a = smooth_stage1(*args, h_pairs=pairs)
+    b = smooth_stage1(*args, h_pairs=pairs, tol=1e-12, max_iter=400)
+    assert a.converged and b.converged and b.iterations > a.iterations
+    d = 2 * np.linalg.norm(a.q - b.q * np.sign(np.sum(a.q * b.q, -1, keepdims=True)), axis=-1)
+    assert d.max() < 1e-7

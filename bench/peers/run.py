@@ -327,7 +327,7 @@ def run_all(long_frames: int, methods: list[str]) -> str:
             tmp = Path(tmp)
             t0 = time.perf_counter()
             res = fit_trial(trial, model=model, method="exact", flight=flight,
-                            phases="auto" if flight else "none")
+                            phases="auto" if flight else "none", smooth="none")
             t_all = time.perf_counter() - t0
             results["mocap-fit exact"] = (metrics(model, trial, truth, res.after.R, res.after.r,
                                                   res.after.w, res.after.v),

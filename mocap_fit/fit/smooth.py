@@ -118,6 +118,7 @@ INFORMATION_FRAMES = 50
 # the weight of the angular momentum term in flight, ½ w Σ |H(t + 1) − H(t)|², m² per
 # (kg m²/s)²: see smooth_stage1
 H_WEIGHT = 1.0
+ANDERSON_DEPTH = 5  # the chord steps an accelerated step with the momentum term combines
 MAX_ITER = 30  # the smoother's iterations at most (three times as many with the momentum term)
 # smooth_free_cm's weight of the frames the CM reference holds (the others weigh 1)
 HELD_WEIGHT = 1e9
@@ -500,6 +501,18 @@ def parse_smooth(value) -> str | float:
     return f
 
 
+def _anderson(hist: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray, f: np.ndarray
+              ) -> np.ndarray:
+    """Anderson's accelerated step (type II) of the fixed-point iteration x <- x + f(x), from
+    earlier (x_i, f_i) ``hist`` and the current x, f (flat): with ΔX, ΔF the differences of
+    consecutive x and f, γ = argmin |f − ΔF γ|, the step f − (ΔX + ΔF) γ."""
+    xs = np.array([h[0] for h in hist] + [x])
+    fs = np.array([h[1] for h in hist] + [f])
+    dx, df = np.diff(xs, axis=0).T, np.diff(fs, axis=0).T
+    gamma = np.linalg.lstsq(df, f, rcond=None)[0]
+    return f - (dx + df) @ gamma
+
+
 def _prior_blocks(jac: tuple, lamb: np.ndarray, never: np.ndarray):
     """The roughness term's normal-matrix blocks (·, S, 3, 3): on the diagonal (F), one frame
     apart (F − 1) and two apart (F − 2), from the Jacobians ``jac`` of the second differences
@@ -724,12 +737,19 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     factor, last_size, last_fresh, converged, size = None, np.inf, True, False, np.inf
     last_shrink, last_chord = 0.0, False
     # with the momentum term Gauss-Newton converges linearly even with a fresh factor (the
-    # term's own curvature is left out), so chord steps, which cost a solve, go on until they
-    # shrink by less than a tenth, three times as many are allowed by default, and the distance
-    # left is estimated from their ratio up to 0.95
+    # term's own curvature is left out), so chord steps, which cost a solve, go on (Anderson-
+    # accelerated, below) until the steps taken shrink by less than a tenth, three times as many
+    # are allowed by default, and the distance left is taken as the step over 1 − 0.95 (on the
+    # samples the result was within 5e-9 rad of one converged to 1e-12: tests/test_smooth.py)
     stall, tail_max = (0.5, 0.5) if pairs is None else (0.9, 0.95)
     if max_iter is None:
         max_iter = MAX_ITER if pairs is None else 3 * MAX_ITER
+    # with the momentum term the chord steps are Anderson-accelerated (type II, the last
+    # ANDERSON_DEPTH steps with one factor): a fixed-point iteration that converges linearly
+    # then converges as GMRES does on its linearisation. hist: (displacement since the factor,
+    # its chord step) pairs, flat
+    hist: list[tuple[np.ndarray, np.ndarray]] = []
+    disp = np.zeros(n_f * n)
     for its in range(1, max_iter + 1):  # noqa: B007
         g = g_m + g_p.reshape(n_f, n) + g_h
         if never.size:
@@ -747,6 +767,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                     hm[:, fixed_cols, fixed_cols] = 1.0
                 factor = _factor(hm, jac, lam, never, mu_lm, compiled,
                                  momentum=None if pairs is None else (pairs, jac_h, wh))
+                hist, disp = [], np.zeros(n_f * n)
                 if compiled:  # the compiled factor is written over the marker blocks
                     hm = None
                 if factor is None:
@@ -757,11 +778,18 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                     continue
                 fresh = True
             delta = factor(-g).reshape(n_f, n_s, 3)
-            q_new = rotate(q, delta)
-            cm_new, _, gm_new, r_new = markers(q_new, GRADIENT)
-            a_new, _, cp_new, _, gp_new = prior(q_new)
-            ch_new, gh_new, jh_new = momentum(q_new, a_new)
-            new_total = float(cm_new.sum()) + cp_new + ch_new
+            step = delta
+            if pairs is not None and hist:
+                step = _anderson(hist, disp, delta.ravel()).reshape(delta.shape)
+            while True:
+                q_new = rotate(q, step)
+                cm_new, _, gm_new, r_new = markers(q_new, GRADIENT)
+                a_new, _, cp_new, _, gp_new = prior(q_new)
+                ch_new, gh_new, jh_new = momentum(q_new, a_new)
+                new_total = float(cm_new.sum()) + cp_new + ch_new
+                if new_total <= total * (1 + 1e-12) + 1e-30 or step is delta:
+                    break
+                step, hist, disp = delta, [], np.zeros(n_f * n)  # the plain chord step
             if new_total <= total * (1 + 1e-12) + 1e-30:
                 break
             factor = None
@@ -775,9 +803,14 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             break
         q, a, jac, g_p, total = q_new, a_new, None, gp_new, new_total
         g_h, jac_h = gh_new, jh_new
+        if pairs is not None:
+            hist = [*hist, (disp.copy(), delta.ravel().copy())][-ANDERSON_DEPTH - 1:]
+            disp = disp + step.ravel()
         cost_m, g_m, r = cm_new, gm_new, r_new
         hm = None  # the marker blocks of the new point are assembled only if it is factored
         size = np.abs(delta).max()
+        if pairs is not None:  # accelerated: the steps taken shrink, not the chord steps
+            size = np.abs(step).max()
         shrink = size / last_size if np.isfinite(last_size) else 0.0
         # the distance left to the minimum: after two chord steps with one factor, which shrink
         # linearly by ρ (the shrink; the larger of the last two where there are two), ρ / (1 − ρ)
@@ -785,6 +818,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         chord = not fresh and not last_fresh
         rho = max(shrink, last_shrink) if chord and last_chord else shrink
         left = size * rho / (1.0 - rho) if chord and rho < tail_max else size
+        if pairs is not None:  # accelerated: the step over 1 − ρ for ρ up to tail_max
+            left = size / (1.0 - tail_max)
         if left <= tol:
             converged = True
             break
