@@ -175,6 +175,11 @@ grf_filter_option = click.option(
     "--grf-filter", type=click.Choice(["matched", "none"]), default="matched", show_default=True,
     help="Kinetics: matched gives the plates' forces the kinematics' filter (Bisseling & Hof "
          "2006); none leaves them unfiltered (one frame's impulse).")
+correct_option = click.option(
+    "--correct", type=click.Choice(["none", "mass", "all"]), default="mass", show_default=True,
+    help="With force plates, where the reference's estimates find the model off beyond their "
+         "uncertainty, correct it and fit again: mass (the body mass the plates imply, where "
+         "they determine it well), all (also the model's CM offset), none (report only).")
 smooth_option = click.option(
     "--smooth", default=None, metavar="none|auto|F",
     help="Exact method only: fit the whole trajectory at once with a roughness penalty "
@@ -355,6 +360,7 @@ def format_summary(s: dict, out) -> str:
               show_default=True, help="Stage-2 metric of the exact method.")
 @smooth_option
 @grf_filter_option
+@correct_option
 @click.option("--out", "out_dir", type=click.Path(), help="Output folder "
               "(default: <trial stem>.mocapfit beside the trial).")
 @click.option("--force", is_flag=True, help="Replace an existing output folder.")
@@ -368,8 +374,8 @@ def format_summary(s: dict, out) -> str:
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def fit(trial, config, model_path, static, mass, height, sex, subject, functional, method,
-        flight, phases, gravity, metric, smooth, grf_filter, out_dir, force, no_rrd, no_plots,
-        table_format, trc_up, view, strict, quiet, debug):
+        flight, phases, gravity, metric, smooth, grf_filter, correct, out_dir, force, no_rrd,
+        no_plots, table_format, trc_up, view, strict, quiet, debug):
     """Fit TRIAL (C3D, CSV or TRC) and write tables, plots and a Rerun recording."""
     from pathlib import Path
 
@@ -394,7 +400,8 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
                             height=height, sex=sex, subject=parse_subject(subject),
                             method=method, flight=parse_flight(flight), phases=phases,
                             metric=metric, gravity=gravity, progress=progress,
-                            functional=functional, smooth=smooth, grf_filter=grf_filter)
+                            functional=functional, smooth=smooth, grf_filter=grf_filter,
+                            correct=correct)
         progress("writing", str(out))
         res.save(out, rrd=not no_rrd, plots=not no_plots, force=force, fmt=table_format,
                  trc_up=trc_up)
@@ -438,6 +445,7 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
               show_default=True, help="Stage-2 metric of the exact method.")
 @smooth_option
 @grf_filter_option
+@correct_option
 @click.option("--out", "out_dir", type=click.Path(), help="Folder for the outputs and "
               "batch_summary.csv (default: each trial's folder; the summary in the current one).")
 @click.option("--force", is_flag=True, help="Refit trials that are up to date.")
@@ -453,8 +461,8 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, functional,
-          method, flight, phases, gravity, metric, smooth, grf_filter, out_dir, force, scheduler,
-          no_rrd, no_plots, table_format, trc_up, view, strict, quiet, debug):
+          method, flight, phases, gravity, metric, smooth, grf_filter, correct, out_dir, force,
+          scheduler, no_rrd, no_plots, table_format, trc_up, view, strict, quiet, debug):
     """Fit every trial in INPUTS (files, folders or globs); one bad trial never stops the rest.
 
     Exit code 1 when any trial failed."""
@@ -467,7 +475,7 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
                "subject": parse_subject(subject), "functional": functional, "method": method,
                "flight": parse_flight(flight) or None, "phases": phases, "gravity": gravity,
                "metric": metric, "smooth": check_smooth(smooth, method),
-               "grf_filter": grf_filter,
+               "grf_filter": grf_filter, "correct": correct,
                "rrd": not no_rrd, "plots": not no_plots, "fmt": table_format,
                "trc_up": trc_up}
     rows = run_batch(list(inputs), out=out_dir, jobs=jobs, static=static, model=model_path,

@@ -88,6 +88,8 @@ class FitResult:
     gravity: float = G0
     reference_intervals: list = field(default_factory=list)  # [(start, stop, kind)]
     smoothing: dict | None = None  # --smooth: cut-offs (Hz) per segment, iterations; None: off
+    # the model corrected from a first pass's reference estimates: {first_pass, applied}
+    corrections: dict | None = None
     orientation_sd: np.ndarray | None = None  # (F, S) smoother's posterior SD, rad
     step_s: dict = field(default_factory=dict)  # wall time of the main steps, s
     grf_filter: str = "matched"  # the kinetics' GRF filter (mocap_fit.kinetics)
@@ -221,7 +223,8 @@ class FitResult:
             **self.kinetics_summary(),
             "consistency_cost": self.consistency_cost(),
             "dynamic_consistency": self.dynamic_consistency(),
-            "reference_estimates": self.reference_estimates()[0],
+            "reference_estimates": {**self.reference_estimates()[0],
+                                    **(self.corrections or {})},
             "smoothing": self.smoothing,
             "iterations": self.iterations, "runtime_s": self.runtime_s, "step_s": self.step_s,
             "frames_per_s": self.trial.n_frames / self.runtime_s if self.runtime_s else None,
@@ -492,8 +495,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
               method: str = "exact", flight: list[tuple[float, float]] | None = None,
               phases: str = "auto", metric: str = "identity", gravity: float | None = None,
               schedule: Schedule | None = None, velocity_schedule: VelocitySchedule | None = None,
-              progress=None, functional=None, smooth=None, grf_filter: str = "matched"
-              ) -> FitResult:
+              progress=None, functional=None, smooth=None, grf_filter: str = "matched",
+              correct: str = "mass", _log: bool = True) -> FitResult:
     """Fit a trial: the independent fit, stage 1 and stage 2.
 
     Parameters
@@ -516,6 +519,12 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         the paper's
     grf_filter : "matched" (the plates' forces get the kinematics' filter, Bisseling & Hof
         2006) or "none": the kinetics' GRF (:mod:`mocap_fit.kinetics`)
+    correct : with the exact method and force plates, where the reference's estimates
+        (:mod:`mocap_fit.kinetics.estimates`) find the model off beyond their uncertainty,
+        correct the model (:func:`~mocap_fit.kinetics.estimates.corrected_model`) and fit again:
+        "mass" (the default) the body mass the plates imply, where they determine it well;
+        "all" also the model's CM offset; "none" report them only. summary.json
+        ``reference_estimates`` gives the first pass's estimates and what was applied
 
     Examples
     --------
@@ -525,8 +534,12 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     """
     from mocap_fit.fit.smooth import check_smooth
     from mocap_fit.io import load_trial
+    from mocap_fit.kinetics.estimates import CORRECTIONS
     from mocap_fit.kinetics.external import check_grf_filter
 
+    if correct not in CORRECTIONS:
+        raise InputError("--correct", f"must be one of {', '.join(CORRECTIONS)}, not "
+                                      f"{correct!r}")
     smooth = check_smooth(smooth, method)
     check_grf_filter(grf_filter)
     if method not in METHODS:
@@ -683,9 +696,6 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     t_kin = _time.perf_counter()
     runtime = _time.perf_counter() - t0
     logged = set(calibration_warns) if model is None else set()  # calibrate logged its own
-    for w in warns:
-        if w not in logged:
-            log.warning("%s", w, extra={"trial": str(tr.source) if tr.source else None})
     res = FitResult(trial=tr, model=mdl, problem=prob, method=method,
                     before=before, after=State(q1, r1, w2, v2),
                     ref_com=ref_com, ref_vel=np.where(ref.valid[:, None], ref.vel, np.nan),
@@ -699,9 +709,38 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                     ((pre.q, pre.r) if pre is not None else (s1.q, s1.r)),
                     events=events, gait_markers=gm)
     res.kinetics()  # bad plate data is bad input: found here, before any output is written
-    _, notes = res.reference_estimates()
-    for note in notes:
-        log.warning("%s", note, extra={"trial": str(tr.source) if tr.source else None})
+    first, notes = res.reference_estimates()
     res.warnings.extend(notes)
     res.step_s["kinetics"] = _time.perf_counter() - t_kin
+    if method == "exact" and phases != "none" and tr.force_plates:
+        from mocap_fit.kinetics.estimates import corrected_model
+
+        fixed, applied = corrected_model(mdl, first, correct)
+        if fixed is not None:
+            say("reference", "fitting again with the model's estimated errors corrected")
+            again = fit_trial(tr, model=fixed, config=cfg, subject=subject, method=method,
+                              flight=flight, phases=phases, metric=metric, gravity=gravity,
+                              schedule=schedule, velocity_schedule=velocity_schedule,
+                              progress=progress, smooth=smooth, grf_filter=grf_filter,
+                              correct="none", _log=False)
+            parts = []
+            if "mass_kg" in applied:
+                parts.append(f"the body mass set to the plates' {applied['mass_kg']['to']:.1f} "
+                             f"kg (was {applied['mass_kg']['from']:.1f} kg)")
+            if "cm_offset_m" in applied:
+                off = applied["cm_offset_m"]
+                cm = ", ".join(f"{v * 100:.1f}" for v in off["offset_m"])
+                parts.append(f"the model's CM moved by ({cm}) cm in the {off['segment']}'s "
+                             "frame")
+            again.warnings = [*notes, "corrected from the reference's estimates and fitted "
+                              "again: " + "; ".join(parts),
+                              *(w for w in again.warnings if w not in notes)]
+            again.corrections = {"first_pass": first, "applied": applied}
+            again.step_s["first_pass"] = runtime
+            again.runtime_s += runtime
+            res = again
+    if _log:
+        for w in res.warnings:
+            if w not in logged:
+                log.warning("%s", w, extra={"trial": str(tr.source) if tr.source else None})
     return res

@@ -337,7 +337,7 @@ def test_reference_estimates_recover_injected_errors():
     from mocap_fit.model.body import BodyModel
     from mocap_fit.pipeline import fit_trial
 
-    def run(errors: bool):
+    def run(errors: bool, correct: str = "none"):
         model = BodyModel.from_json(SAMPLES / "jump_model.json")
         trial = load_trial(SAMPLES / "jump.c3d")
         if errors:
@@ -356,7 +356,9 @@ def test_reference_estimates_recover_injected_errors():
                     j.in_parent = j.in_parent - d
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = fit_trial(trial, model=model)
+            res = fit_trial(trial, model=model, correct=correct)
+        if correct != "none":
+            return res
         return res.reference_estimates()[0], res.warnings  # the fit's and the estimates' own
 
     est, warns = run(errors=False)
@@ -371,6 +373,39 @@ def test_reference_estimates_recover_injected_errors():
     assert any("force plate 1 reads 15.0 N with nobody on it" in w for w in warns), warns
     x_cm = 100.0 * est["cm_offset"]["offset_m"][0]  # the warning says what was found, in cm
     assert any(f"model's CM is off by ({x_cm:.1f}," in w for w in warns), warns
+    # corrected (issue 26): the model's mass and CM from these estimates, fitted again. Without
+    # the correction the 2 % mass error makes the reference depart from the markers by 48 mm
+    # RMS and it is dropped; with it the reference holds over the whole trial again, and the
+    # truth is recovered about as well as without the errors (measured: orientation error 1.66°
+    # against 1.59° without the errors, CMs 2.4 mm RMS against 1.3 mm, 6.2 mm uncorrected)
+    from mocap_fit.simulate import physics
+
+    truth = physics.Truth14.load(SAMPLES / "jump_truth.npz")
+
+    def errors_against_truth(res):
+        from scipy.spatial.transform import Rotation
+
+        rel = (Rotation.from_quat(res.after.q.reshape(-1, 4)).inv()
+               * Rotation.from_quat(truth.q.reshape(-1, 4)))
+        return (float(np.degrees(rel.magnitude()).mean()),
+                float(np.sqrt(np.mean(np.sum((res.after.r - truth.r) ** 2, axis=-1)))))
+
+    assert not [w for w in warns if w.startswith("corrected")]
+    fixed = run(errors=True, correct="all")
+    applied = fixed.summary()["reference_estimates"]["applied"]
+    assert abs(applied["mass_kg"]["to"] - 75.0) < 0.5 and applied["mass_kg"]["from"] == 76.5
+    assert abs(applied["cm_offset_m"]["offset_m"][0] + 0.01) < 0.01 / 3
+    assert [(round(a, 2), round(b, 2)) for a, b, _ in
+            [(fixed.time[a], fixed.time[b - 1], k) for a, b, k in fixed.reference_intervals]] \
+        == [(0.0, 2.58)]
+    assert any(w.startswith("corrected from the reference's estimates") for w in fixed.warnings)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from mocap_fit.io import load_trial as _load
+        clean = fit_trial(_load(SAMPLES / "jump.c3d"), model=SAMPLES / "jump_model.json")
+    ori_fixed, cm_fixed = errors_against_truth(fixed)
+    ori_clean, cm_clean = errors_against_truth(clean)
+    assert ori_fixed < ori_clean + 0.15 and cm_fixed < cm_clean + 0.0015
 
 
 def test_type4_plate_without_calibration_is_bad_input(tmp_path):

@@ -31,6 +31,9 @@ import numpy as np
 from mocap_fit.fit.kinematics import com
 from mocap_fit.fit.stage2 import savgol_runs, sg_window
 
+#: corrected_model applies the plates' mass only where its standard error is under this
+#: fraction of the body mass (the sample jump's: 0.8 %)
+APPLY_MASS_SE = 0.02
 #: a discrepancy is a warning beyond its uncertainty, this many standard errors (a 95 % interval)
 SIGMAS = 2.0
 #: ... and beyond these sizes: 1 % of the body mass, 5 mm of CM offset
@@ -113,7 +116,9 @@ def reference_estimates(prob, trial, model, free_fit, after_q: np.ndarray, kin,
         out["mass"] = {"given_kg": mass, "plates_kg": m_hat, "se_kg": se,
                        "vertical_offset_n": float(x[1]),
                        "vertical_offset_se_n": float(np.sqrt(cov[1, 1]))}
-        if abs(m_hat - mass) > max(SIGMAS * se, MASS_FRACTION * mass):
+        out["mass"]["discrepant"] = bool(abs(m_hat - mass) > max(SIGMAS * se,
+                                                                 MASS_FRACTION * mass))
+        if out["mass"]["discrepant"]:
             warns.append(f"the plates imply a body mass of {m_hat:.1f} ± {se:.1f} kg, the model "
                          f"has {mass:.1f} kg: the force-plate reference is off by the difference")
     # the model's CM offset in the root's frame, from the residual moment
@@ -135,6 +140,7 @@ def reference_estimates(prob, trial, model, free_fit, after_q: np.ndarray, kin,
                             "explained_rms_n_m": float(np.sqrt(np.mean(
                                 (mres[sel].reshape(-1) + a @ x) ** 2)))}
         big = (np.abs(x) > SIGMAS * se) & (np.abs(x) > CM_OFFSET_M)
+        out["cm_offset"]["discrepant"] = big.tolist()
         if big.any():
             warns.append(f"the residual moment says the model's CM is off by "
                          f"({', '.join(f'{v * 100:.1f}' for v in x)}) cm in the {model.root}'s "
@@ -142,3 +148,53 @@ def reference_estimates(prob, trial, model, free_fit, after_q: np.ndarray, kin,
                          "plates' angular-momentum reference is not met on the plates")
     return out, warns
 
+
+
+CORRECTIONS = ("none", "mass", "all")
+
+
+def corrected_model(model, estimates: dict, what: str = "all"):
+    """The model with the errors ``estimates`` found beyond their uncertainty corrected (issue
+    26: the reference estimates its errors instead of bending the motion to them), and what was
+    applied; (None, {}) if nothing was. The body mass the plates imply, where its standard
+    error is under ``APPLY_MASS_SE`` of the mass: every segment's mass and inertia scaled to it.
+    The CM offset d (true less the model's, in the root's frame, only its components beyond
+    their uncertainty): the root segment's CM moved by d M / m_root in its own frame, its
+    markers and joint centres (relative to its CM) by the opposite, so that the skeleton stays
+    where the markers put it and the whole-body CM moves by d. ``what``: "all" both, "mass"
+    the mass only, "none" nothing."""
+    if what not in CORRECTIONS:
+        raise ValueError(f"what must be one of {CORRECTIONS}, not {what!r}")
+    if what == "none":
+        return None, {}
+    import copy
+
+    applied: dict = {}
+    k = 1.0
+    m = estimates.get("mass")
+    # the mass only where the plates determine it well: on a walk's short stances the mass and
+    # the plates' vertical offset trade off (btk: 30.2 ± 7.7 kg against the file's 47.5 kg)
+    if m and m.get("discrepant") and m["se_kg"] <= APPLY_MASS_SE * m["given_kg"]:
+        k = m["plates_kg"] / m["given_kg"]
+        applied["mass_kg"] = {"from": m["given_kg"], "to": m["plates_kg"]}
+    c = estimates.get("cm_offset")
+    d = np.zeros(3)
+    if what == "all" and c and any(c.get("discrepant", [])):
+        d = np.where(c["discrepant"], c["offset_m"], 0.0)
+        applied["cm_offset_m"] = {"segment": c["segment"], "offset_m": d.tolist()}
+    if not applied:
+        return None, {}
+    new = copy.deepcopy(model)
+    for seg in new.segments:
+        seg.mass *= k
+        seg.inertia = seg.inertia * k
+    new.mass *= k
+    root = new.segment(new.root)
+    shift = d * new.mass / root.mass
+    root.markers = {name: v - shift for name, v in root.markers.items()}
+    for j in new.joints:
+        if j.parent == root.name:
+            j.in_parent = j.in_parent - shift
+        if j.child == root.name:
+            j.in_child = j.in_child - shift
+    return new, applied
