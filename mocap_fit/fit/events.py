@@ -37,10 +37,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
-from scipy.signal import find_peaks
 
 from mocap_fit.fit.reference import support_levels
+from mocap_fit.fit.signal1d import find_peaks, moving_mean
 from mocap_fit.runs import intervals
 from mocap_fit.trial import Event, Trial
 
@@ -131,7 +130,7 @@ def progression(pelvis: np.ndarray, rate: float) -> tuple[np.ndarray, float]:
         xy[:, c] = np.interp(t, t[ok], xy[ok, c])
     v = np.gradient(xy, axis=0) * rate
     win = max(3, int(round(SMOOTH_S * rate)) | 1)
-    vs = uniform_filter1d(v, win, axis=0, mode="nearest")
+    vs = moving_mean(v, win)
     norm = np.linalg.norm(vs, axis=1, keepdims=True)
     mean_dir = vs.sum(axis=0)
     mean_dir = mean_dir / np.linalg.norm(mean_dir) if np.linalg.norm(mean_dir) > 0 else \
@@ -191,7 +190,7 @@ def marker_events(gm: GaitMarkers, rate: float, warns: list[str] | None = None,
         if ok.sum() > 3:
             filled = np.interp(np.arange(len(rel)), np.flatnonzero(ok), rel[ok])
             filled[~ok] = np.nanmax(rel)  # a gap is no minimum
-            peaks, _ = find_peaks(-filled, distance=min_gap, prominence=FOOT_OFF_PROMINENCE_M)
+            peaks = find_peaks(-filled, distance=min_gap, prominence=FOOT_OFF_PROMINENCE_M)
             for k in peaks:
                 if 0 < k < len(rel) - 1 and ok[k - 1:k + 2].all():
                     a, b, c = rel[k - 1:k + 2]
@@ -231,7 +230,7 @@ def plate_events(trial: Trial, gm: GaitMarkers, kind: np.ndarray,
         m = min(len(fz), int(round((n - 1) * ratio)) + 1)
         # averaged over one frame period (centred): analog noise (pycgm's plates swing by ±25 N
         # from sample to sample) does not cross the thresholds, the timing stays sub-frame
-        fz = uniform_filter1d(fz, max(1, int(round(ratio))), mode="nearest")[:m]
+        fz = moving_mean(fz, max(1, int(round(ratio))))[:m]
         loaded = _hysteresis(fz, on_n, off_n)
         # a dip shorter than MIN_RUN_S is no foot off, a touch shorter than it no contact (a
         # plate's noise crosses the thresholds at the edges of a contact)

@@ -215,16 +215,17 @@ def continued_reference(prob: Problem, mref: MomentumReference, R, r, w0, v0, ra
 
 def _moment_integral_analog(ref: Reference, rc: np.ndarray, rate: float) -> np.ndarray | None:
     """∫ M_ext dt at the analog rate (trapezoid) from the same wrench as the CM reference,
-    sampled at the frames, or None without it; r_c between frames by a cubic spline."""
-    from scipy.interpolate import CubicSpline
-
+    sampled at the frames, or None without it; r_c between frames linearly interpolated (its
+    error, a Δt² / 8 ≈ 0.1 mm for a walk's 10 m/s² at 100 Hz, is 0.07 N m under a body's weight;
+    a cubic spline took scipy.interpolate's 0.4 s import, issue 30)."""
     if ref.wrench is None:
         return None
     ratio, f, mo = ref.wrench
     n = rc.shape[0]
     m = f.shape[0]
     ta = np.arange(m) / (rate * ratio)
-    rca = CubicSpline(np.arange(n) / rate, rc, axis=0)(ta)
+    tf = np.arange(n) / rate
+    rca = np.stack([np.interp(ta, tf, rc[:, k]) for k in range(3)], axis=1)
     return cumtrapz(mo - np.cross(rca, f), 1.0 / (rate * ratio))[::ratio][:n]
 
 
