@@ -35,8 +35,8 @@ def walks():
 
 # measured by `make tables` (the README's real-trial table): largest frame-to-frame rotation (°),
 # largest |ω| (rad/s) and marker RMS after the fit (mm); the regression bounds sit 25 % above
-MEASURED = {"pycgm": {"step": 9.6, "w": 17.3, "rms": 21.1},
-            "btk": {"step": 4.7, "w": 8.1, "rms": 10.3}}
+MEASURED = {"pycgm": {"step": 8.9, "w": 18.4, "rms": 21.1},
+            "btk": {"step": 4.7, "w": 8.2, "rms": 10.4}}  # the trajectory fit (issue 26)
 MARGIN = 1.25
 
 
