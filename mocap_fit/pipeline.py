@@ -463,21 +463,6 @@ def rule_joint_centres(trial: Trial, model: BodyModel, cfg, subject: dict | None
         return joint_centres(trial, cfg, [j.name for j in model.joints], sub, model.sex)
 
 
-def conserved_pairs(ref, valid_p: np.ndarray) -> np.ndarray:
-    """The frames t where the fitted trajectory conserves its angular momentum from t to t + 1:
-    both in one flight phase of a referenced interval (the smoother's term,
-    :func:`mocap_fit.fit.momentum_term.flight_pairs`)."""
-    from mocap_fit.fit.momentum_term import flight_pairs
-
-    n_f = len(ref.valid)
-    flight = np.zeros(n_f, dtype=bool)
-    phase = np.full(n_f, -1)
-    for k, p in enumerate(ref.phases):
-        phase[p.start:p.stop] = k
-        flight[p.start:p.stop] = p.kind == "flight"
-    return flight_pairs(flight & ref.valid, phase, np.asarray(valid_p, dtype=bool))
-
-
 def before_state(prob: Problem, ind, rate: float) -> State:
     """The "before" state: the independent fit ``ind``, differentiated as the fit is. A segment
     with one valid marker (a Plug-in Gait hand) keeps its reference's orientation and its
@@ -658,12 +643,14 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     smoothing, orientation_sd = None, None
     if smooth != "none":
         say("smoothing", f"cut-off {smooth}")
+        from mocap_fit.fit.momentum_term import conserved_pairs
         from mocap_fit.fit.smooth import smooth_stage1
 
         t_smooth = _time.perf_counter()
         sm = smooth_stage1(prob, q1, np.where(on[:, None], target, np.nan) if on.any()
                            else None, on if on.any() else None, cutoff=smooth,
-                           h_pairs=conserved_pairs(ref, on), cm_held=ref.valid)
+                           h_pairs=conserved_pairs(ref.phases, ref.valid, on),
+                           cm_held=ref.valid)
         step_s["smoother"] = _time.perf_counter() - t_smooth
         q1, r1, R1 = sm.q, sm.r, quat_to_matrix(sm.q)
         det = determination(prob, R1, r1)

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import C3D_DIR, require_corpus
+from test_real_trials import TENNIS_SUBJECT
 
 from mocap_fit.fit.consistency import momentum_rate
 from mocap_fit.fit.kinematics import com, linear_momentum
@@ -22,10 +23,6 @@ from mocap_fit.pipeline import fit_trial
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_trials"
 G = 9.80665
-TENNIS_SUBJECT = {"LeftLegLength": 0.9, "RightLegLength": 0.9, "LeftKneeWidth": 0.1,
-                  "RightKneeWidth": 0.1, "LeftAnkleWidth": 0.07, "RightAnkleWidth": 0.07,
-                  "LeftElbowWidth": 0.07, "RightElbowWidth": 0.07, "LeftWristWidth": 0.05,
-                  "RightWristWidth": 0.05}
 TRIALS = {
     "pycgm": lambda: fit_trial(C3D_DIR / "pycgm/Movement_trial.c3d",
                                static=C3D_DIR / "pycgm/Static_trial.c3d", sex="male"),

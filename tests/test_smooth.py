@@ -12,6 +12,7 @@ from scipy.signal import butter, filtfilt, freqz
 from scipy.spatial.transform import Rotation
 
 from mocap_fit import jit
+from mocap_fit.fit.momentum_term import conserved_pairs
 from mocap_fit.fit.smooth import (
     gain,
     gcv_cutoff,
@@ -444,8 +445,6 @@ def test_smoother_kernels_equal_reference_with_and_without_the_cm_reference(mome
     passes run on the two kinds of frame separately (and the block factor on their blocks);
     with ``momentum`` also the angular momentum term of its flight, whose matrix the compiled
     block Cholesky (kernels.band4_factor) and LAPACK's banded one factor."""
-    from mocap_fit.fit.momentum_term import flight_pairs
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = fit_trial(SAMPLE / "jump.c3d", model=SAMPLE / "jump_model.json", smooth="none")
@@ -455,12 +454,7 @@ def test_smoother_kernels_equal_reference_with_and_without_the_cm_reference(mome
     ref = np.where(valid[:, None], res.ref_com, np.nan)
     pairs = None
     if momentum:
-        flight = np.zeros(len(valid), dtype=bool)
-        phase = np.zeros(len(valid), dtype=int)
-        for k, p in enumerate(res.phases):
-            flight[p.start:p.stop] = p.kind == "flight"
-            phase[p.start:p.stop] = k
-        pairs = flight_pairs(flight & valid, phase, valid)
+        pairs = conserved_pairs(res.phases, valid, valid)
         assert len(pairs) > 90  # the jump's flight, 0.53 s at 200 Hz
     a = smooth_stage1(res.problem, res.after.q, ref, valid, 8.0, backend="numba",
                       h_pairs=pairs)
@@ -652,18 +646,11 @@ def test_smoother_with_the_momentum_term_stops_within_its_tolerance(cutoff):
     the stop at 20 times the last step): within tol = 1e-7 rad of the minimum, here one
     converged to 1e-12 (measured 4.6e-10 and 2.6e-11 rad on the jump, 3.1e-10 and 5.1e-9 on the
     flight sample), and the tighter run takes more steps."""
-    from mocap_fit.fit.momentum_term import flight_pairs
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = fit_trial(SAMPLE / "jump.c3d", model=SAMPLE / "jump_model.json", smooth="none")
     valid = res.ref_valid
-    flight = np.zeros(len(valid), dtype=bool)
-    phase = np.zeros(len(valid), dtype=int)
-    for k, p in enumerate(res.phases):
-        flight[p.start:p.stop] = p.kind == "flight"
-        phase[p.start:p.stop] = k
-    pairs = flight_pairs(flight & valid, phase, valid)
+    pairs = conserved_pairs(res.phases, valid, valid)
     ref = np.where(valid[:, None], res.ref_com, np.nan)
     args = (res.problem, res.after.q, ref, valid, cutoff)
     a = smooth_stage1(*args, h_pairs=pairs)

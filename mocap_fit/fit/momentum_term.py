@@ -96,6 +96,21 @@ def flight_pairs(h_mask: np.ndarray, phase_id: np.ndarray, valid_p: np.ndarray) 
     return t[ok]
 
 
+def conserved_pairs(phases, ref_valid: np.ndarray, valid_p: np.ndarray) -> np.ndarray:
+    """:func:`flight_pairs` of a fit's phases (``Phase`` objects with start, stop, kind): the
+    frames t where the trajectory conserves its angular momentum from t to t + 1, both in one
+    flight phase where the reference applies (``ref_valid`` (F,)), the CM held from t − 1 to
+    t + 2 (``valid_p`` (F,))."""
+    n_f = len(ref_valid)
+    flight = np.zeros(n_f, dtype=bool)
+    phase = np.full(n_f, -1)
+    for k, p in enumerate(phases):
+        phase[p.start:p.stop] = k
+        flight[p.start:p.stop] = p.kind == "flight"
+    return flight_pairs(flight & np.asarray(ref_valid, dtype=bool), phase,
+                        np.asarray(valid_p, dtype=bool))
+
+
 def difference_terms(h: np.ndarray, jac: np.ndarray, pairs: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
     """e_p = H(t + 1) − H(t) (P, 3) for the pairs t (frame indices, H and jac indexed from

@@ -689,17 +689,25 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
 
     pairs = None if h_pairs is None or len(h_pairs) == 0 else np.asarray(h_pairs, dtype=int)
     wh = H_WEIGHT if h_weight is None else float(h_weight)
-    if pairs is not None:
-        lo_f, hi_f = int(pairs.min()) - 1, int(pairs.max()) + 3  # the frames the pairs touch
+    # the runs of consecutive pairs (a flight each, mostly), each evaluated on the frames it
+    # touches (t − 1 .. t + 2) only: a serve's five flights are 5 % of its frames
+    runs = [] if pairs is None else np.split(pairs, np.flatnonzero(np.diff(pairs) > 1) + 1)
 
     def momentum(q: np.ndarray, a: np.ndarray):
         """The angular momentum term at q with increments a: its cost, gradient (F, n) and
         Jacobians (P, 3, 4, n) (momentum_term.difference_terms); 0, 0, None without pairs."""
         if pairs is None:
             return 0.0, 0.0, None
-        sub = a[lo_f:hi_f - 1]
-        h, jac = momentum_and_jacobian(prob, q[lo_f:hi_f], sub, jl_inv(sub), a_tilde, rate)
-        e, gm = difference_terms(h, jac, pairs - lo_f)
+        es, gms = [], []
+        for run in runs:
+            lo_f, hi_f = int(run[0]) - 1, int(run[-1]) + 3
+            sub = a[lo_f:hi_f - 1]
+            h, jac = momentum_and_jacobian(prob, q[lo_f:hi_f], sub, jl_inv(sub), a_tilde,
+                                           rate)
+            e_run, gm_run = difference_terms(h, jac, run - lo_f)
+            es.append(e_run)
+            gms.append(gm_run)
+        e, gm = np.concatenate(es), np.concatenate(gms)
         if never.size:
             gm[..., fixed_cols] = 0.0
         grad = np.zeros((n_f, n))
