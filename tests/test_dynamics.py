@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import C3D_DIR, require_corpus
-from test_real_trials import TENNIS_SUBJECT
+from test_real_trials import tennis_fit
 
 from mocap_fit.fit.consistency import momentum_rate
 from mocap_fit.fit.kinematics import com, linear_momentum
@@ -64,12 +64,7 @@ def test_omega_integrates_to_the_orientation_change(name):
                    "16.6°; ω as the trapezoid's exact inverse alternates by 25 rad/s (measured "
                    "this session), so no smooth ω meets 1° at this rate")
 def test_tennis_serve_omega_integrates_to_the_orientation_change():
-    require_corpus()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        res = fit_trial(C3D_DIR / "kineticstoolkit/kinematics_tennis_serve.c3d", mass=75.0,
-                        height=1.8, sex="male", subject=TENNIS_SUBJECT)
-    assert res.summary()["dynamic_consistency"]["omega_integration_max_deg"] <= 1.0
+    assert tennis_fit().summary()["dynamic_consistency"]["omega_integration_max_deg"] <= 1.0
 
 
 @pytest.mark.parametrize("name", ["pycgm", "btk"])

@@ -3,6 +3,7 @@ local g on a synthetic flight."""
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import numpy as np
@@ -89,12 +90,18 @@ def test_btk_arms_posture_independent_lengths(walks):
         assert abs(a - b) < 0.01, (seg, a, b)
 
 
-def test_tennis_serve_flight_found_from_markers():
+@functools.cache
+def tennis_fit():
+    """The tennis serve fitted once (default options; guessed subject widths)."""
     require_corpus()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = fit_trial(C3D_DIR / "kineticstoolkit/kinematics_tennis_serve.c3d", mass=75.0,
-                        height=1.8, sex="male", subject=TENNIS_SUBJECT)
+        return fit_trial(C3D_DIR / "kineticstoolkit/kinematics_tennis_serve.c3d", mass=75.0,
+                         height=1.8, sex="male", subject=TENNIS_SUBJECT)
+
+
+def test_tennis_serve_flight_found_from_markers():
+    res = tennis_fit()
     t = res.time
     fl = [(t[p.start], t[p.stop - 1]) for p in res.phases if p.kind == "flight"]
     assert len(fl) == 5  # five serves
@@ -167,8 +174,7 @@ def test_smoother_converges_on_real_trials(name):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if name == "tennis":
-            res = fit_trial(C3D_DIR / "kineticstoolkit/kinematics_tennis_serve.c3d", mass=75.0,
-                            height=1.8, sex="male", subject=TENNIS_SUBJECT, smooth="auto")
+            res = tennis_fit()  # smooth="auto", the default
         else:
             trial, static = WALKS[name]
             res = fit_trial(C3D_DIR / trial, static=C3D_DIR / static, sex="male",
