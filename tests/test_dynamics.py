@@ -105,3 +105,12 @@ def test_dl_dt_follows_the_plates_and_gravity(name):
     assert inside.sum() > 20
     gravity = np.array([0.0, 0.0, -mass * G])
     assert np.linalg.norm(d_fit[inside] - gravity, axis=1).max() < 0.01 * mass * G
+
+
+@pytest.mark.parametrize("name", ["pycgm", "btk"])
+def test_what_consistency_costs_on_the_walks(name):
+    """The consistent fit's marker RMS is at most 1 mm above the unconstrained jointed fit's
+    (measured: btk 10.44 against 9.60 mm, pycgm 21.13 against 20.72 mm)."""
+    cost = _fit(name).summary()["consistency_cost"]
+    extra = cost["marker_rms_m"] - cost["marker_rms_unconstrained_m"]
+    assert 0.0 <= extra <= 0.001, cost
