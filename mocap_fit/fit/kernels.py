@@ -1807,63 +1807,51 @@ def band4_factor(blk):
     blocks of X_t, so that A = UᵀU with U_tt = L_tᵀ, U_t,t+k = X_t's k-th block. Returns False
     (blk spent) if A is not positive definite."""
     n_f, n = blk.shape[0], blk.shape[2]
-    m = 3 * n
-    w = np.zeros((4 * n, 4 * n))
-    x = np.empty((n, m))
+    wb = np.zeros((4, 4, n, n))  # the window's blocks, each contiguous
+    x = np.zeros((3, n, n))
     lo = np.empty((n, n))
     inv = np.empty((n, n))
     s = np.empty((n, n))
     for a in range(3):  # frames 0 .. 2 of the first window; frame 3 enters in the loop
         for b in range(a, 3):
             if b < n_f:
-                w[a * n:(a + 1) * n, b * n:(b + 1) * n] = blk[a, b - a]
+                wb[a, b] = blk[a, b - a]
                 if b > a:
-                    w[b * n:(b + 1) * n, a * n:(a + 1) * n] = blk[a, b - a].T
+                    wb[b, a] = blk[a, b - a].T
     for t in range(n_f):
         if t + 3 < n_f:  # frame t + 3 enters: its blocks with t .. t + 3, not yet updated
             for a in range(4):
-                w[a * n:(a + 1) * n, 3 * n:4 * n] = blk[t + a, 3 - a]
+                wb[a, 3] = blk[t + a, 3 - a]
                 if a < 3:
-                    w[3 * n:4 * n, a * n:(a + 1) * n] = blk[t + a, 3 - a].T
-        s[:] = w[:n, :n]
+                    wb[3, a] = blk[t + a, 3 - a].T
+        s[:] = wb[0, 0]
         if not _chol_inverse(s, lo, inv):
             return False
-        # x = L⁻¹ W_0,1:4 and W_1:4,1:4 −= xᵀx in plain loops: BLAS would split these products
-        # over its threads, and the result would depend on their number
-        # (only as wide as frame t's coupling reaches: outside the momentum term's frames the
-        # blocks three frames on are zero, and the products shrink by half)
-        me = 0
+        # only as far as frame t's coupling reaches (outside the momentum term's frames the
+        # block three frames on is zero); products of n x n blocks, which BLAS does not split
+        # over its threads at this size (as in penta_factor), so that the result does not
+        # depend on their number
+        nb = 0
         for kb in range(3, 0, -1):
-            for i in range(n):
-                for j in range(kb * n, (kb + 1) * n):
-                    if w[i, j] != 0.0:
-                        me = kb * n
-                        break
-                if me:
-                    break
-            if me:
+            if np.any(wb[0, kb] != 0.0):
+                nb = kb
                 break
-        x[:] = 0.0
-        for i in range(n):
-            for k in range(i + 1):
-                c = inv[i, k]
-                for j in range(me):
-                    x[i, j] += c * w[k, n + j]
-        for k in range(n):
-            for i in range(me):
-                c = x[k, i]
-                for j in range(i, me):
-                    w[n + i, n + j] -= c * x[k, j]
-        for i in range(me):
-            for j in range(i):
-                w[n + i, n + j] = w[n + j, n + i]
+        for k in range(nb):
+            x[k] = np.dot(inv, wb[0, k + 1])
+        for k in range(nb, 3):
+            x[k] = 0.0
+        for k in range(nb):
+            for l in range(k, nb):
+                wb[k + 1, l + 1] -= np.dot(x[k].T, x[l])
+                if l > k:
+                    wb[l + 1, k + 1] = wb[k + 1, l + 1].T
         blk[t, 0] = inv
         for k in range(3):
-            blk[t, k + 1] = x[:, k * n:(k + 1) * n]
+            blk[t, k + 1] = x[k]
         # the window moves one frame on
-        w[:3 * n, :3 * n] = w[n:, n:].copy()
-        w[3 * n:, :] = 0.0
-        w[:, 3 * n:] = 0.0
+        wb[:3, :3] = wb[1:, 1:].copy()
+        wb[3, :] = 0.0
+        wb[:, 3] = 0.0
     return True
 
 
