@@ -20,6 +20,7 @@ from pathlib import Path
 
 from mocap_fit.errors import InputError, MocapFitError
 
+DYNAMICS_FIELDS = ["omega_integration_max_deg", "dL_dt_max_body_weights"]
 SUMMARY_FIELDS = ["joint_gap_max_m", "joint_gap_rms_m", "joint_gap_velocity_max_m_s", "P_max_m",
                   "L_max_kg_m_s", "H_max_kg_m2_s", "marker_rms_m"]
 TRIAL_SUFFIXES = (".c3d", ".trc", ".csv")
@@ -106,6 +107,8 @@ def _run_job(job: Job) -> dict:
         for block in ("before", "after"):
             for k in SUMMARY_FIELDS:
                 row[f"{block}_{k}"] = s[block][k]
+        for k in DYNAMICS_FIELDS:  # ω against the orientations, the largest |dL/dt|
+            row[k] = s["dynamic_consistency"][k]
     except MocapFitError as exc:
         row.update(status="error", error=str(exc))
     except Exception as exc:  # a bug or a file we could not foresee: record it, go on
@@ -166,7 +169,7 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
     rows.sort(key=lambda r: r["trial"])  # sorted by trial, always
     summary_path = (out_path or Path.cwd()) / "batch_summary.csv"
     cols = ["trial", "status", "error", "frames", "runtime_s", "warnings", "out", "note"] + [
-        f"{b}_{k}" for b in ("before", "after") for k in SUMMARY_FIELDS]
+        f"{b}_{k}" for b in ("before", "after") for k in SUMMARY_FIELDS] + DYNAMICS_FIELDS
     frame = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
     for c in ("frames", "warnings"):
         frame[c] = frame[c].astype("Int64")

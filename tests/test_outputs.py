@@ -140,6 +140,7 @@ def test_warnings_go_through_logging(caplog):
 def test_batch_log_has_no_progress_frames(tmp_path):
     """A redirected batch log gets no tqdm carriage returns; both trials fit (exit code 0)."""
     import csv
+    import json
     import shutil
 
     for name in ("a.c3d", "b.c3d"):
@@ -156,6 +157,13 @@ def test_batch_log_has_no_progress_frames(tmp_path):
         ("a.c3d", "ok", "101"), ("b.c3d", "ok", "101")]
     # planar3's fit closes its joints (measured 4.4e-16 m after, 4.0e-2 m before)
     assert all(float(r["after_joint_gap_max_m"]) < 1e-12 for r in rows)
+    # and the dynamics' two figures, as in each trial's summary.json
+    for r in rows:
+        dc = json.loads((Path(r["out"]) / "summary.json").read_text())["dynamic_consistency"]
+        assert float(r["omega_integration_max_deg"]) == pytest.approx(
+            dc["omega_integration_max_deg"], rel=1e-12)
+        assert float(r["dL_dt_max_body_weights"]) == pytest.approx(
+            dc["dL_dt_max_body_weights"], rel=1e-12)
     assert "\r" not in proc.stderr
 
 
