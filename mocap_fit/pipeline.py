@@ -403,7 +403,8 @@ def blended_cm_target(ref_com: np.ndarray, valid: np.ndarray, free_com: np.ndarr
 
     n = len(valid)
     idx = np.arange(n)
-    good = np.flatnonzero(valid & np.isfinite(free_com).all(axis=1))
+    use = valid & np.isfinite(free_com).all(axis=1)
+    good = np.flatnonzero(use)
     if good.size == 0:
         return ref_com, valid
     bias = ref_com[good] - free_com[good]
@@ -412,8 +413,6 @@ def blended_cm_target(ref_com: np.ndarray, valid: np.ndarray, free_com: np.ndarr
     span = BLEND_S * rate
     w = np.where(dist < span, 0.5 * (1.0 + np.cos(np.pi * dist / span)), 0.0)
     on = (w > 0) & np.isfinite(free_com).all(axis=1)
-    use = np.zeros(n, dtype=bool)
-    use[good] = True
     corr = np.where(use[:, None], ref_com - free_com, 0.0)
     b = join_edges(w[:, None] * b, corr, use, rate)
     target = np.where(valid[:, None], ref_com, free_com + b)

@@ -17,13 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mocap_fit.fit.exact1 import rotvec_quat
 from mocap_fit.geometry.quaternion import quat_conj, quat_mul
-
-
-def _rotvec_quat(d: np.ndarray) -> np.ndarray:
-    th = np.linalg.norm(d, axis=-1, keepdims=True)
-    k = np.where(th > 1e-12, np.sin(0.5 * th) / np.where(th > 1e-12, th, 1.0), 0.5)
-    return np.concatenate([d * k, np.cos(0.5 * th)], axis=-1)
 
 
 def integration_error(q: np.ndarray, w: np.ndarray, rate: float, window_s: float = 0.1
@@ -43,7 +38,7 @@ def integration_error(q: np.ndarray, w: np.ndarray, rate: float, window_s: float
     if n_f <= n:
         return np.full((0,) + q.shape[1:2], np.nan)
     dt = 1.0 / rate
-    inc = _rotvec_quat(0.5 * (w[1:] + w[:-1]) * dt)  # (F − 1, S, 4)
+    inc = rotvec_quat(0.5 * (w[1:] + w[:-1]) * dt)  # (F − 1, S, 4)
     m = n_f - n
     acc = np.zeros((m,) + q.shape[1:])
     acc[..., 3] = 1.0

@@ -1801,9 +1801,10 @@ def band4_factor(blk):
     Cholesky of the same matrix (scipy's cholesky_banded, whose blocked algorithm gives results
     that depend on the number of BLAS threads; this one does not).
 
-    Right-looking over frames, with the Schur complement of frames t .. t + 3 in a dense window
-    W (4n x 4n): L_t = chol(W_00), X_t = L_t⁻¹ W_0,1:4, W_1:4,1:4 −= X_tᵀ X_t, then the window
-    moves one frame on. blk[t, 0] becomes L_t⁻¹ (lower triangular) and blk[t, 1:4] the n x n
+    Right-looking over frames, with the Schur complement of frames t .. t + 3 in a window W of
+    4 x 4 blocks: L_t = chol(W_00), X_t = L_t⁻¹ W_0,1:4, W_1:4,1:4 −= X_tᵀ X_t (only as far as
+    frame t's coupling reaches), then the window moves one frame on. blk[t, 0] becomes L_t⁻¹
+    (lower triangular) and blk[t, 1:4] the n x n
     blocks of X_t, so that A = UᵀU with U_tt = L_tᵀ, U_t,t+k = X_t's k-th block. Returns False
     (blk spent) if A is not positive definite."""
     n_f, n = blk.shape[0], blk.shape[2]

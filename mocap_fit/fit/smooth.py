@@ -749,7 +749,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # accelerated, below) until the steps taken shrink by less than a tenth, three times as many
     # are allowed by default, and the distance left is taken as the step over 1 − 0.95 (on the
     # samples the result was within 5e-9 rad of one converged to 1e-12: tests/test_smooth.py)
-    stall, tail_max = (0.5, 0.5) if pairs is None else (0.9, 0.95)
+    stall = 0.5 if pairs is None else 0.9
     if max_iter is None:
         max_iter = MAX_ITER if pairs is None else 3 * MAX_ITER
     # with the momentum term the chord steps are Anderson-accelerated (type II, the last
@@ -816,18 +816,17 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             disp = disp + step.ravel()
         cost_m, g_m, r = cm_new, gm_new, r_new
         hm = None  # the marker blocks of the new point are assembled only if it is factored
-        size = np.abs(delta).max()
-        if pairs is not None:  # accelerated: the steps taken shrink, not the chord steps
-            size = np.abs(step).max()
+        # accelerated: the steps taken shrink, not the chord steps
+        size = np.abs(delta if pairs is None else step).max()
         shrink = size / last_size if np.isfinite(last_size) else 0.0
         # the distance left to the minimum: after two chord steps with one factor, which shrink
         # linearly by ρ (the shrink; the larger of the last two where there are two), ρ / (1 − ρ)
         # of the step; else the step itself
         chord = not fresh and not last_fresh
         rho = max(shrink, last_shrink) if chord and last_chord else shrink
-        left = size * rho / (1.0 - rho) if chord and rho < tail_max else size
-        if pairs is not None:  # accelerated: the step over 1 − ρ for ρ up to tail_max
-            left = size / (1.0 - tail_max)
+        left = size * rho / (1.0 - rho) if chord and rho < 0.5 else size
+        if pairs is not None:  # accelerated: the step over 1 − ρ for ρ up to 0.95
+            left = size / (1.0 - 0.95)
         if left <= tol:
             converged = True
             break
