@@ -21,6 +21,8 @@ from pathlib import Path
 from mocap_fit.errors import InputError, MocapFitError
 
 DYNAMICS_FIELDS = ["omega_integration_max_deg", "dL_dt_max_body_weights"]
+#: the marker samples dropped and swapped back before the fit (summary.json marker_cleaning)
+CLEANING_FIELDS = ["markers_dropped", "markers_swapped"]
 SUMMARY_FIELDS = ["joint_gap_max_m", "joint_gap_rms_m", "joint_gap_velocity_max_m_s", "P_max_m",
                   "L_max_kg_m_s", "H_max_kg_m2_s", "marker_rms_m"]
 TRIAL_SUFFIXES = (".c3d", ".trc", ".csv")
@@ -109,6 +111,9 @@ def _run_job(job: Job) -> dict:
                 row[f"{block}_{k}"] = s[block][k]
         for k in DYNAMICS_FIELDS:  # ω against the orientations, the largest |dL/dt|
             row[k] = s["dynamic_consistency"][k]
+        mc = s["marker_cleaning"]  # the marker samples dropped before the fit
+        for k, key in zip(CLEANING_FIELDS, ("dropped_samples", "swapped_samples"), strict=True):
+            row[k] = mc.get(key, 0)
     except MocapFitError as exc:
         row.update(status="error", error=str(exc))
     except Exception as exc:  # a bug or a file we could not foresee: record it, go on
@@ -169,9 +174,10 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
     rows.sort(key=lambda r: r["trial"])  # sorted by trial, always
     summary_path = (out_path or Path.cwd()) / "batch_summary.csv"
     cols = ["trial", "status", "error", "frames", "runtime_s", "warnings", "out", "note"] + [
-        f"{b}_{k}" for b in ("before", "after") for k in SUMMARY_FIELDS] + DYNAMICS_FIELDS
+        f"{b}_{k}" for b in ("before", "after") for k in SUMMARY_FIELDS] + DYNAMICS_FIELDS \
+        + CLEANING_FIELDS
     frame = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
-    for c in ("frames", "warnings"):
+    for c in ("frames", "warnings", *CLEANING_FIELDS):
         frame[c] = frame[c].astype("Int64")
     atomic_write_text(summary_path, frame.to_csv(index=False))
     return rows

@@ -180,6 +180,13 @@ correct_option = click.option(
     help="With force plates, where the reference's estimates find the model off beyond their "
          "uncertainty, correct it and fit again: mass (the body mass the plates imply, where "
          "they determine it well), all (also the model's CM offset), none (report only).")
+outliers_option = click.option(
+    "--outliers", type=click.Choice(["report", "drop", "none"]), default="report",
+    show_default=True,
+    help="Before the fit, find the marker samples that break their segment's rigid distances "
+         "or jump as no body moves, and swap exchanged labels back (thresholds: the "
+         "configuration's [outliers] table): report keeps the outliers, drop drops them (the "
+         "fit treats them as missing), none seeks nothing. marker_events.csv lists them.")
 smooth_option = click.option(
     "--smooth", default=None, metavar="none|auto|F",
     help="Exact method only: fit the whole trajectory at once with a roughness penalty "
@@ -279,6 +286,32 @@ def default_out_dir(trial: str):
     return p.with_name(f"{p.stem}.mocapfit")
 
 
+def markers_sentence(mc: dict) -> str:
+    """The CLI's line on summary.json ``marker_cleaning``: samples dropped (the most-dropped
+    markers), swaps undone and gap samples the fit filled."""
+    per = mc.get("per_marker", {})
+    drop = sorted(((m, c["outlier"]) for m, c in per.items() if c.get("outlier")),
+                  key=lambda kv: -kv[1])
+    parts = []
+    if not mc.get("enabled"):
+        parts.append("outliers not sought (--outliers none)")
+    elif drop:
+        top = ", ".join(f"{m} {n}" for m, n in drop[:6]) + (", ..." if len(drop) > 6 else "")
+        parts.append(f"{mc['dropped_samples']} samples dropped as outliers ({top})"
+                     if mc.get("mode") == "drop" else
+                     f"{mc['outlier_samples']} outlier samples found and kept ({top}; "
+                     "--outliers drop drops them)")
+    else:
+        parts.append("no outlier found")
+    n_sw = mc.get("swapped_samples", 0)
+    if n_sw:
+        parts.append(f"{n_sw} samples swapped back")
+    gaps = sum(c.get("gap_filled", 0) for c in per.values())
+    if gaps:
+        parts.append(f"{gaps} gap samples filled by the fit")
+    return ", ".join(parts) + (" (marker_events.csv)" if drop or n_sw or gaps else "")
+
+
 def format_summary(s: dict, out) -> str:
     def f(v, unit):
         return "n/a" if v is None else f"{v:.3g} {unit}"
@@ -308,6 +341,9 @@ def format_summary(s: dict, out) -> str:
                      f"({dc['omega_integration_segment']}); max |dL/dt| "
                      f"{dc['dL_dt_max_body_weights']:.2f} body weights at "
                      f"{dc['dL_dt_at_s']:.2f} s")
+    mc = s.get("marker_cleaning") or {}
+    if mc:
+        lines.append("  markers: " + markers_sentence(mc))
     fl = [p for p in s.get("phases", []) if p["kind"] == "flight"]
     lines.append("  flight: " + (", ".join(f"{p['start_s']:.3f}-{p['end_s']:.3f} s" for p in fl)
                                  if fl else "none"))
@@ -361,6 +397,7 @@ def format_summary(s: dict, out) -> str:
 @smooth_option
 @grf_filter_option
 @correct_option
+@outliers_option
 @click.option("--out", "out_dir", type=click.Path(), help="Output folder "
               "(default: <trial stem>.mocapfit beside the trial).")
 @click.option("--force", is_flag=True, help="Replace an existing output folder.")
@@ -374,8 +411,8 @@ def format_summary(s: dict, out) -> str:
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def fit(trial, config, model_path, static, mass, height, sex, subject, functional, method,
-        flight, phases, gravity, metric, smooth, grf_filter, correct, out_dir, force, no_rrd,
-        no_plots, table_format, trc_up, view, strict, quiet, debug):
+        flight, phases, gravity, metric, smooth, grf_filter, correct, outliers, out_dir, force,
+        no_rrd, no_plots, table_format, trc_up, view, strict, quiet, debug):
     """Fit TRIAL (C3D, CSV or TRC) and write tables, plots and a Rerun recording."""
     from pathlib import Path
 
@@ -401,7 +438,7 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
                             method=method, flight=parse_flight(flight), phases=phases,
                             metric=metric, gravity=gravity, progress=progress,
                             functional=functional, smooth=smooth, grf_filter=grf_filter,
-                            correct=correct)
+                            correct=correct, outliers=outliers)
         progress("writing", str(out))
         res.save(out, rrd=not no_rrd, plots=not no_plots, force=force, fmt=table_format,
                  trc_up=trc_up)
@@ -446,6 +483,7 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
 @smooth_option
 @grf_filter_option
 @correct_option
+@outliers_option
 @click.option("--out", "out_dir", type=click.Path(), help="Folder for the outputs and "
               "batch_summary.csv (default: each trial's folder; the summary in the current one).")
 @click.option("--force", is_flag=True, help="Refit trials that are up to date.")
@@ -461,8 +499,8 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
 @click.option("--debug", is_flag=True, help="Show tracebacks.")
 @_guard
 def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, functional,
-          method, flight, phases, gravity, metric, smooth, grf_filter, correct, out_dir, force,
-          scheduler, no_rrd, no_plots, table_format, trc_up, view, strict, quiet, debug):
+          method, flight, phases, gravity, metric, smooth, grf_filter, correct, outliers, out_dir,
+          force, scheduler, no_rrd, no_plots, table_format, trc_up, view, strict, quiet, debug):
     """Fit every trial in INPUTS (files, folders or globs); one bad trial never stops the rest.
 
     Exit code 1 when any trial failed."""
@@ -475,7 +513,7 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
                "subject": parse_subject(subject), "functional": functional, "method": method,
                "flight": parse_flight(flight) or None, "phases": phases, "gravity": gravity,
                "metric": metric, "smooth": check_smooth(smooth, method),
-               "grf_filter": grf_filter, "correct": correct,
+               "grf_filter": grf_filter, "correct": correct, "outliers": outliers,
                "rrd": not no_rrd, "plots": not no_plots, "fmt": table_format,
                "trc_up": trc_up}
     rows = run_batch(list(inputs), out=out_dir, jobs=jobs, static=static, model=model_path,

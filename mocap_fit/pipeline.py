@@ -95,6 +95,10 @@ class FitResult:
     grf_filter: str = "matched"  # the kinetics' GRF filter (mocap_fit.kinetics)
     free_fit: tuple | None = None  # (q, r) of the jointed fit without the CM reference (exact)
     events: list = field(default_factory=list)  # detected Events (mocap_fit.fit.events)
+    # the marker samples dropped and swapped before the fit (mocap_fit.fit.outliers), and the
+    # file's markers (F, M, 3) before that; ``trial`` holds the markers the fit used
+    cleaning: object = None
+    raw_markers: np.ndarray | None = None
     gait_markers: object = None  # the markers the events came from (GaitMarkers)
     _cache: dict = field(default_factory=dict, repr=False, compare=False)  # derived arrays
 
@@ -183,6 +187,36 @@ class FitResult:
             self._cache["fitted_markers"] = (labels, np.stack(cols, axis=1))
         return self._cache["fitted_markers"]
 
+    def marker_events(self) -> list:
+        """The marker events (:class:`mocap_fit.fit.outliers.MarkerEvent`) in time order: the
+        samples dropped and the swaps undone before the fit, and the model markers' gaps in the
+        file that the fitted markers fill (gap_filled)."""
+        from mocap_fit.fit.outliers import gap_events
+
+        if "marker_events" not in self._cache:
+            labels, pos = self.fitted_markers()
+            raw = self.trial.markers if self.raw_markers is None else self.raw_markers
+            index = self.trial.index()
+            cols = np.array([index.get(lab, -1) for lab in labels], dtype=int)
+            file = np.full(pos.shape, np.nan)
+            file[:, cols >= 0] = raw[:, cols[cols >= 0]]
+            ev = list(self.cleaning.events) if self.cleaning is not None else []
+            ev += gap_events(file, pos, labels)
+            self._cache["marker_events"] = sorted(ev, key=lambda e: (e.start, e.marker, e.kind))
+        return self._cache["marker_events"]
+
+    def cleaning_summary(self) -> dict:
+        """summary.json ``marker_cleaning``: the options, the samples dropped and swapped, and
+        per marker the samples of each kind (gap_filled included); ``enabled`` false with
+        ``outliers="none"``."""
+        per: dict = {}
+        for e in self.marker_events():
+            per.setdefault(e.marker, {}).setdefault(e.kind, 0)
+            per[e.marker][e.kind] += e.n
+        if self.cleaning is None:
+            return {"enabled": False, "per_marker": per}
+        return {"enabled": True, **self.cleaning.summary(), "per_marker": per}
+
     def summary(self) -> dict:
         """The content of summary.json."""
         def block(state: State) -> dict:
@@ -225,6 +259,7 @@ class FitResult:
             "dynamic_consistency": self.dynamic_consistency(),
             "reference_estimates": {**self.reference_estimates()[0],
                                     **(self.corrections or {})},
+            "marker_cleaning": self.cleaning_summary(),
             "smoothing": self.smoothing,
             "iterations": self.iterations, "runtime_s": self.runtime_s, "step_s": self.step_s,
             "frames_per_s": self.trial.n_frames / self.runtime_s if self.runtime_s else None,
@@ -434,6 +469,32 @@ def model_config(config, model: BodyModel, warns: list[str]):
         return None
 
 
+#: --outliers: drop the outliers found, report them only, or seek none
+OUTLIER_MODES = ("report", "drop", "none")
+
+
+def clean_trial(trial: Trial, model: BodyModel, cfg, outliers: str):
+    """The trial with its swaps undone and, with ``outliers="drop"``, its marker outliers
+    dropped (:func:`mocap_fit.fit.outliers.clean_markers`, thresholds from the configuration's
+    ``[outliers]`` table), and the Cleaning; the trial itself and None with ``outliers="none"``.
+    """
+    from dataclasses import replace
+
+    from mocap_fit.fit.outliers import OutlierOptions, clean_markers
+
+    table = cfg.outliers if cfg is not None else {}
+    where = f"{cfg.path or cfg.name} [outliers]" if cfg is not None else "[outliers]"
+    opt = OutlierOptions.from_mapping(table, where)
+    if outliers == "none" or not opt.enabled:
+        return trial, None
+    cleaning = clean_markers(trial.markers, trial.labels,
+                             [list(s.markers) for s in model.segments], trial.index(),
+                             trial.rate, opt, drop=outliers == "drop")
+    if not cleaning.events:
+        return trial, cleaning
+    return replace(trial, markers=cleaning.markers), cleaning
+
+
 def _gravity(gravity, cfg) -> float:
     """--gravity, else the configuration's ``gravity``, else 9.80665 m/s²."""
     if gravity is None:
@@ -480,7 +541,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
               phases: str = "auto", metric: str = "identity", gravity: float | None = None,
               schedule: Schedule | None = None, velocity_schedule: VelocitySchedule | None = None,
               progress=None, functional=None, smooth=None, grf_filter: str = "matched",
-              correct: str = "mass", _log: bool = True) -> FitResult:
+              correct: str = "mass", outliers: str = "report", _log: bool = True) -> FitResult:
     """Fit a trial: the independent fit, stage 1 and stage 2.
 
     Parameters
@@ -509,6 +570,12 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         "mass" (the default) the body mass the plates imply, where they determine it well;
         "all" also the model's CM offset; "none" report them only. summary.json
         ``reference_estimates`` gives the first pass's estimates and what was applied
+    outliers : before the fit, find the marker samples that break their segment's rigid
+        distances or jump as no body moves, and swap exchanged labels back
+        (:mod:`mocap_fit.fit.outliers`; thresholds from the configuration's ``[outliers]``
+        table): "report" (the default) keeps the outliers, "drop" drops them (the fit treats
+        them as missing), "none" seeks nothing. ``marker_events.csv`` and summary.json
+        ``marker_cleaning`` say what was found and done
 
     Examples
     --------
@@ -526,6 +593,9 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                                       f"{correct!r}")
     smooth = check_smooth(smooth, method)
     check_grf_filter(grf_filter)
+    if outliers not in OUTLIER_MODES:
+        raise InputError("--outliers", f"must be one of {', '.join(OUTLIER_MODES)}, not "
+                                       f"{outliers!r}")
     if method not in METHODS:
         raise InputError("--method", f"must be one of {', '.join(METHODS)}, not {method!r}")
     if phases not in ("auto", "none"):
@@ -556,6 +626,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     mdl = _resolve_model(tr, model, static, config, mass, height, sex, subject, functional)
     warns = list(tr.warnings)
     cfg = model_config(config, mdl, warns)
+    raw_trial = tr
+    tr, cleaning = clean_trial(tr, mdl, cfg, outliers)
     jmeas = rule_joint_centres(tr, mdl, cfg, subject)
     prob = build_problem(mdl, tr, joint_meas=jmeas)
     calibration_warns = [n for n in mdl.notes if n.startswith(WARNING_NOTES)]
@@ -693,7 +765,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                     orientation_sd=orientation_sd, step_s=step_s, grf_filter=grf_filter,
                     free_fit=None if method == "paper" else
                     ((pre.q, pre.r) if pre is not None else (s1.q, s1.r)),
-                    events=events, gait_markers=gm)
+                    events=events, gait_markers=gm, cleaning=cleaning,
+                    raw_markers=raw_trial.markers)
     res.kinetics()  # bad plate data is bad input: found here, before any output is written
     first, notes = res.reference_estimates()
     res.warnings.extend(notes)
@@ -708,7 +781,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                               flight=flight, phases=phases, metric=metric, gravity=gravity,
                               schedule=schedule, velocity_schedule=velocity_schedule,
                               progress=progress, smooth=smooth, grf_filter=grf_filter,
-                              correct="none", _log=False)
+                              correct="none", outliers="none", _log=False)
+            again.cleaning, again.raw_markers = cleaning, raw_trial.markers
             parts = []
             if "mass_kg" in applied:
                 parts.append(f"the body mass set to the plates' {applied['mass_kg']['to']:.1f} "

@@ -52,7 +52,7 @@ def test_both_formats_load_back_bitwise(jump):
     a, b = loaded["csv"].tables, loaded["parquet"].tables
     assert set(a) == set(b) == {"kinematics", "joints", "momentum", "determination",
                                 "markers_fit", "angles", "segment_angles", "joint_loads",
-                                "residuals", "events"}
+                                "residuals", "events", "marker_events"}
     for name in a:
         assert list(a[name].columns) == list(b[name].columns), name
         for col in a[name].columns:

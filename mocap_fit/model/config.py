@@ -95,6 +95,8 @@ class Config:
     root: str = "trunk"
     ident: str | None = None  # how to load it again: a shipped name, or the file's path
     gravity: float | None = None  # local g, m/s² (top-level ``gravity``), else the default
+    # the marker-outlier thresholds (``[outliers]``; checked by mocap_fit.fit.outliers)
+    outliers: dict = field(default_factory=dict)
 
 
 #: rule -> its required keys (a missing one is an error naming the rule's place and the key)
@@ -234,7 +236,8 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
                           for k, v in data.get("points", {}).items()},
                   joints=joints, segments=segs, topology=topology,
                   defaults=_defaults(data.get("defaults", {}), path),
-                  root=roots[0], ident=ident, gravity=_gravity_value(data, path))
+                  root=roots[0], ident=ident, gravity=_gravity_value(data, path),
+                  outliers=_table(data, "outliers", path))
 
 
 def with_joint_rules(config: Config, rules: dict[str, dict]) -> Config:
@@ -292,6 +295,13 @@ def _isb_axes(value, where, path) -> tuple[str, str, str] | None:
     except ValueError as exc:
         raise InputError(path, f"{where}: {exc}") from None
     return tuple(value)
+
+
+def _table(data: dict, key: str, path) -> dict:
+    value = data.get(key, {})
+    if not isinstance(value, dict):
+        raise InputError(path, f"[{key}] must be a table of key = value lines")
+    return dict(value)
 
 
 def _gravity_value(data: dict, path) -> float | None:

@@ -21,7 +21,7 @@ from mocap_fit.model.body import BodyModel
 
 KINETIC_PLOTS = ("joint_moments.png", "joint_powers.png", "residuals.png")
 TABLES = ("kinematics", "joints", "momentum", "determination", "markers_fit", "angles",
-          "segment_angles", "joint_loads", "residuals", "events", "cycles")
+          "segment_angles", "joint_loads", "residuals", "events", "marker_events", "cycles")
 
 
 @dataclass

@@ -8,7 +8,7 @@
 - ``grf.png``: ground reaction force and centre of pressure per plate (only with plates);
 - ``marker_residuals.png``: marker residuals per segment, log scale, blank where the segment's
   orientation is not determined (before: by the independent fit; after: see
-  ``determination.png``);
+  ``determination.png``), ticked where one of its markers is an outlier (marker_events.csv);
 - ``determination.png``: how well each orientation is determined;
 - ``joint_angles.png``: the joint angles (degrees), one row per joint kind, left and right
   overlaid;
@@ -226,6 +226,7 @@ def plot_marker_residuals(res, path: Path, before=None, after=None) -> None:
     det_b = res.before_valid if res.before_valid is not None else np.ones(
         before["marker"].shape[:2], bool)
     det_a = res.determined() if res.determination is not None else np.ones_like(det_b)
+    dropped = _dropped_per_segment(res)
     for k, name in enumerate(names):
         ax = axes[k // cols][k % cols]
         with warnings.catch_warnings():
@@ -238,6 +239,10 @@ def plot_marker_residuals(res, path: Path, before=None, after=None) -> None:
         _shade_weak(ax, res, k)
         ax.plot(t, np.maximum(b, 1e-6), color="#d62728", lw=1.0, label="before")
         ax.plot(t, np.maximum(a, 1e-6), color="#1f77b4", lw=1.3, label="after")
+        if dropped is not None and dropped[:, k].any():  # a tick per frame with a sample dropped
+            d = dropped[:, k]
+            ax.plot(t[d], np.full(int(d.sum()), 0.03), "|", color="black", ms=6,
+                    transform=ax.get_xaxis_transform(), label="marker outlier")
         if np.isfinite(a).any() or np.isfinite(b).any():
             ax.set_yscale("log")
         rms = np.sqrt(np.nanmean(a ** 2)) if np.isfinite(a).any() else np.nan
@@ -248,7 +253,23 @@ def plot_marker_residuals(res, path: Path, before=None, after=None) -> None:
     axes[0][0].legend(fontsize=8)
     _finish_grid(fig, axes, n, cols, path, _title(
         res, "marker residuals per segment (RMS over its markers; blank: orientation not "
-             "determined; grey: weak)"), 12)
+             "determined; grey: weak; ticks: marker outliers)"), 12)
+
+
+def _dropped_per_segment(res) -> np.ndarray | None:
+    """(F, S) frames where a marker of the segment is an outlier (dropped before the fit with
+    ``--outliers drop``, kept with ``report``: :mod:`mocap_fit.fit.outliers`), or None."""
+    cl = res.cleaning
+    found = None if cl is None else (cl.dropped if cl.flagged is None else cl.flagged)
+    if found is None or not found.any():
+        return None
+    index = res.trial.index()
+    out = np.zeros((res.trial.n_frames, len(res.model.segments)), dtype=bool)
+    for k, seg in enumerate(res.model.segments):
+        cols = [index[m] for m in seg.markers if m in index]
+        if cols:
+            out[:, k] = found[:, cols].any(axis=1)
+    return out
 
 
 def _components(ax, t, ref, fitted, before, unit, title):

@@ -37,6 +37,10 @@ on, the same columns and values), both through pyarrow. :func:`mocap_fit.load_re
   internal_rotation_deg,flexion_moment_n_m_kg,adduction_moment_n_m_kg,rotation_moment_n_m_kg,
   power_w_kg (each side's joints at 0-100 % of each complete gait cycle, 101 points; written
   where the trial has one; see :mod:`mocap_fit.fit.gait`)
+- ``marker_events.csv``: frame,time,marker,kind,detail,n_frames (one row per run of frames of one
+  marker from ``frame`` on: kind outlier, a sample dropped before the fit; swap, two labels
+  exchanged and swapped back; gap_filled, missing in the file and given by the fitted markers of
+  ``markers_fit.csv``; see :mod:`mocap_fit.fit.outliers`)
 - ``residuals.csv``: frame,time,Fx_before,Fy_before,Fz_before,Mx_before,My_before,Mz_before,
   Fx_after,...,Mz_after (the residual wrench, N and N m about the whole-body CM, lab frame; empty
   where not every contact is measured)
@@ -219,6 +223,16 @@ def events_frame(events, rate: float, first_frame: int) -> Columns:
             "source": _names([e.source for e in events])}
 
 
+def marker_events_frame(res) -> Columns:
+    """The table of the marker events (:meth:`mocap_fit.pipeline.FitResult.marker_events`)."""
+    ev = res.marker_events()
+    start = np.array([e.start for e in ev], dtype=np.int64)
+    return {"frame": res.trial.first_frame + start, "time": start / res.trial.rate,
+            "marker": _names([e.marker for e in ev]), "kind": _names([e.kind for e in ev]),
+            "detail": _names([e.detail for e in ev]),
+            "n_frames": np.array([e.n for e in ev], dtype=np.int64)}
+
+
 def cycles_frame(res) -> Columns | None:
     """The table of ``cycles``: joint angles and (where measured) moments and powers of each
     side's joints at 0-100 % of each of its complete gait cycles (101 rows per joint and cycle);
@@ -339,6 +353,8 @@ def write_tables(res, out: Path, stem: str, fmt: str = "csv", residuals=None,
                                 "residuals", fmt))
         jobs.append(pool.submit(write_table, events_frame(
             list(res.events) + list(tr.events), tr.rate, tr.first_frame), out, "events", fmt))
+        jobs.append(pool.submit(write_table, marker_events_frame(res), out, "marker_events",
+                                fmt))
         cyc = cycles_frame(res)
         if cyc is not None:
             jobs.append(pool.submit(write_table, cyc, out, "cycles", fmt))
