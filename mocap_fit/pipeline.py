@@ -664,6 +664,16 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         ref = com_reference(tr, com(prob, pre.r), prob.total_mass, flight, phases, feet, g,
                             contacts)
     warns += ref.notes
+    # the flights whose angular momentum is held (the exact method): every flight given with
+    # --flight or measured by plates; of the flights found from the markers alone, the credible
+    h_held = None
+    if (pre is not None and not flight and not tr.force_plates
+            and any(p.kind == "flight" for p in ref.phases)):
+        from mocap_fit.fit.momentum_term import credible_flights
+
+        h_held, notes = credible_flights(prob, ref.phases, ref.valid, pre.q, pre.r, tr.rate,
+                                         mdl.height)
+        warns += notes
     und = ~ind.determined
     if und.any():
         counts = und.sum(axis=0)
@@ -720,7 +730,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         t_smooth = _time.perf_counter()
         sm = smooth_stage1(prob, q1, np.where(on[:, None], target, np.nan) if on.any()
                            else None, on if on.any() else None, cutoff=smooth,
-                           h_pairs=conserved_pairs(ref.phases, ref.valid, on),
+                           h_pairs=conserved_pairs(ref.phases, ref.valid if h_held is None
+                                                   else ref.valid & h_held, on),
                            cm_held=ref.valid)
         step_s["smoother"] = _time.perf_counter() - t_smooth
         q1, r1, R1 = sm.q, sm.r, quat_to_matrix(sm.q)
@@ -746,7 +757,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     else:
         # H* is met in flight only (momentum_reference); the targets continue C¹ past the
         # referenced intervals so that the velocities do not step at their edges
-        mref = momentum_reference(prob, ref, R1, r1, w0, v0, tr.rate, h_where="flight")
+        mref = momentum_reference(prob, ref, R1, r1, w0, v0, tr.rate, h_where="flight",
+                                  h_held=h_held)
         w2, v2 = exact_stage2(prob, R1, r1, w0, v0,
                               continued_reference(prob, mref, R1, r1, w0, v0, tr.rate), metric)
     step_s["stage2"] = _time.perf_counter() - t_stage2

@@ -168,8 +168,9 @@ def test_smoother_converges_on_real_trials(name):
     (measured with `fit_trial(..., smooth="auto").smoothing`); the bound sits 25 % above,
     rounded down. The serve took 8 until its five flights conserved their angular momentum in
     the smoother (issue 26): that term's Gauss-Newton steps converge linearly, Anderson-
-    accelerated, and it now takes 26 (the walks, without flights, still guard the Hessian
-    blocks)."""
+    accelerated, and it took 26; 15 since two of its five flights, whose jointed fit departs
+    from a constant H by 3.2 and 2.6 kg m²/s RMS, are no longer held (issue 29,
+    ``credible_flights``; the walks, without flights, still guard the Hessian blocks)."""
     require_corpus()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -180,6 +181,6 @@ def test_smoother_converges_on_real_trials(name):
             res = fit_trial(C3D_DIR / trial, static=C3D_DIR / static, sex="male",
                             smooth="auto")
     assert res.smoothing["converged"]
-    measured = {"pycgm": 3, "btk": 3, "tennis": 26}[name]
+    measured = {"pycgm": 3, "btk": 3, "tennis": 15}[name]
     assert res.smoothing["iterations"] <= int(MARGIN * measured), res.smoothing["iterations"]
     assert not [w for w in res.warnings if "smoother" in w]

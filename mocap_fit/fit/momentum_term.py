@@ -96,6 +96,49 @@ def flight_pairs(h_mask: np.ndarray, phase_id: np.ndarray, valid_p: np.ndarray) 
     return t[ok]
 
 
+#: a flight's angular momentum is held only where the jointed fit's own H stays within this RMS
+#: of its mean over the flight, as a fraction of m h² per second (2.0 kg m²/s for 70 kg, 1.7 m)
+H_TOLERANCE = 0.01
+
+
+def credible_flights(prob: Problem, phases, ref_valid: np.ndarray, q: np.ndarray,
+                     r: np.ndarray, rate: float, height: float,
+                     tolerance: float = H_TOLERANCE) -> tuple[np.ndarray, list[str]]:
+    """(F,) False on the flight phases whose angular momentum is not to be held, and a note for
+    each: those where the H of the motion q (F, S, 4), r (F, S, 3) (the jointed fit without the
+    CM reference) departs from its mean over the phase by more than ``tolerance`` m h² /s RMS,
+    m the body mass and h ``height`` (m). A real flight's H departs by 0.2-0.3 kg m²/s on the
+    sample jumps and Sample_Jump2; a "flight" with a contact nobody measured (a hand on the
+    floor) or with markers the model cannot follow departs by several, and holding it there
+    bends the lightest segments, in their least determined directions, to it. The pipeline
+    asks this of the flights found from the markers alone (no plates, no ``--flight``)."""
+    from mocap_fit.fit.kinematics import angular_momentum
+    from mocap_fit.fit.stage2 import differentiate
+
+    keep = np.ones(len(ref_valid), dtype=bool)
+    notes: list[str] = []
+    flights = [p for p in phases if p.kind == "flight" and np.asarray(ref_valid)[p.start:p.stop]
+               .any()]
+    if not flights:
+        return keep, notes
+    w, v = differentiate(q, r, rate)
+    h = angular_momentum(prob, quat_to_matrix(q), r, w, v)
+    limit = tolerance * prob.total_mass * height ** 2
+    for p in flights:
+        sl = slice(p.start, p.stop)
+        hp = h[sl][np.asarray(ref_valid)[sl] & np.isfinite(h[sl]).all(axis=1)]
+        if len(hp) < 2:
+            continue
+        dev = float(np.sqrt(np.mean(np.sum((hp - hp.mean(axis=0)) ** 2, axis=1))))
+        if dev > limit:
+            keep[sl] = False
+            notes.append(f"{p.start / rate:.3f}-{(p.stop - 1) / rate:.3f} s: the jointed fit's "
+                         f"angular momentum departs from a constant by {dev:.1f} kg m²/s RMS "
+                         f"(over {limit:.1f}: a contact not measured, or markers the model cannot "
+                         "follow?): its angular momentum is not held there")
+    return keep, notes
+
+
 def conserved_pairs(phases, ref_valid: np.ndarray, valid_p: np.ndarray) -> np.ndarray:
     """:func:`flight_pairs` of a fit's phases (``Phase`` objects with start, stop, kind): the
     frames t where the trajectory conserves its angular momentum from t to t + 1, both in one

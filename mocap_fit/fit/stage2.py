@@ -141,7 +141,8 @@ class MomentumReference:
 
 
 def momentum_reference(prob: Problem, ref: Reference, R, r, w, v, rate: float,
-                       h_where: str = "all") -> MomentumReference:
+                       h_where: str = "all", h_held: np.ndarray | None = None
+                       ) -> MomentumReference:
     """L* = M v_c* and H*: per referenced interval, H*_k + ∫ M_ext dt (constant in flight),
     H*_k fitted by least squares to the raw H (reference.py, "Reference").
 
@@ -149,7 +150,9 @@ def momentum_reference(prob: Problem, ref: Reference, R, r, w, v, rate: float,
     phases only (``valid_h``), each with its own constant H* fitted to that phase: on the plates
     H* integrates the moment of the plates' forces about the model's CM, and a centimetre's error
     in that lever arm under the body's weight is several N m, so the fit does not bend the motion
-    to it there (the residual moment reports it)."""
+    to it there (the residual moment reports it). ``h_held`` (F,): with "flight", the frames
+    where H may be held (False on the flights :func:`mocap_fit.fit.momentum_term.credible_flights`
+    finds not credible); default everywhere."""
     if h_where not in ("all", "flight"):
         raise ValueError(f"h_where must be 'all' or 'flight', not {h_where!r}")
     n_f = R.shape[0]
@@ -188,7 +191,7 @@ def momentum_reference(prob: Problem, ref: Reference, R, r, w, v, rate: float,
             if p.kind != "flight" or not good.any():
                 continue
             href[sl] = np.where(valid[sl, None], h_raw[sl][good].mean(axis=0), href[sl])
-            valid_h[sl] = valid[sl]
+            valid_h[sl] = valid[sl] if h_held is None else valid[sl] & h_held[sl]
     return MomentumReference(L=lref, H=href, valid=valid, notes=notes, valid_h=valid_h)
 
 
