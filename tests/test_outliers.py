@@ -272,3 +272,49 @@ def test_cli_writes_marker_events_and_summary(tmp_path):
     assert not s2["enabled"]
     ev2 = pd.read_csv(out2 / "marker_events.csv")
     assert set(ev2.kind) <= {"gap_filled"}
+
+
+def test_cmu_fit_converges_with_only_credible_flights_held():
+    """85_12 (no plates, 49 flights found from the markers, a breakdance with hands on the
+    floor): the flights whose jointed fit departs from a constant H are left free (a warning
+    each), and the smoother converges (13 iterations measured; it stopped unconverged at its
+    90-iteration cap when every flight's H was held, 87 s)."""
+    require_corpus()
+    from mocap_fit.pipeline import fit_trial
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(C3D_DIR / "cmu/85_12.c3d", config="cmu41", mass=70.0)
+    free = [w for w in res.warnings if "angular momentum is not held" in w]
+    assert 10 <= len(free) <= 30, len(free)
+    assert res.smoothing["converged"] and res.smoothing["iterations"] <= int(1.25 * 13)
+    mc = res.summary()["marker_cleaning"]
+    assert mc["mode"] == "report" and mc["outlier_samples"] > 0 and mc["dropped_samples"] == 0
+
+
+def test_credible_flights_on_a_true_and_a_false_flight():
+    """The flight sample's H is credible; the same motion with the trunk turned by a growing
+    angle from a third of the flight on, 2.7 rad by its end (an H no free body has: 4 kg m²/s
+    RMS off its mean, against 0.002 for the true motion and a limit of 2.4), is not."""
+    from mocap_fit.fit.exact1 import rotvec_quat
+    from mocap_fit.fit.momentum_term import credible_flights
+    from mocap_fit.fit.problem import build_problem
+    from mocap_fit.fit.reference import Phase
+    from mocap_fit.geometry.quaternion import quat_mul
+    from mocap_fit.simulate.physics import Truth14
+
+    tr = load_trial(SAMPLES / "flight.c3d")
+    model = BodyModel.from_json(SAMPLES / "flight_model.json")
+    truth = Truth14.load(SAMPLES / "flight_truth.npz")
+    prob = build_problem(model, tr)
+    n_f = tr.n_frames
+    phases = [Phase("flight", 0, n_f)]
+    valid = np.ones(n_f, dtype=bool)
+    keep, notes = credible_flights(prob, phases, valid, truth.q, truth.r, tr.rate, model.height)
+    assert keep.all() and not notes
+    q = truth.q.copy()
+    s = prob.names.index("trunk")
+    angle = np.clip((np.arange(n_f) - n_f / 3) / n_f, 0, None) * 4.0  # up to 2.7 rad
+    q[:, s] = quat_mul(rotvec_quat(angle[:, None] * [1.0, 0.0, 0.0]), q[:, s])
+    keep, notes = credible_flights(prob, phases, valid, q, truth.r, tr.rate, model.height)
+    assert not keep.any() and len(notes) == 1
