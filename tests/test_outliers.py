@@ -294,7 +294,7 @@ def test_cmu_fit_converges_with_only_credible_flights_held():
 
 def test_credible_flights_on_a_true_and_a_false_flight():
     """The flight sample's H is credible; the same motion with the trunk turned by a growing
-    angle from a third of the flight on, 2.7 rad by its end (an H no free body has: 4 kg m²/s
+    angle from a third of the flight on, 2.6 rad by its end (an H no free body has: 4.0 kg m²/s
     RMS off its mean, against 0.002 for the true motion and a limit of 2.4), is not."""
     from mocap_fit.fit.exact1 import rotvec_quat
     from mocap_fit.fit.momentum_term import credible_flights
@@ -314,7 +314,7 @@ def test_credible_flights_on_a_true_and_a_false_flight():
     assert keep.all() and not notes
     q = truth.q.copy()
     s = prob.names.index("trunk")
-    angle = np.clip((np.arange(n_f) - n_f / 3) / n_f, 0, None) * 4.0  # up to 2.7 rad
+    angle = np.clip((np.arange(n_f) - n_f / 3) / n_f, 0, None) * 4.0  # up to 2.6 rad
     q[:, s] = quat_mul(rotvec_quat(angle[:, None] * [1.0, 0.0, 0.0]), q[:, s])
     keep, notes = credible_flights(prob, phases, valid, q, truth.r, tr.rate, model.height)
     assert not keep.any() and len(notes) == 1
