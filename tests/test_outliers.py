@@ -318,3 +318,17 @@ def test_credible_flights_on_a_true_and_a_false_flight():
     q[:, s] = quat_mul(rotvec_quat(angle[:, None] * [1.0, 0.0, 0.0]), q[:, s])
     keep, notes = credible_flights(prob, phases, valid, q, truth.r, tr.rate, model.height)
     assert not keep.any() and len(notes) == 1
+
+
+def test_noisy_markers_raise_no_ghost():
+    """The paper's three-link trial (1 cm noise per coordinate, markers moving 5-8 cm a frame
+    at 100 Hz): its jumps beyond the 6 cm acceleration threshold are noise, which the marker's
+    own jump threshold (6 times its median departure) absorbs."""
+    tr = load_trial(SAMPLES / "planar3.c3d")
+    model = BodyModel.from_json(SAMPLES / "planar3_model.json")
+    cl = clean_markers(tr.markers, tr.labels, _segments(model), tr.index(), tr.rate)
+    assert not cl.events
+    no_noise_scale = OutlierOptions(jump_sds=1e-9)  # the acceleration threshold alone
+    cl = clean_markers(tr.markers, tr.labels, _segments(model), tr.index(), tr.rate,
+                       no_noise_scale)
+    assert cl.events  # a false ghost (L2D at 0.87 s) without the marker's own threshold

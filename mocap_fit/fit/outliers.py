@@ -12,8 +12,9 @@ The tests, applied in this order:
   two: they are swapped back.
 - **ghost**: a marker whose displacement into a frame departs from what its neighbours' imply
   (the median of the two displacements before and the two after) by more than
-  max(``jump_floor_m``, ``jump_acceleration`` Δt²) (an acceleration no body reaches for one
-  frame), and that comes back by about the opposite displacement (their sum under half of
+  max(``jump_floor_m``, ``jump_acceleration`` Δt², ``jump_sds`` × the median of that marker's
+  own departures) (an acceleration no body reaches for one frame, and beyond the marker's
+  noise), and that comes back by about the opposite displacement (their sum under half of
   either) within ``max_ghost_frames`` frames, is dropped for the frames in between.
 - **rigid**: for every pair of markers on one segment, |d(t) − d̃| ≤ max(``rigid_floor_m``,
   ``rigid_sds`` σ̂, ``skin_factor`` q), d̃ the pair's median distance over the trial, σ̂ = 1.4826
@@ -51,6 +52,7 @@ class OutlierOptions:
     skin_fraction: float = 0.05
     skin_factor: float = 2.0
     jump_floor_m: float = 0.01
+    jump_sds: float = 6.0
     jump_acceleration: float = 600.0
     max_ghost_frames: int = 10
 
@@ -153,18 +155,34 @@ def _jumps(x: np.ndarray):
     return v, expect, v - expect
 
 
-def jump_swaps(x: np.ndarray, jump_m: float) -> np.ndarray:
+def jump_thresholds(x: np.ndarray, jump_m: float, sds: float) -> np.ndarray:
+    """(M,) each marker's jump threshold: ``jump_m``, or ``sds`` times the median of its own
+    departures from what its neighbours imply where that is larger (noisy markers: the paper's
+    1 cm noise)."""
+    import warnings
+
+    if x.shape[0] < 4:
+        return np.full(x.shape[1], jump_m)
+    _, _, jump = _jumps(x)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        typical = np.nan_to_num(np.nanmedian(np.linalg.norm(jump, axis=-1), axis=0))
+    return np.maximum(jump_m, sds * typical)
+
+
+def jump_swaps(x: np.ndarray, jump_m) -> np.ndarray:
     """(F, M) the partner of each sample in a swap found from the jumps, −1 elsewhere: two
     markers that jump in the same frame by about opposite displacements (their sum under half
     the smaller), each onto where the other was heading (within a quarter of the smaller jump),
-    were exchanged from that frame to the next such crossed jump of the same two."""
+    were exchanged from that frame to the next such crossed jump of the same two. ``jump_m``:
+    the jump threshold (m, or per marker (M,))."""
     n_f, n_m = x.shape[:2]
     partner = np.full((n_f, n_m), -1)
     if n_f < 4:
         return partner
     _, expect, jump = _jumps(x)
     size = np.nan_to_num(np.linalg.norm(jump, axis=-1))
-    big = size > jump_m
+    big = size > np.broadcast_to(jump_m, size.shape[1:])
     pred = x[:-1] + expect  # where each column was heading in frame t + 1
     crossings: dict[tuple[int, int], list[int]] = {}
     for t in np.flatnonzero(big.sum(axis=1) >= 2):
@@ -186,16 +204,17 @@ def jump_swaps(x: np.ndarray, jump_m: float) -> np.ndarray:
     return partner
 
 
-def ghost_samples(x: np.ndarray, jump_m: float, max_frames: int) -> np.ndarray:
+def ghost_samples(x: np.ndarray, jump_m, max_frames: int) -> np.ndarray:
     """(F, M) the samples of the ghost test (module docstring) in markers x (F, M, 3), with a
-    jump of ``jump_m`` and a return within ``max_frames``."""
+    jump over ``jump_m`` (m, or per marker (M,): :func:`jump_thresholds`) and a return within
+    ``max_frames``."""
     n_f, n_m = x.shape[:2]
     out = np.zeros((n_f, n_m), dtype=bool)
     if n_f < 4:
         return out
     _, _, jump = _jumps(x)
     size = np.linalg.norm(jump, axis=-1)
-    big = np.nan_to_num(size) > jump_m
+    big = np.nan_to_num(size) > np.broadcast_to(jump_m, size.shape[1:])
     for k in np.flatnonzero(big.any(axis=0)):
         ts = np.flatnonzero(big[:, k])
         used = set()
@@ -366,7 +385,8 @@ def clean_markers(markers: np.ndarray, labels: list[str], segment_markers: list[
     cols = segment_columns(segment_markers, index)
     used = sorted({k for c in cols for k in c})
     ghost = np.zeros((n_f, n_m), dtype=bool)
-    jump = max(opt.jump_floor_m, opt.jump_acceleration / rate**2)
+    jump = jump_thresholds(x[:, used], max(opt.jump_floor_m, opt.jump_acceleration / rate**2),
+                           opt.jump_sds)
     partner = np.full((n_f, n_m), -1)
     sub = jump_swaps(x[:, used], jump)
     partner[:, used] = np.where(sub >= 0, np.asarray(used)[sub], -1)
