@@ -31,7 +31,10 @@ TRIALS = {  # name: (trial, keyword arguments of fit_trial)
     "tennis serve": ("kineticstoolkit/kinematics_tennis_serve.c3d",
                      {"mass": 75.0, "height": 1.8, "subject": TENNIS_SUBJECT}),
     "Sample_Jump2": ("c3d-org/sample00/Sample_Jump2.c3d", {"config": "helen_hayes"}),
+    # 37 s of breakdance, no plates, 49 flights found from the markers (issue 29): two runs
+    "CMU 85_12": ("cmu/85_12.c3d", {"config": "cmu41", "mass": 70.0}),
 }
+REPEAT = {"CMU 85_12": 2}  # runs at most, for the long trials
 
 
 def main(argv=None) -> None:
@@ -47,18 +50,19 @@ def main(argv=None) -> None:
     jit.warm_up()
     print(f"Machine: {machine()}")
     print("| trial | frames | exact stage 1 (ms) | smoother (ms) | smoother / stage 1 | "
-          "iterations |")
-    print("|---|---|---|---|---|---|")
+          "iterations | whole fit (s) |")
+    print("|---|---|---|---|---|---|---|")
     for name, (trial, kw) in TRIALS.items():
-        t1 = ts = float("inf")
-        for _ in range(args.repeat):
+        t1 = ts = tw = float("inf")
+        for _ in range(min(args.repeat, REPEAT.get(name, args.repeat))):
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 res = fit_trial(C3D / trial, sex="male", smooth="auto", **kw)
             t1 = min(t1, res.step_s["stage1"])
             ts = min(ts, res.step_s["smoother"])
+            tw = min(tw, res.runtime_s)
         print(f"| {name} | {res.problem.n_frames:,} | {t1 * 1e3:.1f} | {ts * 1e3:.1f} | "
-              f"{ts / t1:.2f} | {res.smoothing['iterations']} |")
+              f"{ts / t1:.2f} | {res.smoothing['iterations']} | {tw:.2f} |")
 
 
 if __name__ == "__main__":
