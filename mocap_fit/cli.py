@@ -181,12 +181,13 @@ correct_option = click.option(
          "uncertainty, correct it and fit again: mass (the body mass the plates imply, where "
          "they determine it well), all (also the model's CM offset), none (report only).")
 outliers_option = click.option(
-    "--outliers", type=click.Choice(["report", "drop", "none"]), default="report",
+    "--outliers", type=click.Choice(["drop", "report", "none"]), default="drop",
     show_default=True,
     help="Before the fit, find the marker samples that break their segment's rigid distances "
          "or jump as no body moves, and swap exchanged labels back (thresholds: the "
-         "configuration's [outliers] table): report keeps the outliers, drop drops them (the "
-         "fit treats them as missing), none seeks nothing. marker_events.csv lists them.")
+         "configuration's [outliers] table): drop drops those whose culprit is named (the fit "
+         "treats them as missing), report keeps them all, none seeks nothing. "
+         "marker_events.csv lists them.")
 smooth_option = click.option(
     "--smooth", default=None, metavar="none|auto|F",
     help="Exact method only: fit the whole trajectory at once with a roughness penalty "

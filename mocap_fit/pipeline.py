@@ -470,7 +470,7 @@ def model_config(config, model: BodyModel, warns: list[str]):
 
 
 #: --outliers: drop the outliers found, report them only, or seek none
-OUTLIER_MODES = ("report", "drop", "none")
+OUTLIER_MODES = ("drop", "report", "none")
 
 
 def clean_trial(trial: Trial, model: BodyModel, cfg, outliers: str):
@@ -541,7 +541,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
               phases: str = "auto", metric: str = "identity", gravity: float | None = None,
               schedule: Schedule | None = None, velocity_schedule: VelocitySchedule | None = None,
               progress=None, functional=None, smooth=None, grf_filter: str = "matched",
-              correct: str = "mass", outliers: str = "report", _log: bool = True) -> FitResult:
+              correct: str = "mass", outliers: str = "drop", _log: bool = True) -> FitResult:
     """Fit a trial: the independent fit, stage 1 and stage 2.
 
     Parameters
@@ -573,9 +573,9 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     outliers : before the fit, find the marker samples that break their segment's rigid
         distances or jump as no body moves, and swap exchanged labels back
         (:mod:`mocap_fit.fit.outliers`; thresholds from the configuration's ``[outliers]``
-        table): "report" (the default) keeps the outliers, "drop" drops them (the fit treats
-        them as missing), "none" seeks nothing. ``marker_events.csv`` and summary.json
-        ``marker_cleaning`` say what was found and done
+        table): "drop" (the default) drops the outliers whose culprit is named (the fit treats
+        them as missing), "report" keeps every one, "none" seeks nothing.
+        ``marker_events.csv`` and summary.json ``marker_cleaning`` say what was found and done
 
     Examples
     --------

@@ -186,23 +186,32 @@ def test_tennis_serve_drops_only_real_glitches():
 
 
 def test_cmu_mislabelled_frames_reported_and_dropped():
-    """85_12: around 33.7 s LHEE-LTOE reads 371 mm (217 mm elsewhere); those samples go."""
+    """85_12: around 33.7 s LHEE-LTOE reads up to 373 mm (223 mm median). Every such frame is
+    reported (outlier events on LHEE or LTOE); where another foot distance still holds the
+    culprit is named and dropped; in the frames where none of the foot's three distances holds
+    (no marker confirms another) the samples are kept, reported as "the culprit is not known"
+    (dropping all three left the foot held by the ankle alone, and it turned by up to 71° a
+    frame)."""
     require_corpus()
     tr = load_trial(C3D_DIR / "cmu/85_12.c3d")
     model = _calibrated(tr, None, "cmu41", mass=70.0)
     cl = clean_markers(tr.markers, tr.labels, _segments(model), tr.index(), tr.rate)
     index = tr.index()
-    heel, toe = index["LHEE"], index["LTOE"]
+    heel, toe, mt5 = index["LHEE"], index["LTOE"], index["LMT5"]
     x = tr.markers
     d = np.linalg.norm(x[:, heel] - x[:, toe], axis=1)
     bad = np.flatnonzero(d > 0.30)
     assert bad.size and np.all(np.abs(bad / tr.rate - 33.7) < 0.2)
-    assert (cl.dropped[bad, heel] | cl.dropped[bad, toe]).all()
-    assert any(e.marker.endswith("LHEE") and abs(e.start / tr.rate - 33.6) < 0.1
-               for e in cl.events)
-    # and no foot of the clean result keeps a broken distance
-    kept = np.linalg.norm(cl.markers[:, heel] - cl.markers[:, toe], axis=1)
-    assert np.nanmax(kept) < 0.26
+    assert (cl.flagged[bad, heel] | cl.flagged[bad, toe]).all()  # every frame reported
+    dropped = cl.dropped[bad, heel] | cl.dropped[bad, toe]
+    assert dropped.sum() >= 0.3 * len(bad)
+    # a frame kept is one where none of the three distances holds
+    med = {p: np.nanmedian(np.linalg.norm(x[:, a] - x[:, b], axis=1))
+           for p, (a, b) in {"ht": (heel, toe), "tm": (toe, mt5), "hm": (heel, mt5)}.items()}
+    for f in bad[~dropped]:
+        for p, (a, b) in {"ht": (heel, toe), "tm": (toe, mt5), "hm": (heel, mt5)}.items():
+            assert abs(np.linalg.norm(x[f, a] - x[f, b]) - med[p]) > 0.025, (f, p)
+    assert any(e.marker.endswith("LHEE") and "not known" in e.detail for e in cl.events)
 
 
 def test_options_from_a_configuration_table():
@@ -216,8 +225,8 @@ def test_options_from_a_configuration_table():
 
 def test_cli_writes_marker_events_and_summary(tmp_path):
     """A ghost and a swap injected into the sample jump: marker_events.csv lists them (and the
-    file's gaps as gap_filled) and summary.json counts them with --outliers drop; the default
-    (report) swaps back and keeps the outliers; --outliers none seeks nothing."""
+    file's gaps as gap_filled) and summary.json counts them with --outliers drop, the default;
+    report swaps back and keeps the outliers; --outliers none seeks nothing."""
     from click.testing import CliRunner
 
     from mocap_fit.cli import main
@@ -236,8 +245,7 @@ def test_cli_writes_marker_events_and_summary(tmp_path):
     write_c3d(path, replace(tr, markers=x))
     out = tmp_path / "out"
     r = CliRunner().invoke(main, ["fit", str(path), "--model", str(SAMPLES / "jump_model.json"),
-                                  "--out", str(out), "--no-rrd", "--no-plots",
-                                  "--outliers", "drop"])
+                                  "--out", str(out), "--no-rrd", "--no-plots"])
     assert r.exit_code == 0, r.output
     assert "markers: 4 samples dropped as outliers" in r.output
     import pandas as pd
@@ -255,7 +263,8 @@ def test_cli_writes_marker_events_and_summary(tmp_path):
     assert s["mode"] == "drop" and s["outlier_samples"] == 4
     out1 = tmp_path / "out1"
     r = CliRunner().invoke(main, ["fit", str(path), "--model", str(SAMPLES / "jump_model.json"),
-                                  "--out", str(out1), "--no-rrd", "--no-plots"])
+                                  "--out", str(out1), "--no-rrd", "--no-plots",
+                                  "--outliers", "report"])
     assert r.exit_code == 0, r.output
     assert "markers: 4 outlier samples found and kept" in r.output
     s1 = json.loads((out1 / "summary.json").read_text())["marker_cleaning"]
@@ -277,8 +286,9 @@ def test_cli_writes_marker_events_and_summary(tmp_path):
 def test_cmu_fit_converges_with_only_credible_flights_held():
     """85_12 (no plates, 49 flights found from the markers, a breakdance with hands on the
     floor): the flights whose jointed fit departs from a constant H are left free (a warning
-    each), and the smoother converges (13 iterations measured; it stopped unconverged at its
-    90-iteration cap when every flight's H was held, 87 s)."""
+    each), and the smoother converges (measured: 13 iterations with the outliers kept, 15 with
+    them dropped, the default; it stopped unconverged at its 90-iteration cap when every
+    flight's H was held, 87 s)."""
     require_corpus()
     from mocap_fit.pipeline import fit_trial
 
@@ -287,9 +297,9 @@ def test_cmu_fit_converges_with_only_credible_flights_held():
         res = fit_trial(C3D_DIR / "cmu/85_12.c3d", config="cmu41", mass=70.0)
     free = [w for w in res.warnings if "angular momentum is not held" in w]
     assert 10 <= len(free) <= 30, len(free)
-    assert res.smoothing["converged"] and res.smoothing["iterations"] <= int(1.25 * 13)
+    assert res.smoothing["converged"] and res.smoothing["iterations"] <= int(1.25 * 15)
     mc = res.summary()["marker_cleaning"]
-    assert mc["mode"] == "report" and mc["outlier_samples"] > 0 and mc["dropped_samples"] == 0
+    assert mc["mode"] == "drop" and 0 < mc["dropped_samples"] < mc["outlier_samples"]
 
 
 def test_credible_flights_on_a_true_and_a_false_flight():

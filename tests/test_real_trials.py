@@ -170,7 +170,8 @@ def test_smoother_converges_on_real_trials(name):
     the smoother (issue 26): that term's Gauss-Newton steps converge linearly, Anderson-
     accelerated, and it took 26; 15 since two of its five flights, whose jointed fit departs
     from a constant H by 3.2 and 2.6 kg m²/s RMS, are no longer held (issue 29,
-    ``credible_flights``; the walks, without flights, still guard the Hessian blocks)."""
+    ``credible_flights``), 16 with its 13 glitched wrist and forearm samples dropped (the
+    walks, without flights, still guard the Hessian blocks)."""
     require_corpus()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -181,6 +182,6 @@ def test_smoother_converges_on_real_trials(name):
             res = fit_trial(C3D_DIR / trial, static=C3D_DIR / static, sex="male",
                             smooth="auto")
     assert res.smoothing["converged"]
-    measured = {"pycgm": 3, "btk": 3, "tennis": 15}[name]
+    measured = {"pycgm": 3, "btk": 3, "tennis": 16}[name]
     assert res.smoothing["iterations"] <= int(MARGIN * measured), res.smoothing["iterations"]
     assert not [w for w in res.warnings if "smoother" in w]

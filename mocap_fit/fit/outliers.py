@@ -23,8 +23,10 @@ The tests, applied in this order:
   shoulder marker against the thorax's in a serve, departs often and gets a wider band). In a
   frame where
   pairs break, markers are dropped one by one, the one in the most broken pairs first (ties: the
-  larger sum of deviations over bands), until every pair left holds; where no pair is left that
-  holds, every marker of a broken pair is dropped (none confirms another).
+  larger sum of deviations over bands, then the marker that departs more from its own
+  trajectory), until every pair left holds; where no pair is left that
+  holds, no marker confirms another and the culprit is not known: those samples are reported
+  and kept.
 - **swap, from the distances**: two markers dropped by the rigid test in the same frame whose
   exchange makes every pair of both hold (each in at least one pair) were exchanged: they are
   swapped back there (a swap that began before the trial, or whose jumps were lost in a gap).
@@ -170,6 +172,20 @@ def jump_thresholds(x: np.ndarray, jump_m: float, sds: float) -> np.ndarray:
     return np.maximum(jump_m, sds * typical)
 
 
+def departures(x: np.ndarray, jump_m) -> np.ndarray:
+    """(F, M) each sample's larger jump, into it or out of it, over the jump threshold ``jump_m``
+    (m, or per marker (M,)); 0 where unknown."""
+    n_f, n_m = x.shape[:2]
+    out = np.zeros((n_f, n_m))
+    if n_f < 4:
+        return out
+    _, _, jump = _jumps(x)
+    size = np.nan_to_num(np.linalg.norm(jump, axis=-1)) / np.broadcast_to(jump_m, (n_m,))
+    out[1:] = size  # the jump into frame t + 1
+    out[:-1] = np.maximum(out[:-1], size)  # and out of frame t
+    return out
+
+
 def jump_swaps(x: np.ndarray, jump_m) -> np.ndarray:
     """(F, M) the partner of each sample in a swap found from the jumps, −1 elsewhere: two
     markers that jump in the same frame by about opposite displacements (their sum under half
@@ -272,10 +288,16 @@ def _pair_state(x: np.ndarray, c: list[int], pr) -> tuple[np.ndarray, np.ndarray
     return dev > 1.0, dev
 
 
-def rigid_samples(x: np.ndarray, cols: list[list[int]], pairs) -> np.ndarray:
-    """(F, M) the samples the rigid test (module docstring) drops."""
+def rigid_samples(x: np.ndarray, cols: list[list[int]], pairs,
+                  motion: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(F, M) the samples the rigid test (module docstring) finds, and (F, M) those of them in a
+    frame where no pair of their segment holds (no marker confirms another: the culprit is not
+    known). ``motion`` (F, M): how far each sample departs from its own trajectory
+    (:func:`departures`), which decides between markers in as many broken pairs (the one broken
+    pair of a three-marker segment names two)."""
     n_f, n_m = x.shape[:2]
     out = np.zeros((n_f, n_m), dtype=bool)
+    unknown = np.zeros((n_f, n_m), dtype=bool)
     for c, pr in zip(cols, pairs, strict=True):
         if pr is None:
             continue
@@ -293,6 +315,8 @@ def rigid_samples(x: np.ndarray, cols: list[list[int]], pairs) -> np.ndarray:
             if not todo.any():
                 break
             score = cnt * 1e6 + (dev * live).sum(axis=2)
+            if motion is not None:
+                score = score + motion[:, c]
             worst = np.argmax(score, axis=1)
             kept[rows[todo], worst[todo]] = False
         # no pair left that holds: no marker of a broken pair is confirmed by another
@@ -302,7 +326,8 @@ def rigid_samples(x: np.ndarray, cols: list[list[int]], pairs) -> np.ndarray:
         lone = ~ok_pair.any(axis=(1, 2))
         kept &= ~(lone[:, None] & broke)
         out[:, c] = present & ~kept
-    return out
+        unknown[:, c] = out[:, c] & lone[:, None]
+    return out, unknown
 
 
 def _segment_of(cols: list[list[int]], n_m: int) -> np.ndarray:
@@ -395,36 +420,47 @@ def clean_markers(markers: np.ndarray, labels: list[str], segment_markers: list[
     kept = x.copy()  # the swapped-back markers, outliers kept (drop=False)
     x[ghost] = np.nan
     pairs = _pair_bands(x, cols, opt)
-    rigid = rigid_samples(x, cols, pairs)
+    motion = np.zeros((n_f, n_m))
+    motion[:, used] = departures(x[:, used], jump)
+    rigid, unknown = rigid_samples(x, cols, pairs, motion)
     more = _swaps(x, rigid, cols, pairs)
     if (more >= 0).any():
         _exchange(x, more)
         _exchange(kept, more)
         partner = np.where(more >= 0, more, partner)
-        rigid = rigid_samples(x, cols, pairs)
+        motion[:, used] = departures(x[:, used], jump)
+        rigid, unknown = rigid_samples(x, cols, pairs, motion)
     sw = partner >= 0
-    x[rigid] = np.nan
+    known = rigid & ~unknown  # the culprits named: dropped with drop=True
+    x[known] = np.nan
+    x[unknown] = kept[unknown]
     flagged = ghost | rigid
+    dropped = (ghost | known) if drop else np.zeros_like(flagged)
     if not drop:
         x = kept
     events = []
     for k in range(n_m):
         lab = labels[k]
-        for kind, mask, what in (("outlier", ghost[:, k], "left its trajectory and came back"),
-                                 ("outlier", rigid[:, k], "broke its segment's rigid distances"),
-                                 ("swap", sw[:, k], None)):
+        for kind, mask, what, sure in (
+                ("outlier", ghost[:, k], "left its trajectory and came back", True),
+                ("outlier", known[:, k], "broke its segment's rigid distances", True),
+                ("outlier", unknown[:, k], "broke its segment's rigid distances, no pair of "
+                 "the segment holding", False),
+                ("swap", sw[:, k], None, True)):
             for start, n in _runs(mask):
                 other = ""
                 if what is None:
                     other = labels[int(partner[start, k])]
                     detail = f"swapped with {other} for {n} frames: swapped back"
+                elif not sure:
+                    detail = f"{what} for {n} frames: kept (the culprit is not known)"
+                elif not drop:
+                    detail = f"{what} for {n} frames: kept (--outliers drop drops it)"
                 else:
-                    detail = (f"{what} for {n} frames: "
-                              + ("dropped (the fit treats it as missing)" if drop else
-                                 "kept (--outliers drop drops it)"))
+                    detail = f"{what} for {n} frames: dropped (the fit treats it as missing)"
                 events.append(MarkerEvent(lab, kind, start, n, detail, other))
     events.sort(key=lambda e: (e.start, e.marker, e.kind))
-    return Cleaning(x, flagged if drop else np.zeros_like(flagged), partner, events, opt,
+    return Cleaning(x, dropped, partner, events, opt,
                     list(labels), flagged, drop)
 
 
