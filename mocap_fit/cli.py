@@ -298,8 +298,8 @@ def markers_sentence(mc: dict) -> str:
         parts.append("outliers not sought (--outliers none)")
     elif drop:
         top = ", ".join(f"{m} {n}" for m, n in drop[:6]) + (", ..." if len(drop) > 6 else "")
-        parts.append(f"{mc['dropped_samples']} samples dropped as outliers ({top})"
-                     if mc.get("mode") == "drop" else
+        parts.append(f"{mc['outlier_samples']} outlier samples found, {mc['dropped_samples']} "
+                     f"dropped ({top})" if mc.get("mode") == "drop" else
                      f"{mc['outlier_samples']} outlier samples found and kept ({top}; "
                      "--outliers drop drops them)")
     else:

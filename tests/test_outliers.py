@@ -247,7 +247,7 @@ def test_cli_writes_marker_events_and_summary(tmp_path):
     r = CliRunner().invoke(main, ["fit", str(path), "--model", str(SAMPLES / "jump_model.json"),
                                   "--out", str(out), "--no-rrd", "--no-plots"])
     assert r.exit_code == 0, r.output
-    assert "markers: 4 samples dropped as outliers" in r.output
+    assert "markers: 4 outlier samples found, 4 dropped" in r.output
     import pandas as pd
 
     ev = pd.read_csv(out / "marker_events.csv")
