@@ -209,10 +209,9 @@ class FitResult:
         """summary.json ``marker_cleaning``: the options, the samples dropped and swapped, and
         per marker the samples of each kind (gap_filled included); ``enabled`` false with
         ``outliers="none"``."""
-        per: dict = {}
-        for e in self.marker_events():
-            per.setdefault(e.marker, {}).setdefault(e.kind, 0)
-            per[e.marker][e.kind] += e.n
+        from mocap_fit.fit.outliers import event_counts
+
+        per = event_counts(self.marker_events())
         if self.cleaning is None:
             return {"enabled": False, "per_marker": per}
         return {"enabled": True, **self.cleaning.summary(), "per_marker": per}

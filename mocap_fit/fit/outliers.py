@@ -110,23 +110,25 @@ class Cleaning:
     flagged: np.ndarray | None = None
     drop: bool = True
 
-    def counts(self) -> dict[str, dict[str, int]]:
-        """Samples per marker and kind (markers with none left out)."""
-        out: dict[str, dict[str, int]] = {}
-        for e in self.events:
-            out.setdefault(e.marker, {}).setdefault(e.kind, 0)
-            out[e.marker][e.kind] += e.n
-        return out
-
     def summary(self) -> dict:
+        """The mode, options and sample counts (summary.json ``marker_cleaning``; the pipeline
+        adds the per-marker counts of :func:`event_counts`, gap_filled included)."""
         n_samples = int(np.isfinite(self.markers[..., 0]).sum() + self.dropped.sum())
         found = self.dropped if self.flagged is None else self.flagged
         return {"mode": "drop" if self.drop else "report", "options": asdict(self.options),
                 "outlier_samples": int(found.sum()),
                 "dropped_samples": int(self.dropped.sum()),
                 "swapped_samples": int((self.swapped >= 0).sum()),
-                "dropped_fraction": float(self.dropped.sum()) / max(n_samples, 1),
-                "per_marker": self.counts()}
+                "dropped_fraction": float(self.dropped.sum()) / max(n_samples, 1)}
+
+
+def event_counts(events: list[MarkerEvent]) -> dict[str, dict[str, int]]:
+    """Samples per marker and kind of the events (markers with none left out)."""
+    out: dict[str, dict[str, int]] = {}
+    for e in events:
+        out.setdefault(e.marker, {}).setdefault(e.kind, 0)
+        out[e.marker][e.kind] += e.n
+    return out
 
 
 def segment_columns(segment_markers: list[list[str]], index: dict[str, int]) -> list[list[int]]:
