@@ -288,16 +288,16 @@ def default_out_dir(trial: str):
 
 
 def markers_sentence(mc: dict) -> str:
-    """The CLI's line on summary.json ``marker_cleaning``: samples dropped (the most-dropped
-    markers), swaps undone and gap samples the fit filled."""
+    """The CLI's line on summary.json ``marker_cleaning``: outliers found and dropped (the
+    markers with the most), samples swapped back and gap samples the fit filled."""
     per = mc.get("per_marker", {})
-    drop = sorted(((m, c["outlier"]) for m, c in per.items() if c.get("outlier")),
-                  key=lambda kv: -kv[1])
+    found = sorted(((m, c["outlier"]) for m, c in per.items() if c.get("outlier")),
+                   key=lambda kv: -kv[1])
     parts = []
     if not mc.get("enabled"):
         parts.append("outliers not sought (--outliers none)")
-    elif drop:
-        top = ", ".join(f"{m} {n}" for m, n in drop[:6]) + (", ..." if len(drop) > 6 else "")
+    elif found:
+        top = ", ".join(f"{m} {n}" for m, n in found[:6]) + (", ..." if len(found) > 6 else "")
         parts.append(f"{mc['outlier_samples']} outlier samples found, {mc['dropped_samples']} "
                      f"dropped ({top})" if mc.get("mode") == "drop" else
                      f"{mc['outlier_samples']} outlier samples found and kept ({top}; "
@@ -310,7 +310,7 @@ def markers_sentence(mc: dict) -> str:
     gaps = sum(c.get("gap_filled", 0) for c in per.values())
     if gaps:
         parts.append(f"{gaps} gap samples filled by the fit")
-    return ", ".join(parts) + (" (marker_events.csv)" if drop or n_sw or gaps else "")
+    return ", ".join(parts) + (" (marker_events.csv)" if found or n_sw or gaps else "")
 
 
 def format_summary(s: dict, out) -> str:

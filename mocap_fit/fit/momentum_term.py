@@ -115,10 +115,10 @@ def credible_flights(prob: Problem, phases, ref_valid: np.ndarray, q: np.ndarray
     from mocap_fit.fit.kinematics import angular_momentum
     from mocap_fit.fit.stage2 import differentiate
 
-    keep = np.ones(len(ref_valid), dtype=bool)
+    valid = np.asarray(ref_valid, dtype=bool)
+    keep = np.ones(len(valid), dtype=bool)
     notes: list[str] = []
-    flights = [p for p in phases if p.kind == "flight" and np.asarray(ref_valid)[p.start:p.stop]
-               .any()]
+    flights = [p for p in phases if p.kind == "flight" and valid[p.start:p.stop].any()]
     if not flights:
         return keep, notes
     w, v = differentiate(q, r, rate)
@@ -126,7 +126,7 @@ def credible_flights(prob: Problem, phases, ref_valid: np.ndarray, q: np.ndarray
     limit = tolerance * prob.total_mass * height ** 2
     for p in flights:
         sl = slice(p.start, p.stop)
-        hp = h[sl][np.asarray(ref_valid)[sl] & np.isfinite(h[sl]).all(axis=1)]
+        hp = h[sl][valid[sl] & np.isfinite(h[sl]).all(axis=1)]
         if len(hp) < 2:
             continue
         dev = float(np.sqrt(np.mean(np.sum((hp - hp.mean(axis=0)) ** 2, axis=1))))

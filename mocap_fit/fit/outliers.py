@@ -1,6 +1,7 @@
 """Marker outliers, found before the fit: samples that break their segment's rigid distances or
 that leave their own trajectory and come back as no body moves are dropped (the fit then treats
-them as missing), and two labels exchanged for a while are swapped back.
+them as missing; ``drop=False`` reports and keeps them), and two labels exchanged for a while are
+swapped back.
 
 Conventions: markers are (frames, markers, 3) in m, NaN where missing; frames are the trial's
 indices 0 .. F − 1 (the tables add the file's first frame number); distances in m.
@@ -21,23 +22,23 @@ The tests, applied in this order:
   MAD of d − d̃ and q the deviation exceeded in ``skin_fraction`` of the frames (the trial's own
   distances, so a static with other placements raises no alarm; a pair on moving skin, as a
   shoulder marker against the thorax's in a serve, departs often and gets a wider band). In a
-  frame where
-  pairs break, markers are dropped one by one, the one in the most broken pairs first (ties: the
-  larger sum of deviations over bands, then the marker that departs more from its own
-  trajectory), until every pair left holds; where no pair is left that
-  holds, no marker confirms another and the culprit is not known: those samples are reported
-  and kept.
+  frame where pairs break, markers are dropped one by one, the one in the most broken pairs
+  first (ties: the larger sum of deviations over bands, then the marker that departs more from
+  its own trajectory), until every pair left holds; where no pair is left that holds, no marker
+  confirms another and the culprit is not known: those samples are reported and kept.
 - **swap, from the distances**: two markers dropped by the rigid test in the same frame whose
   exchange makes every pair of both hold (each in at least one pair) were exchanged: they are
   swapped back there (a swap that began before the trial, or whose jumps were lost in a gap).
 
-The defaults keep every sample of the walks, the tennis serve and the jumps of the test corpus
-(``tests/test_outliers.py``), and find the faults injected into simulated trials.
+With the defaults the walks and jumps of the test corpus keep every sample, the tennis serve's
+outliers are real glitches, and the faults injected into simulated trials are found
+(``tests/test_outliers.py``).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+import warnings
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
@@ -97,26 +98,24 @@ class MarkerEvent:
 
 @dataclass
 class Cleaning:
-    """What :func:`clean_markers` did: the markers the fit uses (F, M, 3), the samples dropped
-    (F, M) and those swapped back (F, M: the partner's column, −1 elsewhere), the events, the
-    options, and the outliers found (F, M; dropped, or kept with ``drop=False``)."""
+    """What :func:`clean_markers` did: the markers the fit uses (F, M, 3), the outliers found
+    (F, M), those of them dropped (F, M; none with ``drop=False``), the samples swapped back
+    (F, M: the partner's column, −1 elsewhere), the events, the options and the mode."""
 
     markers: np.ndarray
+    flagged: np.ndarray
     dropped: np.ndarray
     swapped: np.ndarray
     events: list[MarkerEvent]
     options: OutlierOptions
-    labels: list[str] = field(default_factory=list)
-    flagged: np.ndarray | None = None
     drop: bool = True
 
     def summary(self) -> dict:
         """The mode, options and sample counts (summary.json ``marker_cleaning``; the pipeline
         adds the per-marker counts of :func:`event_counts`, gap_filled included)."""
         n_samples = int(np.isfinite(self.markers[..., 0]).sum() + self.dropped.sum())
-        found = self.dropped if self.flagged is None else self.flagged
         return {"mode": "drop" if self.drop else "report", "options": asdict(self.options),
-                "outlier_samples": int(found.sum()),
+                "outlier_samples": int(self.flagged.sum()),
                 "dropped_samples": int(self.dropped.sum()),
                 "swapped_samples": int((self.swapped >= 0).sum()),
                 "dropped_fraction": float(self.dropped.sum()) / max(n_samples, 1)}
@@ -146,8 +145,6 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 def _jumps(x: np.ndarray):
     """The displacements into each frame v (F − 1, M, 3), what the neighbours imply for them
     (the median of the two before and the two after), and the jumps v − expected."""
-    import warnings
-
     v = np.diff(x, axis=0)  # v[t]: the displacement into frame t + 1
     pad = np.full((2,) + v.shape[1:], np.nan)
     vp = np.concatenate([pad, v, pad])
@@ -163,8 +160,6 @@ def jump_thresholds(x: np.ndarray, jump_m: float, sds: float) -> np.ndarray:
     """(M,) each marker's jump threshold: ``jump_m``, or ``sds`` times the median of its own
     departures from what its neighbours imply where that is larger (noisy markers: the paper's
     1 cm noise)."""
-    import warnings
-
     if x.shape[0] < 4:
         return np.full(x.shape[1], jump_m)
     _, _, jump = _jumps(x)
@@ -262,8 +257,6 @@ def _pair_bands(x: np.ndarray, cols: list[list[int]], opt: OutlierOptions):
         ia, ib = np.triu_indices(len(c), 1)
         a, b = np.asarray(c)[ia], np.asarray(c)[ib]
         d = np.linalg.norm(x[:, a] - x[:, b], axis=-1)  # (F, P)
-        import warnings
-
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             med = np.nanmedian(d, axis=0)
@@ -405,8 +398,8 @@ def clean_markers(markers: np.ndarray, labels: list[str], segment_markers: list[
     opt = options or OutlierOptions()
     x = np.array(markers, dtype=float)
     n_f, n_m = x.shape[:2]
-    none = Cleaning(x, np.zeros((n_f, n_m), dtype=bool), np.full((n_f, n_m), -1), [], opt,
-                    list(labels), np.zeros((n_f, n_m), dtype=bool), drop)
+    nothing = np.zeros((n_f, n_m), dtype=bool)
+    none = Cleaning(x, nothing, nothing, np.full((n_f, n_m), -1), [], opt, drop)
     if not opt.enabled or n_f < 4:
         return none
     cols = segment_columns(segment_markers, index)
@@ -462,8 +455,7 @@ def clean_markers(markers: np.ndarray, labels: list[str], segment_markers: list[
                     detail = f"{what} for {n} frames: dropped (the fit treats it as missing)"
                 events.append(MarkerEvent(lab, kind, start, n, detail, other))
     events.sort(key=lambda e: (e.start, e.marker, e.kind))
-    return Cleaning(x, dropped, partner, events, opt,
-                    list(labels), flagged, drop)
+    return Cleaning(x, flagged, dropped, partner, events, opt, drop)
 
 
 def gap_events(raw: np.ndarray, fitted: np.ndarray, labels: list[str]) -> list[MarkerEvent]:

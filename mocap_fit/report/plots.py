@@ -226,7 +226,7 @@ def plot_marker_residuals(res, path: Path, before=None, after=None) -> None:
     det_b = res.before_valid if res.before_valid is not None else np.ones(
         before["marker"].shape[:2], bool)
     det_a = res.determined() if res.determination is not None else np.ones_like(det_b)
-    dropped = _dropped_per_segment(res)
+    dropped = _outliers_per_segment(res)
     for k, name in enumerate(names):
         ax = axes[k // cols][k % cols]
         with warnings.catch_warnings():
@@ -252,23 +252,23 @@ def plot_marker_residuals(res, path: Path, before=None, after=None) -> None:
             ax.set_ylabel("marker residual (mm)")
     axes[0][0].legend(fontsize=8)
     _finish_grid(fig, axes, n, cols, path, _title(
-        res, "marker residuals per segment (RMS over its markers; blank: orientation not "
-             "determined; grey: weak; ticks: marker outliers)"), 12)
+        res, "marker residuals per segment (RMS of its markers; blank: undetermined; grey: "
+             "weak; ticks: outliers)"), 12)
 
 
-def _dropped_per_segment(res) -> np.ndarray | None:
+def _outliers_per_segment(res) -> np.ndarray | None:
     """(F, S) frames where a marker of the segment is an outlier (dropped before the fit with
     ``--outliers drop``, kept with ``report``: :mod:`mocap_fit.fit.outliers`), or None."""
+    from mocap_fit.fit.outliers import segment_columns
+
     cl = res.cleaning
-    found = None if cl is None else (cl.dropped if cl.flagged is None else cl.flagged)
-    if found is None or not found.any():
+    if cl is None or not cl.flagged.any():
         return None
-    index = res.trial.index()
-    out = np.zeros((res.trial.n_frames, len(res.model.segments)), dtype=bool)
-    for k, seg in enumerate(res.model.segments):
-        cols = [index[m] for m in seg.markers if m in index]
-        if cols:
-            out[:, k] = found[:, cols].any(axis=1)
+    cols = segment_columns([list(s.markers) for s in res.model.segments], res.trial.index())
+    out = np.zeros((res.trial.n_frames, len(cols)), dtype=bool)
+    for k, c in enumerate(cols):
+        if c:
+            out[:, k] = cl.flagged[:, c].any(axis=1)
     return out
 
 

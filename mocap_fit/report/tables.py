@@ -38,7 +38,8 @@ on, the same columns and values), both through pyarrow. :func:`mocap_fit.load_re
   power_w_kg (each side's joints at 0-100 % of each complete gait cycle, 101 points; written
   where the trial has one; see :mod:`mocap_fit.fit.gait`)
 - ``marker_events.csv``: frame,time,marker,kind,detail,n_frames (one row per run of frames of one
-  marker from ``frame`` on: kind outlier, a sample dropped before the fit; swap, two labels
+  marker from ``frame`` on: kind outlier, a sample dropped before the fit or kept (``detail``
+  says which); swap, two labels
   exchanged and swapped back; gap_filled, missing in the file and given by the fitted markers of
   ``markers_fit.csv``; see :mod:`mocap_fit.fit.outliers`)
 - ``residuals.csv``: frame,time,Fx_before,Fy_before,Fz_before,Mx_before,My_before,Mz_before,
