@@ -34,6 +34,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/scaling.py
 	$(BIN)/python bench/smoother.py
 	$(BIN)/python bench/smoother_real.py
+	$(BIN)/python bench/real_trials.py
 
 $(VENV)/.bench-installed: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'

@@ -21,6 +21,7 @@ import contextlib
 import functools
 import os
 import signal
+from pathlib import Path
 
 ENV = "MOCAP_FIT_KERNELS"
 
@@ -48,15 +49,70 @@ def backend(requested: str | None = None) -> str:
 
 def warm_up() -> float:
     """Compile (or load from numba's cache) every kernel, so that a batch's workers do not each
-    pay for it; returns the seconds it took (0 with the numpy backend)."""
-    if backend() != "numba":
+    pay for it; returns the seconds it took (0 with the numpy backend, or where
+    :func:`cache_is_warm` says that an earlier warm-up left every kernel in the cache)."""
+    want = (os.environ.get(ENV) or "numba").strip().lower()
+    if want == "numpy" or cache_is_warm() or backend() != "numba":
         return 0.0
     import time
 
     t0 = time.perf_counter()
     with signals_deferred():
         kernels().warm_up()
+    _write_stamp()
     return time.perf_counter() - t0
+
+
+def _stamp() -> tuple[Path, str] | None:
+    """Where the warm-up's stamp lives (beside numba's cache of the kernels, in the kernels'
+    ``__pycache__``) and what it must say: the kernels' source (size and modification time, as
+    numba's own index keys it), Python's and numba's versions, the machine and the cache folder
+    setting. None where the kernels' source cannot be found."""
+    import importlib.util
+    import platform
+    import sys
+    from importlib.metadata import PackageNotFoundError, version
+
+    spec = importlib.util.find_spec("mocap_fit.fit.kernels")
+    if spec is None or not spec.origin:
+        return None
+    src = Path(spec.origin)
+    try:
+        st = src.stat()
+        nb = version("numba")
+    except (OSError, PackageNotFoundError):
+        return None
+    text = (f"{st.st_size} {st.st_mtime_ns} python {sys.version.split()[0]} numba {nb} "
+            f"{platform.machine()} {platform.processor()} "
+            f"{os.environ.get('NUMBA_CACHE_DIR', '')}\n")
+    return src.parent / "__pycache__" / "mocap_fit_kernels.warm", text
+
+
+def cache_is_warm() -> bool:
+    """True where an earlier :func:`warm_up` of these kernels, with this Python, numba and
+    machine, left its stamp: every kernel is then in numba's cache, and a worker only loads it.
+    Costs a file read, not numba's import. A stale stamp (the cache deleted behind it) only
+    makes the workers compile, more slowly."""
+    got = _stamp()
+    if got is None:
+        return False
+    path, text = got
+    try:
+        return path.read_text() == text
+    except OSError:
+        return False
+
+
+def _write_stamp() -> None:
+    got = _stamp()
+    if got is None:
+        return
+    path, text = got
+    try:
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(text)
+    except OSError:
+        pass  # a read-only install: the next batch warms up again
 
 
 def kernels():

@@ -133,3 +133,27 @@ def test_batch_flight_metric_and_strict(tmp_path):
         assert s["after"]["joint_gap_max_m"] < 1e-9
     strict = CliRunner().invoke(cli, args + ["--force", "--strict"])
     assert strict.exit_code == 1  # the sample's Plug-in Gait hands warn (undetermined frames)
+
+
+def test_warm_up_leaves_a_stamp_that_spares_the_next_batch(tmp_path, monkeypatch):
+    """Issue 30: once a warm-up has left every kernel in numba's cache, the next batch's main
+    process does not load them again (its workers load them); a changed stamp warms up again."""
+    from mocap_fit import jit
+
+    if jit.backend() != "numba":
+        pytest.skip("numba is not importable")
+    jit.warm_up()
+    assert jit.cache_is_warm()
+    path, text = jit._stamp()
+    assert path.read_text() == text
+    loads = []
+    monkeypatch.setattr(jit, "kernels", lambda: loads.append(1))
+    assert jit.warm_up() == 0.0 and loads == []
+    path.write_text("stale\n")
+    try:
+        assert not jit.cache_is_warm()
+        monkeypatch.undo()
+        assert jit.warm_up() > 0.0
+        assert jit.cache_is_warm()
+    finally:
+        jit._write_stamp()

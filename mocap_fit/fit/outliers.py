@@ -42,6 +42,8 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from mocap_fit.robust import nanmedian
+
 KINDS = ("outlier", "swap", "gap_filled")
 
 
@@ -152,7 +154,7 @@ def _jumps(x: np.ndarray):
     near = np.stack([vp[0:m], vp[1:m + 1], vp[3:m + 3], vp[4:m + 4]])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        expect = np.nan_to_num(np.nanmedian(near, axis=0))
+        expect = np.nan_to_num(nanmedian(near, axis=0))
     return v, expect, v - expect
 
 
@@ -165,7 +167,7 @@ def jump_thresholds(x: np.ndarray, jump_m: float, sds: float) -> np.ndarray:
     _, _, jump = _jumps(x)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        typical = np.nan_to_num(np.nanmedian(np.linalg.norm(jump, axis=-1), axis=0))
+        typical = np.nan_to_num(nanmedian(np.linalg.norm(jump, axis=-1), axis=0))
     return np.maximum(jump_m, sds * typical)
 
 
@@ -259,9 +261,9 @@ def _pair_bands(x: np.ndarray, cols: list[list[int]], opt: OutlierOptions):
         d = np.linalg.norm(x[:, a] - x[:, b], axis=-1)  # (F, P)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(d, axis=0)
+            med = nanmedian(d, axis=0)
             dev = np.abs(d - med)
-            sig = 1.4826 * np.nanmedian(dev, axis=0)
+            sig = 1.4826 * nanmedian(dev, axis=0)
             skin = np.nanquantile(dev, 1.0 - opt.skin_fraction, axis=0)
         band = np.maximum(opt.rigid_floor_m, np.maximum(opt.rigid_sds * np.nan_to_num(sig),
                                                         opt.skin_factor * np.nan_to_num(skin)))
@@ -442,6 +444,8 @@ def clean_markers(markers: np.ndarray, labels: list[str], segment_markers: list[
                 ("outlier", unknown[:, k], "broke its segment's rigid distances, no pair of "
                  "the segment holding", False),
                 ("swap", sw[:, k], None, True)):
+            if not mask.any():
+                continue
             for start, n in _runs(mask):
                 other = ""
                 if what is None:

@@ -22,7 +22,6 @@ inputs are present.
 from __future__ import annotations
 
 import logging
-import warnings as _warnings
 from pathlib import Path
 
 import numpy as np
@@ -41,17 +40,12 @@ from mocap_fit.model.config import (
     rank_configs,
     segment_axes,
 )
+from mocap_fit.robust import nanmedian
 from mocap_fit.trial import Trial
 
 log = logging.getLogger(__name__)
 #: Calibration notes that are warnings (logged, and repeated in a fit's warnings).
 WARNING_NOTES = ("sex not given", "height not given", "mass not given", "implausible value")
-
-
-def _nanmedian(x: np.ndarray, axis=0) -> np.ndarray:
-    with _warnings.catch_warnings():
-        _warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(x, axis=axis)
 
 
 def resolve_markers(trial: Trial, config: Config) -> tuple[dict[str, list[str]], list[str]]:
@@ -225,7 +219,7 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         origin = get(spec.origin, f"landmark {spec.origin} of segment {name}")
         end = get(spec.end, f"landmark {spec.end} of segment {name}")
         seg_len = np.linalg.norm(end - origin, axis=-1)
-        length = float(_nanmedian(seg_len))
+        length = float(nanmedian(seg_len))
         if not np.isfinite(length) or length <= 0:
             raise InputError(src, f"segment {name}: no frame has both {spec.origin} and {spec.end}")
         cm_frac = _cm_fraction(spec, sex)
@@ -253,7 +247,7 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         rot, cm = frames[name], cms[name]
         labels, joints, p = pts[name]
         local = np.einsum("fji,fnj->fni", rot, p - cm[:, None])  # R^T (p - cm)
-        template = _nanmedian(local, axis=0)
+        template = nanmedian(local, axis=0)
         q_frames = None
         for _ in range(2):
             q, r, ok = register(template, p)
@@ -264,7 +258,7 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
             rmat = quat_to_matrix(np.where(ok[:, None], q, [0.0, 0.0, 0.0, 1.0]))
             loc = np.einsum("fji,fnj->fni", rmat, p - r[:, None])
             loc[~ok] = np.nan
-            template = _nanmedian(loc, axis=0)
+            template = nanmedian(loc, axis=0)
         if q_frames is None:
             poses[name] = (frames[name], cms[name])
             body_coords[name] = template
@@ -295,7 +289,7 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         for seg in (p, c):
             rmat, origin = poses[seg]
             loc = np.einsum("fji,fj->fi", rmat, jc[jname] - origin)
-            v = _nanmedian(loc, axis=0)
+            v = nanmedian(loc, axis=0)
             if not np.isfinite(v).all():
                 raise InputError(src, f"joint {jname}: no frame gives its position in {seg}")
             vals.append(v)
@@ -409,7 +403,7 @@ def _height_from_lengths(lm: Landmarks, cfg: Config, sex: str) -> float:
         if spec is None or spec.deleva is None:
             continue
         try:
-            length = float(_nanmedian(np.linalg.norm(lm.get(spec.end) - lm.get(spec.origin),
+            length = float(nanmedian(np.linalg.norm(lm.get(spec.end) - lm.get(spec.origin),
                                                      axis=-1)))
         except _Missing:
             continue
