@@ -55,6 +55,7 @@ from mocap_fit.fit.stage2 import (
 from mocap_fit.geometry.quaternion import quat_to_matrix
 from mocap_fit.model.body import BodyModel
 from mocap_fit.model.calibrate import WARNING_NOTES, calibrate
+from mocap_fit.runs import intervals
 from mocap_fit.trial import Trial
 
 METHODS = ("exact", "paper")
@@ -673,6 +674,23 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         h_held, notes = credible_flights(prob, ref.phases, ref.valid, pre.q, pre.r, tr.rate,
                                          mdl.height)
         warns += notes
+    # the contacts whose angular momentum follows the plates' angular impulse (the trajectory
+    # fit): those where the jointed pre-fit's H already does, to H_TOLERANCE (a model CM a
+    # centimetre off, as on the shared walks, would bend the motion to a drifting reference)
+    contact_held, impulse = None, None
+    if (pre is not None and smooth != "none" and tr.force_plates
+            and any(p.kind == "contact" for p in ref.phases)):
+        from mocap_fit.fit.momentum_term import credible_contacts, flight_free_impulse
+        from mocap_fit.fit.stage2 import plate_impulse
+
+        impulse = plate_impulse(ref, np.where(np.isfinite(ref.com), ref.com, com(prob, pre.r)),
+                                tr.rate)
+        if impulse is not None:
+            impulse = flight_free_impulse(ref.phases, impulse)
+            contact_held = credible_contacts(prob, ref.phases, ref.valid, pre.q, pre.r, impulse,
+                                             tr.rate, mdl.height)[0]
+            if not contact_held.any():
+                contact_held, impulse = None, None
     und = ~ind.determined
     if und.any():
         counts = und.sum(axis=0)
@@ -730,8 +748,8 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         sm = smooth_stage1(prob, q1, np.where(on[:, None], target, np.nan) if on.any()
                            else None, on if on.any() else None, cutoff=smooth,
                            h_pairs=conserved_pairs(ref.phases, ref.valid if h_held is None
-                                                   else ref.valid & h_held, on),
-                           cm_held=ref.valid)
+                                                   else ref.valid & h_held, on, contact_held),
+                           cm_held=ref.valid, h_impulse=impulse)
         step_s["smoother"] = _time.perf_counter() - t_smooth
         q1, r1, R1 = sm.q, sm.r, quat_to_matrix(sm.q)
         det = determination(prob, R1, r1)
@@ -740,6 +758,9 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                                                                 strict=True)},
                      "requested": smooth, "iterations": sm.iterations,
                      "converged": sm.converged}
+        if contact_held is not None:
+            smoothing["angular_impulse_followed_s"] = [
+                [a / tr.rate, (b - 1) / tr.rate] for a, b in intervals(contact_held)]
         iterations["smoother"] = sm.iterations
         if not sm.converged:
             warns.append(f"smoother stopped after {sm.iterations} iterations without converging "

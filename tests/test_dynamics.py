@@ -3,8 +3,8 @@ orientation change, no momentum jumps, |dL/dt| follows the plates and gravity.
 
 The figures are those of ``summary.json``'s ``dynamic_consistency``
 (:mod:`mocap_fit.fit.consistency`; on the trials below it gives what
-``../shared/tools/consistency.py`` gives, taken over every window start instead of every half
-window)."""
+an independent check of ``kinematics.csv`` (integrating ω over 0.1 s windows against the
+orientation change) gives, taken over every window start instead of every half window)."""
 
 from __future__ import annotations
 

@@ -137,6 +137,77 @@ def test_residual_force_is_rounding_up_to_the_reference_edges_on_a_walk():
     assert np.allclose(savgol_pieces(x, [10, 30], 7, 1.0, 1)[:, 0], 2 * np.arange(40.0))
 
 
+def test_residual_moment_follows_the_plates_where_the_contacts_are_credible(jump):
+    """Issue 25/26: on a contact whose jointed pre-fit H already follows the plates' angular
+    impulse (to momentum_term.H_TOLERANCE), the trajectory fit makes H follow it, as it holds H
+    in flight: the sample jump's residual moment after the fit is under the issue's 5 N m
+    (1.7 N m peak; 29.5 N m before this, 51 N m on the independent fit)."""
+    kin = jump.kinetics()
+    s = jump.summary()
+    assert s["smoothing"]["angular_impulse_followed_s"]  # both contacts followed
+    after = s["residuals"]["after"]["overall"]
+    assert after["peak_moment_n_m"] <= 5.0
+    assert after["rms_moment_n_m"] <= 1.0
+    assert np.nanmax(np.linalg.norm(kin.before.moment, axis=-1)) > 40.0
+    assert s["dynamic_consistency"]["omega_integration_max_deg"] <= 1.0
+
+
+@pytest.fixture(scope="module")
+def sample_jump2():
+    from mocap_fit.pipeline import fit_trial
+
+    require_corpus()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return fit_trial(C3D_DIR / "c3d-org/sample00/Sample_Jump2.c3d", config="helen_hayes")
+
+
+def test_sample_jump2_residual_moment_with_its_contacts_followed(sample_jump2):
+    """Sample_Jump2's two contacts are credible (the pre-fit departs from the plates' angular
+    impulse by 1.1 and 1.4 kg m²/s RMS, under 1.66): its residual moment after the fit is 16.0
+    N m peak and 5.1 N m RMS (59.6 and 14.3 with H free on the plates), for 0.26 mm more marker
+    RMS (15.8 mm against the jointed fit's 14.2) and ω still within 1° of the orientations."""
+    s = sample_jump2.summary()
+    assert len(s["smoothing"]["angular_impulse_followed_s"]) == 2
+    after = s["residuals"]["after"]["overall"]
+    assert after["peak_moment_n_m"] <= 17.0
+    assert after["rms_moment_n_m"] <= 5.5
+    assert s["consistency_cost"]["marker_rms_m"] <= 0.0160
+    assert s["dynamic_consistency"]["omega_integration_max_deg"] <= 1.0
+
+
+@pytest.mark.xfail(strict=True, reason="Sample_Jump2's peak residual moment is 16 N m, at the "
+                   "take-off and the landing: the issue's 5 N m is not met there")
+def test_sample_jump2_residual_moment_under_5_n_m(sample_jump2):
+    assert sample_jump2.summary()["residuals"]["after"]["overall"]["peak_moment_n_m"] <= 5.0
+
+
+def test_walk_contacts_are_not_credible_and_stay_free():
+    """On the shared walks the model's CM is off (the residual moment's estimate: 3.8 cm on
+    btk), and the pre-fit's H departs from the plates' angular impulse by 3.3 kg m²/s RMS
+    (over btk's 1.1): the contact is not followed, and the fit is unchanged by it."""
+    from mocap_fit.fit.momentum_term import credible_contacts, flight_free_impulse
+    from mocap_fit.fit.reference import Phase
+
+    prob_free = np.zeros(10, dtype=bool)
+    held, notes = credible_contacts(None, [Phase("flight", 0, 10)], prob_free, None, None,
+                                    np.zeros((10, 3)), 100.0, 1.7)
+    assert not held.any() and notes == []
+    imp = np.cumsum(np.ones((10, 3)), axis=0)
+    out = flight_free_impulse([Phase("contact", 0, 4), Phase("flight", 4, 8),
+                               Phase("contact", 8, 10)], imp)
+    assert np.allclose(np.diff(out[4:8], axis=0), 0.0)  # no impulse between flight frames
+    assert np.allclose(np.diff(out[:5], axis=0), 1.0)  # the take-off step keeps its impulse
+    require_corpus()
+    from mocap_fit.pipeline import fit_trial
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(C3D_DIR / "btk/PiG_Motion-FlatFoot-Full.c3d",
+                        static=C3D_DIR / "btk/PiG_Calibration-FlatFoot-Full.c3d")
+    assert "angular_impulse_followed_s" not in res.summary()["smoothing"]
+
+
 def test_plates_go_to_the_foot_standing_on_them(jump):
     """On the jump each plate carries one foot (left plate y > 0 -> foot_l) and no foot's load is
     unknown; the GRF's total on the feet is the plates' total."""

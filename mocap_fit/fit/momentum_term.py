@@ -139,19 +139,77 @@ def credible_flights(prob: Problem, phases, ref_valid: np.ndarray, q: np.ndarray
     return keep, notes
 
 
-def conserved_pairs(phases, ref_valid: np.ndarray, valid_p: np.ndarray) -> np.ndarray:
+def conserved_pairs(phases, ref_valid: np.ndarray, valid_p: np.ndarray,
+                    contact_held: np.ndarray | None = None) -> np.ndarray:
     """:func:`flight_pairs` of a fit's phases (``Phase`` objects with start, stop, kind): the
     frames t where the trajectory conserves its angular momentum from t to t + 1, both in one
     flight phase where the reference applies (``ref_valid`` (F,)), the CM held from t − 1 to
-    t + 2 (``valid_p`` (F,))."""
+    t + 2 (``valid_p`` (F,)). With ``contact_held`` (F,), also the frames of the contact phases
+    where it is True, whose H then follows the plates' angular impulse
+    (:func:`credible_contacts`): a held contact and a flight beside it are one run, so that H
+    is held across the take-off and the landing too."""
     n_f = len(ref_valid)
-    flight = np.zeros(n_f, dtype=bool)
+    held = np.zeros(n_f, dtype=bool)
     phase = np.full(n_f, -1)
     for k, p in enumerate(phases):
         phase[p.start:p.stop] = k
-        flight[p.start:p.stop] = p.kind == "flight"
-    return flight_pairs(flight & np.asarray(ref_valid, dtype=bool), phase,
+        if p.kind == "flight":
+            held[p.start:p.stop] = True
+        elif p.kind == "contact" and contact_held is not None:
+            held[p.start:p.stop] = contact_held[p.start:p.stop]
+    if contact_held is not None:
+        phase = np.cumsum(np.r_[True, held[1:] != held[:-1]])  # runs of held frames
+    return flight_pairs(held & np.asarray(ref_valid, dtype=bool), phase,
                         np.asarray(valid_p, dtype=bool))
+
+
+def flight_free_impulse(phases, impulse: np.ndarray) -> np.ndarray:
+    """The angular impulse (F, 3) with its increments zero between two frames of one flight
+    phase (what the plates read in flight is their noise, not a moment on the body)."""
+    inc = np.diff(np.nan_to_num(impulse), axis=0)
+    for p in phases:
+        if p.kind == "flight":
+            inc[p.start:max(p.start, p.stop - 1)] = 0.0
+    return np.concatenate([np.zeros((1, 3)), np.cumsum(inc, axis=0)])
+
+
+def credible_contacts(prob: Problem, phases, ref_valid: np.ndarray, q: np.ndarray,
+                      r: np.ndarray, impulse: np.ndarray, rate: float, height: float,
+                      tolerance: float = H_TOLERANCE) -> tuple[np.ndarray, list[str]]:
+    """(F,) True on the contact phases (every contact measured by the plates) whose angular
+    momentum is to follow the plates' angular impulse ``impulse`` (F, 3), ∫ M_ext dt about the
+    CM reference: those where the H of the jointed fit q, r (without the CM reference) less the
+    impulse departs from its mean over the phase by at most ``tolerance`` m h²/s RMS, as
+    :func:`credible_flights` asks of a flight. A model whose CM sits a centimetre off under a
+    body's weight makes the impulse drift by several kg m²/s over a stance (the shared walks:
+    3.3-3.4 kg m²/s, over 1.1-2.4); there H is left free and the note says so."""
+    from mocap_fit.fit.kinematics import angular_momentum
+    from mocap_fit.fit.stage2 import differentiate
+
+    valid = np.asarray(ref_valid, dtype=bool)
+    held = np.zeros(len(valid), dtype=bool)
+    notes: list[str] = []
+    contacts = [p for p in phases if p.kind == "contact" and valid[p.start:p.stop].any()]
+    if not contacts:
+        return held, notes
+    w, v = differentiate(q, r, rate)
+    h = angular_momentum(prob, quat_to_matrix(q), r, w, v) - impulse
+    limit = tolerance * prob.total_mass * height ** 2
+    for p in contacts:
+        sl = slice(p.start, p.stop)
+        good = valid[sl] & np.isfinite(h[sl]).all(axis=1)
+        hp = h[sl][good]
+        if len(hp) < 2:
+            continue
+        dev = float(np.sqrt(np.mean(np.sum((hp - hp.mean(axis=0)) ** 2, axis=1))))
+        if dev <= limit:
+            held[sl] = valid[sl]
+        else:
+            notes.append(f"{p.start / rate:.3f}-{(p.stop - 1) / rate:.3f} s: the jointed fit's "
+                         f"angular momentum departs from the plates' angular impulse by "
+                         f"{dev:.1f} kg m²/s RMS (over {limit:.1f}: the model's CM off?): it is "
+                         "not made to follow it there (the residual moment reports it)")
+    return held, notes
 
 
 def difference_terms(h: np.ndarray, jac: np.ndarray, pairs: np.ndarray

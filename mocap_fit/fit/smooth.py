@@ -561,7 +561,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                   max_iter: int | None = None, tol: float = 1e-7,
                   backend: str | None = None,
                   h_pairs: np.ndarray | None = None, h_weight: float | None = None,
-                  cm_held: np.ndarray | None = None) -> SmoothResult:
+                  cm_held: np.ndarray | None = None,
+                  h_impulse: np.ndarray | None = None) -> SmoothResult:
     """The smoothed trajectory (see the module docstring) from the per-frame solution q0.
 
     Parameters
@@ -571,7 +572,11 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     ref_com, ref_valid : the CM reference (F, 3) and where it applies (F,); None: nowhere
     cutoff : ``"auto"`` (per segment, by GCV) or a cut-off in Hz for every segment
     h_pairs : frames t (P,) where the angular momentum is conserved from t to t + 1 (in flight;
-        :func:`mocap_fit.fit.momentum_term.flight_pairs`), or None
+        :func:`mocap_fit.fit.momentum_term.flight_pairs`), or changes by the external moments'
+        angular impulse (on the plates, with ``h_impulse``), or None
+    h_impulse : (F, 3) ∫ M_ext dt about the CM reference, kg m²/s (the plates' angular
+        impulse, 0 in flight): the term is then ½ w Σ |H(t + 1) − H(t) − (h_impulse(t + 1) −
+        h_impulse(t))|²; None: zero (conservation)
     h_weight : the weight w of that term, ½ w Σ |H(t + 1) − H(t)|² (m² per (kg m²/s)²);
         default :data:`H_WEIGHT`
     max_iter : the iterations at most; default :data:`MAX_ITER`, three times as many with the
@@ -705,6 +710,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             h, jac = momentum_and_jacobian(prob, q[lo_f:hi_f], sub, jl_inv(sub), a_tilde,
                                            rate)
             e_run, gm_run = difference_terms(h, jac, run - lo_f)
+            if h_impulse is not None:
+                e_run = e_run - (h_impulse[run + 1] - h_impulse[run])
             es.append(e_run)
             gms.append(gm_run)
         e, gm = np.concatenate(es), np.concatenate(gms)

@@ -166,12 +166,7 @@ def momentum_reference(prob: Problem, ref: Reference, R, r, w, v, rate: float,
     integ = np.zeros((n_f, 3))
     if ref.grf is not None:
         # M_ext about the CM: Σ (COP − r_c) × GRF + free = Σ COP × GRF + free − r_c × Σ GRF
-        rc = np.where(np.isfinite(ref.com), ref.com, com(prob, r))
-        integ = _moment_integral_analog(ref, rc, rate)
-        if integ is None:
-            m_ext = ref.moment_cop - np.cross(rc, ref.grf)
-            m_ext[~np.isfinite(m_ext)] = 0.0
-            integ = cumtrapz(m_ext, 1.0 / rate)
+        integ = plate_impulse(ref, np.where(np.isfinite(ref.com), ref.com, com(prob, r)), rate)
     spans = [(a, b) for a, b, _ in ref.intervals] if ref.intervals else intervals(valid)
     for a, b in spans:
         sl = slice(a, b)
@@ -214,6 +209,20 @@ def continued_reference(prob: Problem, mref: MomentumReference, R, r, w0, v0, ra
     return MomentumReference(L=np.where(on_l[:, None], l0 + cl, mref.L),
                              H=np.where(on_h[:, None], h0 + ch, mref.H), valid=on_l,
                              notes=mref.notes, valid_h=on_h)
+
+
+def plate_impulse(ref: Reference, rc: np.ndarray, rate: float) -> np.ndarray | None:
+    """∫ M_ext dt (F, 3), kg m²/s, from the trial's start: the plates' angular impulse about the
+    CM rc (F, 3), at the analog rate where the reference has the plates' wrench, else from the
+    frame-rate moment; None without plates."""
+    if ref.grf is None:
+        return None
+    integ = _moment_integral_analog(ref, rc, rate)
+    if integ is None:
+        m_ext = ref.moment_cop - np.cross(rc, ref.grf)
+        m_ext[~np.isfinite(m_ext)] = 0.0
+        integ = cumtrapz(m_ext, 1.0 / rate)
+    return integ
 
 
 def _moment_integral_analog(ref: Reference, rc: np.ndarray, rate: float) -> np.ndarray | None:
