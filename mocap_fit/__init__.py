@@ -2,7 +2,8 @@
 
 The pipeline: :mod:`mocap_fit.io` (trials) -> :mod:`mocap_fit.model` (de Leva body model,
 calibration) -> :mod:`mocap_fit.fit` (independent fit, stage 1, stage 2) ->
-:mod:`mocap_fit.report` (tables, plots, Rerun). :func:`fit_trial` runs it on one trial;
+:mod:`mocap_fit.report` (tables, plots, Rerun). :func:`fit_trial` runs it on one trial
+(its options in one :class:`FitOptions`, the outputs' in one :class:`OutputOptions`);
 :func:`load_result` reads a finished fit back.
 """
 
@@ -15,8 +16,8 @@ from mocap_fit.errors import InputError, MocapFitError
 _logging.getLogger("mocap_fit").addHandler(_logging.NullHandler())
 
 __version__ = "0.1.0"
-__all__ = ["fit_trial", "FitResult", "load_result", "LoadedResult", "InputError",
-           "MocapFitError", "__version__"]
+__all__ = ["fit_trial", "FitResult", "FitOptions", "OutputOptions", "load_result",
+           "LoadedResult", "InputError", "MocapFitError", "__version__"]
 
 
 def __getattr__(name):
@@ -24,6 +25,10 @@ def __getattr__(name):
         from mocap_fit import pipeline
 
         return getattr(pipeline, name)
+    if name in ("FitOptions", "OutputOptions"):
+        from mocap_fit import options
+
+        return getattr(options, name)
     if name in ("load_result", "LoadedResult"):
         from mocap_fit.report import load
 

@@ -15,10 +15,12 @@ import glob
 import os
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 from mocap_fit.errors import InputError, MocapFitError
+from mocap_fit.options import CALIBRATION, FitOptions, OutputOptions
 
 DYNAMICS_FIELDS = ["omega_integration_max_deg", "dL_dt_max_body_weights"]
 #: the marker samples dropped and swapped back before the fit (summary.json marker_cleaning)
@@ -30,9 +32,15 @@ TRIAL_SUFFIXES = (".c3d", ".trc", ".csv")
 
 @dataclass
 class Job:
+    """One trial of a batch: where it is, where its outputs go, how it is fitted and written,
+    and the calibrated model (or model.json) or the static that every trial shares."""
+
     trial: Path
     out: Path
-    options: dict
+    fit: FitOptions = field(default_factory=FitOptions)
+    output: OutputOptions = field(default_factory=OutputOptions)
+    model: Any = None
+    static: Any = None
 
 
 def expand(inputs: list[str]) -> list[Path]:
@@ -96,13 +104,8 @@ def _run_job(job: Job) -> dict:
     t0 = time.perf_counter()
     row = {"trial": str(job.trial), "out": str(job.out), "status": "ok", "error": ""}
     try:
-        opts = dict(job.options)
-        rrd = opts.pop("rrd", True)
-        plots = opts.pop("plots", True)
-        fmt = opts.pop("fmt", "csv")
-        trc_up = opts.pop("trc_up", "z")
-        res = fit_trial(job.trial, **opts)
-        res.save(job.out, rrd=rrd, plots=plots, force=True, fmt=fmt, trc_up=trc_up)
+        res = fit_trial(job.trial, model=job.model, static=job.static, options=job.fit)
+        res.save(job.out, job.output, force=True)
         s = res.summary()
         row["frames"] = s["frames"]
         row["warnings"] = len(s["warnings"])
@@ -123,11 +126,29 @@ def _run_job(job: Job) -> dict:
     return row
 
 
+def batch_options(options: FitOptions | dict | None, output: OutputOptions | None
+                  ) -> tuple[FitOptions, OutputOptions]:
+    """The batch's fit and output options: ``options`` a FitOptions, or a mapping of fit and
+    output option names (``{"method": "paper", "rrd": False}``)."""
+    output = output if output is not None else OutputOptions()
+    if isinstance(options, FitOptions):
+        return options, output
+    values = dict(options or {})
+    out_names = {f.name for f in fields(OutputOptions)}
+    out_values = {k: values.pop(k) for k in list(values) if k in out_names}
+    if out_values:
+        output = OutputOptions(**{**{f.name: getattr(output, f.name)
+                                     for f in fields(OutputOptions)}, **out_values})
+    return FitOptions.from_mapping(values), output
+
+
 def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None = None,
               static: str | Path | None = None, model: str | Path | None = None,
-              force: bool = False, scheduler: str | None = None, options: dict | None = None,
+              force: bool = False, scheduler: str | None = None,
+              options: FitOptions | dict | None = None, output: OutputOptions | None = None,
               progress: bool = True) -> list[dict]:
-    """Run the batch; returns one row per trial (skipped ones included)."""
+    """Run the batch; returns one row per trial (skipped ones included). ``options``: every
+    trial's fit options (:func:`batch_options`), ``output`` what each writes."""
     import pandas as pd
 
     from mocap_fit.io.tables import atomic_write_text
@@ -138,26 +159,25 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
     out_path = Path(out) if out else None
     if out_path is not None:
         out_path.mkdir(parents=True, exist_ok=True)
-    opts = dict(options or {})
+    opts, output = batch_options(options, output)
     deps = [Path(p) for p in (static, model) if p]
-    if static and str(opts.get("functional")) == "self":
+    shared_model, shared_static = None, None
+    if static and str(opts.functional) == "self":
         # as for a fit, "self" is each fitted trial: every job calibrates from the static with
         # its own trial as the range of motion
-        opts["static"] = str(static)
+        shared_static = str(static)
     elif static:
         from mocap_fit.io import load_trial
         from mocap_fit.model import calibrate
 
-        cal = {k: opts.get(k) for k in ("config", "mass", "height", "sex", "subject",
-                                         "functional")}
-        opts["model"] = calibrate(load_trial(static), cal.pop("config"), **cal)
+        cal = opts.calibration()
+        shared_model = calibrate(load_trial(static), cal.pop("config"), **cal)
     elif model:
-        opts["model"] = str(model)
-    if "static" not in opts:
-        for k in ("config", "mass", "height", "sex", "subject", "functional"):
-            if static or model:
-                opts.pop(k, None)
-    all_jobs = [Job(t, o, opts) for t, o in zip(trials, out_dirs(trials, out_path), strict=True)]
+        shared_model = str(model)
+    if shared_model is not None:  # the model is calibrated: its own configuration holds
+        opts = opts.updated(**dict.fromkeys(CALIBRATION))
+    all_jobs = [Job(t, o, opts, output, shared_model, shared_static)
+                for t, o in zip(trials, out_dirs(trials, out_path), strict=True)]
     rows: list[dict] = []
     todo = []
     for job in all_jobs:

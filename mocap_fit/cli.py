@@ -417,32 +417,28 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
     """Fit TRIAL (C3D, CSV or TRC) and write tables, plots and a Rerun recording."""
     from pathlib import Path
 
-    from mocap_fit import validate
-    from mocap_fit.fit.smooth import check_smooth
+    from mocap_fit.options import FitOptions, OutputOptions
     from mocap_fit.pipeline import fit_trial
 
-    if mass is not None:
-        validate.number(mass, "--mass", "body mass", "mass_kg")
-    if height is not None:
-        validate.number(height, "--height", "height", "height_m")
+    opts = FitOptions(config=config, mass=mass, height=height, sex=sex,
+                      subject=parse_subject(subject), functional=functional, method=method,
+                      flight=parse_flight(flight) or None, phases=phases, gravity=gravity,
+                      metric=metric, smooth=smooth, grf_filter=grf_filter, correct=correct,
+                      outliers=outliers)
+    output = OutputOptions(rrd=not no_rrd, plots=not no_plots, fmt=table_format,
+                           trc_up=trc_up, force=force)
     if model_path and static:
         raise InputError("--model", "give --model or --static, not both")
-    smooth = check_smooth(smooth, method)
     out = Path(out_dir) if out_dir else default_out_dir(trial)
     if out.exists() and not force:
         raise InputError(out, "already exists (use --force to replace it)")
     progress = Progress(not quiet)
     try:
         with warnings_on_stderr(not quiet, progress):
-            res = fit_trial(trial, model=model_path, static=static, config=config, mass=mass,
-                            height=height, sex=sex, subject=parse_subject(subject),
-                            method=method, flight=parse_flight(flight), phases=phases,
-                            metric=metric, gravity=gravity, progress=progress,
-                            functional=functional, smooth=smooth, grf_filter=grf_filter,
-                            correct=correct, outliers=outliers)
+            res = fit_trial(trial, model=model_path, static=static, options=opts,
+                            progress=progress)
         progress("writing", str(out))
-        res.save(out, rrd=not no_rrd, plots=not no_plots, force=force, fmt=table_format,
-                 trc_up=trc_up)
+        res.save(out, output)
     finally:
         progress.done()
     summary = res.summary()
@@ -506,19 +502,19 @@ def batch(inputs, jobs, static, model_path, config, mass, height, sex, subject, 
 
     Exit code 1 when any trial failed."""
     from mocap_fit.batch import format_table, run_batch
-    from mocap_fit.fit.smooth import check_smooth
+    from mocap_fit.options import FitOptions, OutputOptions
 
     if model_path and static:
         raise InputError("--model", "give --model or --static, not both")
-    options = {"config": config, "mass": mass, "height": height, "sex": sex,
-               "subject": parse_subject(subject), "functional": functional, "method": method,
-               "flight": parse_flight(flight) or None, "phases": phases, "gravity": gravity,
-               "metric": metric, "smooth": check_smooth(smooth, method),
-               "grf_filter": grf_filter, "correct": correct, "outliers": outliers,
-               "rrd": not no_rrd, "plots": not no_plots, "fmt": table_format,
-               "trc_up": trc_up}
+    opts = FitOptions(config=config, mass=mass, height=height, sex=sex,
+                      subject=parse_subject(subject), functional=functional, method=method,
+                      flight=parse_flight(flight) or None, phases=phases, gravity=gravity,
+                      metric=metric, smooth=smooth, grf_filter=grf_filter, correct=correct,
+                      outliers=outliers)
+    output = OutputOptions(rrd=not no_rrd, plots=not no_plots, fmt=table_format, trc_up=trc_up)
     rows = run_batch(list(inputs), out=out_dir, jobs=jobs, static=static, model=model_path,
-                     force=force, scheduler=scheduler, options=options, progress=not quiet)
+                     force=force, scheduler=scheduler, options=opts, output=output,
+                     progress=not quiet)
     if not quiet:
         click.echo(format_table(rows))
     for r in rows:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import time as _time
 import warnings as _warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -55,10 +55,10 @@ from mocap_fit.fit.stage2 import (
 from mocap_fit.geometry.quaternion import quat_to_matrix
 from mocap_fit.model.body import BodyModel
 from mocap_fit.model.calibrate import WARNING_NOTES, calibrate
+from mocap_fit.options import FitOptions, OutputOptions
 from mocap_fit.runs import intervals
 from mocap_fit.trial import Trial
 
-METHODS = ("exact", "paper")
 log = logging.getLogger(__name__)
 
 
@@ -392,15 +392,18 @@ class FitResult:
                          "min_m2": float(lam.min()) if lam.size else None}
         return out
 
-    def save(self, out_dir: str | Path, rrd: bool = True, plots: bool = True,
-             force: bool = False, fmt: str = "csv", trc_up: str = "z") -> Path:
-        """Write every output file into ``out_dir`` atomically (see the README); tables as
-        ``fmt`` "csv" or "parquet"; the TRC and the OpenSim model with ``trc_up`` ("z", the
-        lab's, or "y", OpenSim's) as their vertical axis."""
+    def save(self, out_dir: str | Path, output: OutputOptions | None = None,
+             **output_values) -> Path:
+        """Write every output file into ``out_dir`` atomically (``docs/outputs.md``), as
+        ``output`` says (:class:`mocap_fit.options.OutputOptions`: the recording, the plots,
+        the tables' format, the TRC's vertical axis, replacing an existing folder); keyword
+        arguments named as its fields (``rrd=False``) update it."""
         from mocap_fit.report.save import save_result
 
-        return save_result(self, Path(out_dir), rrd=rrd, plots=plots, force=force, fmt=fmt,
-                           trc_up=trc_up)
+        out = output if output is not None else OutputOptions()
+        if output_values:
+            out = replace(out, **output_values)
+        return save_result(self, Path(out_dir), **out.save_arguments())
 
 
 def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subject,
@@ -470,7 +473,6 @@ def model_config(config, model: BodyModel, warns: list[str]):
 
 
 #: --outliers: drop the outliers found, report them only, or seek none
-OUTLIER_MODES = ("drop", "report", "none")
 
 
 def clean_trial(trial: Trial, model: BodyModel, cfg, outliers: str):
@@ -534,14 +536,19 @@ def before_state(prob: Problem, ind, rate: float) -> State:
     return State(qb, rb, wb, vb)
 
 
+def _fit_options(options: FitOptions | None, values: dict) -> FitOptions:
+    """``options`` (default ``FitOptions()``) updated by the keyword arguments ``values``."""
+    base = options if options is not None else FitOptions()
+    if not values:
+        return base
+    return FitOptions.from_mapping({**{f.name: getattr(base, f.name) for f in fields(base)},
+                                    **values})
+
+
 def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = None,
-              static: str | Path | Trial | None = None, config=None, mass: float | None = None,
-              height: float | None = None, sex: str | None = None, subject: dict | None = None,
-              method: str = "exact", flight: list[tuple[float, float]] | None = None,
-              phases: str = "auto", metric: str = "identity", gravity: float | None = None,
+              static: str | Path | Trial | None = None, options: FitOptions | None = None, *,
               schedule: Schedule | None = None, velocity_schedule: VelocitySchedule | None = None,
-              progress=None, functional=None, smooth=None, grf_filter: str = "matched",
-              correct: str = "mass", outliers: str = "drop", _log: bool = True) -> FitResult:
+              progress=None, _log: bool = True, **option_values) -> FitResult:
     """Fit a trial: the independent fit, stage 1 and stage 2.
 
     Parameters
@@ -549,6 +556,10 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     trial : path or Trial
     model : BodyModel or a model.json path (its markers define the segments; no config needed)
     static : a static trial to calibrate from (else the trial itself calibrates the model)
+    options : every option of the fit (:class:`mocap_fit.options.FitOptions`, validated when
+        made); default ``FitOptions()``. Keyword arguments named as its fields update it:
+        ``fit_trial(t, method="paper")`` is ``fit_trial(t, options=FitOptions(method="paper"))``.
+        The options, as its fields are named:
     config, mass, height, sex, subject : calibration options (see :func:`calibrate`)
     method : "exact" (constraints met exactly) or "paper" (Algo_p and Algo_v penalties)
     flight : explicit flight intervals in seconds [(t0, t1), ...]
@@ -583,40 +594,24 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     >>> result = fit_trial("jump.c3d", static="static.c3d")  # doctest: +SKIP
     >>> result.summary()["after"]["joint_gap_max_m"]  # doctest: +SKIP
     """
-    from mocap_fit.fit.smooth import check_smooth
     from mocap_fit.io import load_trial
-    from mocap_fit.kinetics.estimates import CORRECTIONS
-    from mocap_fit.kinetics.external import check_grf_filter
 
-    if correct not in CORRECTIONS:
-        raise InputError("--correct", f"must be one of {', '.join(CORRECTIONS)}, not "
-                                      f"{correct!r}")
-    smooth = check_smooth(smooth, method)
-    check_grf_filter(grf_filter)
-    if outliers not in OUTLIER_MODES:
-        raise InputError("--outliers", f"must be one of {', '.join(OUTLIER_MODES)}, not "
-                                       f"{outliers!r}")
-    if method not in METHODS:
-        raise InputError("--method", f"must be one of {', '.join(METHODS)}, not {method!r}")
-    if phases not in ("auto", "none"):
-        raise InputError("--phases", f"must be auto or none, not {phases!r}")
+    opts = _fit_options(options, option_values)
+    config, mass, height, sex, subject = opts.config, opts.mass, opts.height, opts.sex, \
+        opts.subject
+    method, flight, phases, metric, gravity = opts.method, opts.flight, opts.phases, \
+        opts.metric, opts.gravity
+    functional, grf_filter, correct, outliers = opts.functional, opts.grf_filter, \
+        opts.correct, opts.outliers
+    smooth = opts.smoothing
     say = progress or (lambda *_: None)
     t0 = _time.perf_counter()
     step_s: dict = {}
     tr = trial if isinstance(trial, Trial) else load_trial(trial)
-    if isinstance(smooth, float) and smooth >= tr.rate / 2:
-        raise InputError(tr.source or "--smooth", f"--smooth {smooth:g} Hz is at or above the "
-                                                  f"Nyquist frequency ({tr.rate / 2:g} Hz)")
+    opts.check_trial(tr.rate, tr.duration, tr.source)
     if tr.n_frames < 3:
         raise InputError(tr.source, f"{tr.n_frames} frames: a fit needs at least 3 (velocities "
                                     "are differentiated over time)")
-    if flight:
-        slack = 1.0 / tr.rate
-        for a, b in flight:
-            if not (np.isfinite(a) and np.isfinite(b) and b > a and a >= -slack
-                    and b <= tr.duration + slack):
-                raise InputError("--flight", f"{a}:{b} is not an interval within the trial "
-                                             f"(0 to {tr.duration:.3f} s)")
     say("model", "calibrating" if model is None else "reading the model")
     if model is None:
         from mocap_fit.model.config import Config, load_config
@@ -721,7 +716,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     step_s["stage1"] = _time.perf_counter() - t_stage1
     R1 = quat_to_matrix(q1)
     det = determination(prob, R1, r1)
-    roll_prior = getattr(s1, "roll_prior", None)
+    roll_prior = s1.roll_prior
     if roll_prior is None:
         roll_prior = np.zeros(det.shape, dtype=bool)
     weak = ~((det >= WEAK_M2) | roll_prior)
@@ -730,7 +725,7 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         parts = [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
         warns.append(f"orientation weakly determined (normal-equation λ_min < {WEAK_M2:g} m²) "
                      f"for: {', '.join(parts)}; see determination.csv")
-    if getattr(s1, "reseeded", 0):
+    if s1.reseeded:
         iterations["stage1_frames_reseeded"] = s1.reseeded
     undetermined = s1.undetermined
     if undetermined is not None and undetermined.any():
@@ -809,11 +804,11 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         fixed, applied = corrected_model(mdl, first, correct)
         if fixed is not None:
             say("reference", "fitting again with the model's estimated errors corrected")
-            again = fit_trial(tr, model=fixed, config=cfg, subject=subject, method=method,
-                              flight=flight, phases=phases, metric=metric, gravity=gravity,
-                              schedule=schedule, velocity_schedule=velocity_schedule,
-                              progress=progress, smooth=smooth, grf_filter=grf_filter,
-                              correct="none", outliers="none", _log=False)
+            again = fit_trial(tr, model=fixed, options=FitOptions(
+                config=cfg, subject=subject, method=method, flight=flight, phases=phases,
+                metric=metric, gravity=gravity, smooth=smooth, grf_filter=grf_filter,
+                correct="none", outliers="none"), schedule=schedule,
+                velocity_schedule=velocity_schedule, progress=progress, _log=False)
             again.cleaning, again.raw_markers = cleaning, raw_trial.markers
             parts = []
             if "mass_kg" in applied:

@@ -73,6 +73,10 @@ class Stage1Result:
     iterations: list[int] = field(default_factory=list)  # self iterations per weighting step
     history: list[dict] = field(default_factory=list)  # max gap and |P| after each κ
     undetermined: np.ndarray | None = None  # (F, S) orientation not fixed even with joints
+    # as exact1.Exact1Result has them (the two stage-1 results share one interface): the paper's
+    # penalty iterations re-seed no frame and take no roll from a roll reference
+    reseeded: int = 0
+    roll_prior: np.ndarray | None = None
 
 
 def coupled_degenerate(prob: Problem) -> np.ndarray:

@@ -97,14 +97,10 @@ def gait_document(res) -> dict:
             "file_events": compare_events(res.trial.events, res.events, res.trial.rate)}
 
 
-def save_result(res, out_dir: Path, rrd: bool = True, plots: bool = True,
-                force: bool = False, fmt: str = "csv", trc_up: str = "z") -> Path:
-    from mocap_fit.report.tables import FORMATS
-
-    if fmt not in FORMATS:
-        raise InputError("--format", f"must be one of {', '.join(FORMATS)}, not {fmt!r}")
-    if trc_up not in ("y", "z"):
-        raise InputError("--trc-up", f"must be y or z, not {trc_up!r}")
+def save_result(res, out_dir: Path, rrd: bool, plots: bool, force: bool, fmt: str,
+                trc_up: str) -> Path:
+    """Write ``res``'s outputs into ``out_dir``; the options as
+    :class:`mocap_fit.options.OutputOptions` checked them (FitResult.save makes one)."""
     out_dir = Path(out_dir)
     inputs = [Path(str(res.trial.source)).resolve()] if res.trial.source else []
     target = out_dir.resolve()
