@@ -23,6 +23,7 @@ import time as _time
 import warnings as _warnings
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -594,86 +595,177 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
     >>> result = fit_trial("jump.c3d", static="static.c3d")  # doctest: +SKIP
     >>> result.summary()["after"]["joint_gap_max_m"]  # doctest: +SKIP
     """
+    run = _FitRun(_fit_options(options, option_values), progress or (lambda *_: None),
+                  _time.perf_counter(), schedule, velocity_schedule)
+    _load(run, trial)
+    _prepare(run, model, static)
+    _reference(run)
+    _held_momentum(run)
+    _stage1(run)
+    _check_stage1(run)
+    _smooth(run)
+    _stage2(run)
+    res = _result(run, model)
+    res = _corrected(run, res)
+    if _log:
+        for w in res.warnings:
+            if w not in run.logged:
+                log.warning("%s", w,
+                            extra={"trial": str(run.tr.source) if run.tr.source else None})
+    return res
+
+
+@dataclass
+class _FitRun:
+    """What the steps of one :func:`fit_trial` share, in the order they fill it in."""
+
+    opts: FitOptions
+    say: Any
+    t0: float
+    schedule: Any = None
+    velocity_schedule: Any = None
+    step_s: dict = field(default_factory=dict)
+    iterations: dict = field(default_factory=dict)
+    warns: list = field(default_factory=list)
+    logged: set = field(default_factory=set)
+    # _load, _prepare
+    tr: Any = None
+    raw_trial: Any = None
+    config: Any = None
+    mdl: Any = None
+    cfg: Any = None
+    cleaning: Any = None
+    prob: Any = None
+    calibration_warns: list = field(default_factory=list)
+    # _reference
+    g: float = G0
+    gm: Any = None
+    events: Any = None
+    ind: Any = None
+    ref: Any = None
+    pre: Any = None
+    # _held_momentum
+    h_held: Any = None
+    contact_held: Any = None
+    impulse: Any = None
+    # _stage1, _check_stage1, _smooth
+    s1: Any = None
+    target: Any = None
+    on: Any = None
+    q1: Any = None
+    r1: Any = None
+    R1: Any = None
+    det: Any = None
+    roll_prior: Any = None
+    smoothing: Any = None
+    orientation_sd: Any = None
+    w0: Any = None
+    v0: Any = None
+    # _stage2
+    mref: Any = None
+    w2: Any = None
+    v2: Any = None
+    # _result: the reference's estimates, their notes and the first pass's run time
+    first: Any = None
+    notes: list = field(default_factory=list)
+    runtime: float = 0.0
+
+
+def _load(run: _FitRun, trial) -> None:
+    """The trial, read and checked against the options."""
     from mocap_fit.io import load_trial
 
-    opts = _fit_options(options, option_values)
-    config, mass, height, sex, subject = opts.config, opts.mass, opts.height, opts.sex, \
-        opts.subject
-    method, flight, phases, metric, gravity = opts.method, opts.flight, opts.phases, \
-        opts.metric, opts.gravity
-    functional, grf_filter, correct, outliers = opts.functional, opts.grf_filter, \
-        opts.correct, opts.outliers
-    smooth = opts.smoothing
-    say = progress or (lambda *_: None)
-    t0 = _time.perf_counter()
-    step_s: dict = {}
     tr = trial if isinstance(trial, Trial) else load_trial(trial)
-    opts.check_trial(tr.rate, tr.duration, tr.source)
+    run.opts.check_trial(tr.rate, tr.duration, tr.source)
     if tr.n_frames < 3:
         raise InputError(tr.source, f"{tr.n_frames} frames: a fit needs at least 3 (velocities "
                                     "are differentiated over time)")
-    say("model", "calibrating" if model is None else "reading the model")
+    run.tr = tr
+
+
+def _prepare(run: _FitRun, model, static) -> None:
+    """The model (calibrated, or read), the configuration, the markers cleaned of outliers, the
+    rule-based joint centres and the problem, and their warnings."""
+    opts, tr = run.opts, run.tr
+    config = opts.config
+    run.say("model", "calibrating" if model is None else "reading the model")
     if model is None:
         from mocap_fit.model.config import Config, load_config
 
         if not isinstance(config, Config):  # loaded once, for calibration and the fit
             config = load_config(config)
-    mdl = _resolve_model(tr, model, static, config, mass, height, sex, subject, functional)
-    warns = list(tr.warnings)
+    run.config = config
+    mdl = _resolve_model(tr, model, static, config, opts.mass, opts.height, opts.sex,
+                         opts.subject, opts.functional)
+    warns = run.warns
+    warns += list(tr.warnings)
     cfg = model_config(config, mdl, warns)
-    raw_trial = tr
-    tr, cleaning = clean_trial(tr, mdl, cfg, outliers)
-    jmeas = rule_joint_centres(tr, mdl, cfg, subject)
+    run.raw_trial = tr
+    tr, run.cleaning = clean_trial(tr, mdl, cfg, opts.outliers)
+    jmeas = rule_joint_centres(tr, mdl, cfg, opts.subject)
     prob = build_problem(mdl, tr, joint_meas=jmeas)
-    calibration_warns = [n for n in mdl.notes if n.startswith(WARNING_NOTES)]
-    warns += calibration_warns
+    run.calibration_warns = [n for n in mdl.notes if n.startswith(WARNING_NOTES)]
+    warns += run.calibration_warns
+    run.logged = set(run.calibration_warns) if model is None else set()  # calibrate logged them
     if prob.unused_markers:
         warns.append(f"{len(prob.unused_markers)} trial markers are not in the model and were "
                      f"ignored: {', '.join(prob.unused_markers[:12])}"
                      + (" ..." if len(prob.unused_markers) > 12 else ""))
     if prob.missing_markers:
         warns.append("model markers missing from the trial: " + ", ".join(prob.missing_markers))
-    say("independent fit", f"{tr.n_frames} frames")
-    g = _gravity(gravity, cfg)
-    feet = [prob.meas[:, s] for s, name in enumerate(prob.names) if name.startswith("foot")]
-    # the events and the phases from the same contacts (mocap_fit.fit.events)
+    run.tr, run.mdl, run.cfg, run.prob = tr, mdl, cfg, prob
+
+
+def _reference(run: _FitRun) -> None:
+    """The independent fit, the events and phases, and the CM reference (the exact method's
+    fitted to the jointed pre-fit's CM)."""
     from mocap_fit.fit.events import contacts_and_events, event_markers, foot_sides
 
-    gm = event_markers(tr, mdl, cfg)
+    opts, tr, prob, warns = run.opts, run.tr, run.prob, run.warns
+    flight, phases = opts.flight, opts.phases
+    run.say("independent fit", f"{tr.n_frames} frames")
+    g = run.g = _gravity(opts.gravity, run.cfg)
+    feet = [prob.meas[:, s] for s, name in enumerate(prob.names) if name.startswith("foot")]
+    # the events and the phases from the same contacts (mocap_fit.fit.events)
+    run.gm = event_markers(tr, run.mdl, run.cfg)
     sides = foot_sides(prob.names)
-    events, contacts = contacts_and_events(tr, gm, feet, sides, flight, phases, warns)[3:]
-    ind = independent_fit(prob)
+    run.events, contacts = contacts_and_events(tr, run.gm, feet, sides, flight, phases,
+                                               warns)[3:]
+    ind = run.ind = independent_fit(prob)
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore", RuntimeWarning)
         raw = com(prob, ind.r_init)  # the hands of Plug-in Gait have a CM, not a full pose
     ref = com_reference(tr, raw, prob.total_mass, flight, phases, feet, g, contacts)
     pre = None
-    if method == "exact" and ref.valid.any():
+    if opts.method == "exact" and ref.valid.any():
         # the exact method fits the reference's initial conditions to the CM of an exactly
         # jointed fit without the CM constraint, which is far less noisy than the independent
         # fit's (a segment flipped by an occlusion no longer biases the whole trajectory)
-        say("reference", "jointed fit for the CM reference")
+        run.say("reference", "jointed fit for the CM reference")
         t_pre = _time.perf_counter()
         pre = exact_stage1(prob, None, None, init=ind)
-        step_s["reference_prefit"] = _time.perf_counter() - t_pre
+        run.step_s["reference_prefit"] = _time.perf_counter() - t_pre
         ref = com_reference(tr, com(prob, pre.r), prob.total_mass, flight, phases, feet, g,
                             contacts)
     warns += ref.notes
-    # the flights whose angular momentum is held (the exact method): every flight given with
-    # --flight or measured by plates; of the flights found from the markers alone, the credible
-    h_held = None
-    if (pre is not None and not flight and not tr.force_plates
+    run.ref, run.pre = ref, pre
+
+
+def _held_momentum(run: _FitRun) -> None:
+    """Where the exact method holds the angular momentum: every flight given with --flight or
+    measured by plates, of the flights found from the markers alone the credible ones; and the
+    credible contacts, whose H follows the plates' angular impulse (the trajectory fit)."""
+    tr, prob, ref, pre, mdl = run.tr, run.prob, run.ref, run.pre, run.mdl
+    if (pre is not None and not run.opts.flight and not tr.force_plates
             and any(p.kind == "flight" for p in ref.phases)):
         from mocap_fit.fit.momentum_term import credible_flights
 
-        h_held, notes = credible_flights(prob, ref.phases, ref.valid, pre.q, pre.r, tr.rate,
-                                         mdl.height)
-        warns += notes
-    # the contacts whose angular momentum follows the plates' angular impulse (the trajectory
-    # fit): those where the jointed pre-fit's H already does, to H_TOLERANCE (a model CM a
-    # centimetre off, as on the shared walks, would bend the motion to a drifting reference)
-    contact_held, impulse = None, None
-    if (pre is not None and smooth != "none" and tr.force_plates
+        run.h_held, notes = credible_flights(prob, ref.phases, ref.valid, pre.q, pre.r,
+                                             tr.rate, mdl.height)
+        run.warns += notes
+    # those where the jointed pre-fit's H already follows the impulse, to H_TOLERANCE (a model
+    # CM a centimetre off, as on the shared walks, would bend the motion to a drifting reference)
+    if (pre is not None and run.opts.smoothing != "none" and tr.force_plates
             and any(p.kind == "contact" for p in ref.phases)):
         from mocap_fit.fit.momentum_term import credible_contacts, flight_free_impulse
         from mocap_fit.fit.stage2 import plate_impulse
@@ -682,43 +774,55 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
                                 tr.rate)
         if impulse is not None:
             impulse = flight_free_impulse(ref.phases, impulse)
-            contact_held = credible_contacts(prob, ref.phases, ref.valid, pre.q, pre.r, impulse,
-                                             tr.rate, mdl.height)[0]
-            if not contact_held.any():
-                contact_held, impulse = None, None
+            held = credible_contacts(prob, ref.phases, ref.valid, pre.q, pre.r, impulse,
+                                     tr.rate, mdl.height)[0]
+            if held.any():
+                run.contact_held, run.impulse = held, impulse
+
+
+def _stage1(run: _FitRun) -> None:
+    """Stage 1: the paper's Algo_p, or the exact method's Newton on the joint chain with the
+    CM target blended into the reference."""
+    prob, ref, pre, ind, say = run.prob, run.ref, run.pre, run.ind, run.say
     und = ~ind.determined
     if und.any():
         counts = und.sum(axis=0)
         parts = [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
-        warns.append("independent fit undetermined (fewer than two non-parallel marker vectors)"
-                     f" for: {', '.join(parts)}; stage 1 fixes them through their joints")
-    ref_com = np.where(ref.valid[:, None], ref.com, np.nan)
-    iterations: dict = {}
+        run.warns.append("independent fit undetermined (fewer than two non-parallel marker "
+                         f"vectors) for: {', '.join(parts)}; stage 1 fixes them through their "
+                         "joints")
     t_stage1 = _time.perf_counter()
-    if method == "paper":
+    if run.opts.method == "paper":
         say("stage 1", "Algo_p")
-        s1 = algo_p(prob, ref.com, ref.valid, schedule=schedule, init=ind,
+        s1 = algo_p(prob, ref.com, ref.valid, schedule=run.schedule, init=ind,
                     progress=lambda k, i, n: say("stage 1", f"κ={k} iteration {i}, {n} frames"))
-        q1, r1 = s1.q, s1.r
-        iterations["stage1_self_per_weighting"] = s1.iterations
+        run.iterations["stage1_self_per_weighting"] = s1.iterations
     else:
         say("stage 1", "exact (Newton on the joint chain)")
         if pre is not None and ref.valid.any():
-            target, on = blended_cm_target(ref.com, ref.valid, com(prob, pre.r), tr.rate)
+            target, on = blended_cm_target(ref.com, ref.valid, com(prob, pre.r), run.tr.rate)
         else:
             target, on = ref.com, ref.valid
         if pre is not None and not on.any():
             s1 = pre  # the reference was dropped: the jointed pre-fit is this very solve
         else:
             s1 = exact_stage1(prob, target, on, init=ind, q0=None if pre is None else pre.q)
-        q1, r1 = s1.q, s1.r
-        iterations["stage1_newton"] = s1.iterations
-    step_s["stage1"] = _time.perf_counter() - t_stage1
-    R1 = quat_to_matrix(q1)
-    det = determination(prob, R1, r1)
+        run.iterations["stage1_newton"] = s1.iterations
+        run.target, run.on = target, on
+    run.step_s["stage1"] = _time.perf_counter() - t_stage1
+    run.s1, run.q1, run.r1 = s1, s1.q, s1.r
+
+
+def _check_stage1(run: _FitRun) -> None:
+    """How well stage 1 determines each orientation: the determination, and the warnings for
+    weakly determined and undetermined segments."""
+    prob, s1, warns = run.prob, run.s1, run.warns
+    run.R1 = quat_to_matrix(run.q1)
+    det = run.det = determination(prob, run.R1, run.r1)
     roll_prior = s1.roll_prior
     if roll_prior is None:
         roll_prior = np.zeros(det.shape, dtype=bool)
+    run.roll_prior = roll_prior
     weak = ~((det >= WEAK_M2) | roll_prior)
     if weak.any():
         counts = weak.sum(axis=0)
@@ -726,108 +830,138 @@ def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = 
         warns.append(f"orientation weakly determined (normal-equation λ_min < {WEAK_M2:g} m²) "
                      f"for: {', '.join(parts)}; see determination.csv")
     if s1.reseeded:
-        iterations["stage1_frames_reseeded"] = s1.reseeded
+        run.iterations["stage1_frames_reseeded"] = s1.reseeded
     undetermined = s1.undetermined
     if undetermined is not None and undetermined.any():
         counts = undetermined.sum(axis=0)
         parts = [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
         warns.append("orientation not determined even through the joints (kept from the nearest "
                      f"frame): {', '.join(parts)}")
-    smoothing, orientation_sd = None, None
-    if smooth != "none":
-        say("smoothing", f"cut-off {smooth}")
-        from mocap_fit.fit.momentum_term import conserved_pairs
-        from mocap_fit.fit.smooth import smooth_stage1
 
-        t_smooth = _time.perf_counter()
-        sm = smooth_stage1(prob, q1, np.where(on[:, None], target, np.nan) if on.any()
-                           else None, on if on.any() else None, cutoff=smooth,
-                           h_pairs=conserved_pairs(ref.phases, ref.valid if h_held is None
-                                                   else ref.valid & h_held, on, contact_held),
-                           cm_held=ref.valid, h_impulse=impulse)
-        step_s["smoother"] = _time.perf_counter() - t_smooth
-        q1, r1, R1 = sm.q, sm.r, quat_to_matrix(sm.q)
-        det = determination(prob, R1, r1)
-        w0, v0 = sm.w, sm.v
-        smoothing = {"cutoff_hz": {n: float(f) for n, f in zip(prob.names, sm.cutoff_hz,
-                                                                strict=True)},
-                     "requested": smooth, "iterations": sm.iterations,
-                     "converged": sm.converged}
-        if contact_held is not None:
-            smoothing["angular_impulse_followed_s"] = [
-                [a / tr.rate, (b - 1) / tr.rate] for a, b in intervals(contact_held)]
-        iterations["smoother"] = sm.iterations
-        if not sm.converged:
-            warns.append(f"smoother stopped after {sm.iterations} iterations without converging "
-                         f"(last step {np.degrees(sm.last_step):.2g}°)")
-        orientation_sd = sm.orientation_sd
-    else:
-        w0, v0 = differentiate(q1, r1, tr.rate)
-    say("stage 2", "velocities")
+
+def _smooth(run: _FitRun) -> None:
+    """The exact method's trajectory fit (its velocities the derivatives of its positions), or
+    with ``smooth="none"`` the frames' velocities by the differentiator."""
+    smooth, prob, ref, on, tr = run.opts.smoothing, run.prob, run.ref, run.on, run.tr
+    if smooth == "none":
+        run.w0, run.v0 = differentiate(run.q1, run.r1, tr.rate)
+        return
+    from mocap_fit.fit.momentum_term import conserved_pairs
+    from mocap_fit.fit.smooth import smooth_stage1
+
+    run.say("smoothing", f"cut-off {smooth}")
+    t_smooth = _time.perf_counter()
+    sm = smooth_stage1(prob, run.q1, np.where(on[:, None], run.target, np.nan) if on.any()
+                       else None, on if on.any() else None, cutoff=smooth,
+                       h_pairs=conserved_pairs(ref.phases, ref.valid if run.h_held is None
+                                               else ref.valid & run.h_held, on,
+                                               run.contact_held),
+                       cm_held=ref.valid, h_impulse=run.impulse)
+    run.step_s["smoother"] = _time.perf_counter() - t_smooth
+    run.q1, run.r1, run.R1 = sm.q, sm.r, quat_to_matrix(sm.q)
+    run.det = determination(prob, run.R1, run.r1)
+    run.w0, run.v0 = sm.w, sm.v
+    smoothing = {"cutoff_hz": {n: float(f) for n, f in zip(prob.names, sm.cutoff_hz,
+                                                            strict=True)},
+                 "requested": smooth, "iterations": sm.iterations,
+                 "converged": sm.converged}
+    if run.contact_held is not None:
+        smoothing["angular_impulse_followed_s"] = [
+            [a / tr.rate, (b - 1) / tr.rate] for a, b in intervals(run.contact_held)]
+    run.smoothing = smoothing
+    run.iterations["smoother"] = sm.iterations
+    if not sm.converged:
+        run.warns.append(f"smoother stopped after {sm.iterations} iterations without "
+                         f"converging (last step {np.degrees(sm.last_step):.2g}°)")
+    run.orientation_sd = sm.orientation_sd
+
+
+def _stage2(run: _FitRun) -> None:
+    """Stage 2: the velocities that meet the momentum reference (the paper's Algo_v, or the
+    exact method's projection, H* met in flight only)."""
+    prob, ref, R1, r1, w0, v0, rate = run.prob, run.ref, run.R1, run.r1, run.w0, run.v0, \
+        run.tr.rate
+    run.say("stage 2", "velocities")
     t_stage2 = _time.perf_counter()
-    if method == "paper":
-        mref = momentum_reference(prob, ref, R1, r1, w0, v0, tr.rate)
-        w2, v2, its = algo_v(prob, R1, r1, w0, v0, mref, velocity_schedule)
-        iterations["stage2_self_per_weighting"] = its
+    if run.opts.method == "paper":
+        mref = momentum_reference(prob, ref, R1, r1, w0, v0, rate)
+        run.w2, run.v2, its = algo_v(prob, R1, r1, w0, v0, mref, run.velocity_schedule)
+        run.iterations["stage2_self_per_weighting"] = its
     else:
         # H* is met in flight only (momentum_reference); the targets continue C¹ past the
         # referenced intervals so that the velocities do not step at their edges
-        mref = momentum_reference(prob, ref, R1, r1, w0, v0, tr.rate, h_where="flight",
-                                  h_held=h_held)
-        w2, v2 = exact_stage2(prob, R1, r1, w0, v0,
-                              continued_reference(prob, mref, R1, r1, w0, v0, tr.rate), metric)
-    step_s["stage2"] = _time.perf_counter() - t_stage2
-    before = before_state(prob, ind, tr.rate)
+        mref = momentum_reference(prob, ref, R1, r1, w0, v0, rate, h_where="flight",
+                                  h_held=run.h_held)
+        run.w2, run.v2 = exact_stage2(prob, R1, r1, w0, v0,
+                                      continued_reference(prob, mref, R1, r1, w0, v0, rate),
+                                      run.opts.metric)
+    run.mref = mref
+    run.step_s["stage2"] = _time.perf_counter() - t_stage2
+
+
+def _result(run: _FitRun, model) -> FitResult:
+    """The FitResult, its kinetics computed (bad plate data is bad input, found here before any
+    output is written) and the reference's estimates noted."""
+    prob, ref, mref, pre, s1, tr = run.prob, run.ref, run.mref, run.pre, run.s1, run.tr
+    method = run.opts.method
+    before = before_state(prob, run.ind, tr.rate)
     t_kin = _time.perf_counter()
-    runtime = _time.perf_counter() - t0
-    logged = set(calibration_warns) if model is None else set()  # calibrate logged its own
-    res = FitResult(trial=tr, model=mdl, problem=prob, method=method,
-                    before=before, after=State(q1, r1, w2, v2),
-                    ref_com=ref_com, ref_vel=np.where(ref.valid[:, None], ref.vel, np.nan),
+    runtime = _time.perf_counter() - run.t0
+    res = FitResult(trial=tr, model=run.mdl, problem=prob, method=method,
+                    before=before, after=State(run.q1, run.r1, run.w2, run.v2),
+                    ref_com=np.where(ref.valid[:, None], ref.com, np.nan),
+                    ref_vel=np.where(ref.valid[:, None], ref.vel, np.nan),
                     ref_valid=ref.valid.copy(), ref_L=mref.L, ref_H=mref.H,
                     mom_valid=mref.valid, phases=ref.phases, reference_source=ref.source,
-                    iterations=iterations, runtime_s=runtime, warnings=warns,
-                    before_valid=ind.determined, determination=det, roll_prior=roll_prior,
-                    gravity=g, reference_intervals=list(ref.intervals), smoothing=smoothing,
-                    orientation_sd=orientation_sd, step_s=step_s, grf_filter=grf_filter,
+                    iterations=run.iterations, runtime_s=runtime, warnings=run.warns,
+                    before_valid=run.ind.determined, determination=run.det,
+                    roll_prior=run.roll_prior, gravity=run.g,
+                    reference_intervals=list(ref.intervals), smoothing=run.smoothing,
+                    orientation_sd=run.orientation_sd, step_s=run.step_s,
+                    grf_filter=run.opts.grf_filter,
                     free_fit=None if method == "paper" else
                     ((pre.q, pre.r) if pre is not None else (s1.q, s1.r)),
-                    events=events, gait_markers=gm, cleaning=cleaning,
-                    raw_markers=raw_trial.markers)
+                    events=run.events, gait_markers=run.gm, cleaning=run.cleaning,
+                    raw_markers=run.raw_trial.markers)
     res.kinetics()  # bad plate data is bad input: found here, before any output is written
-    first, notes = res.reference_estimates()
-    res.warnings.extend(notes)
+    run.first, run.notes = res.reference_estimates()
+    res.warnings.extend(run.notes)
     res.step_s["kinetics"] = _time.perf_counter() - t_kin
-    if method == "exact" and phases != "none" and tr.force_plates:
-        from mocap_fit.kinetics.estimates import corrected_model
-
-        fixed, applied = corrected_model(mdl, first, correct)
-        if fixed is not None:
-            say("reference", "fitting again with the model's estimated errors corrected")
-            again = fit_trial(tr, model=fixed, options=FitOptions(
-                config=cfg, subject=subject, method=method, flight=flight, phases=phases,
-                metric=metric, gravity=gravity, smooth=smooth, grf_filter=grf_filter,
-                correct="none", outliers="none"), schedule=schedule,
-                velocity_schedule=velocity_schedule, progress=progress, _log=False)
-            again.cleaning, again.raw_markers = cleaning, raw_trial.markers
-            parts = []
-            if "mass_kg" in applied:
-                parts.append(f"the body mass set to the plates' {applied['mass_kg']['to']:.1f} "
-                             f"kg (was {applied['mass_kg']['from']:.1f} kg)")
-            if "cm_offset_m" in applied:
-                off = applied["cm_offset_m"]
-                cm = ", ".join(f"{v * 100:.1f}" for v in off["offset_m"])
-                parts.append(f"the model's CM moved by ({cm}) cm in the {off['segment']}'s "
-                             "frame")
-            again.warnings = [*notes, "corrected from the reference's estimates and fitted "
-                              "again: " + "; ".join(parts),
-                              *(w for w in again.warnings if w not in notes)]
-            again.corrections = {"first_pass": first, "applied": applied}
-            again.step_s["first_pass"] = runtime
-            again.runtime_s += runtime
-            res = again
-    if _log:
-        for w in res.warnings:
-            if w not in logged:
-                log.warning("%s", w, extra={"trial": str(tr.source) if tr.source else None})
+    run.runtime = runtime
     return res
+
+
+def _corrected(run: _FitRun, res: FitResult) -> FitResult:
+    """With plates, where the reference's estimates find the model off beyond their uncertainty
+    (``correct``), the trial fitted again with the model corrected; else ``res``."""
+    opts, tr = run.opts, run.tr
+    if not (opts.method == "exact" and opts.phases != "none" and tr.force_plates):
+        return res
+    from mocap_fit.kinetics.estimates import corrected_model
+
+    first, notes, runtime = run.first, run.notes, run.runtime
+    fixed, applied = corrected_model(run.mdl, first, opts.correct)
+    if fixed is None:
+        return res
+    run.say("reference", "fitting again with the model's estimated errors corrected")
+    again = fit_trial(tr, model=fixed, options=FitOptions(
+        config=run.cfg, subject=opts.subject, method=opts.method, flight=opts.flight,
+        phases=opts.phases, metric=opts.metric, gravity=opts.gravity, smooth=opts.smoothing,
+        grf_filter=opts.grf_filter, correct="none", outliers="none"), schedule=run.schedule,
+        velocity_schedule=run.velocity_schedule, progress=run.say, _log=False)
+    again.cleaning, again.raw_markers = run.cleaning, run.raw_trial.markers
+    parts = []
+    if "mass_kg" in applied:
+        parts.append(f"the body mass set to the plates' {applied['mass_kg']['to']:.1f} "
+                     f"kg (was {applied['mass_kg']['from']:.1f} kg)")
+    if "cm_offset_m" in applied:
+        off = applied["cm_offset_m"]
+        cm = ", ".join(f"{v * 100:.1f}" for v in off["offset_m"])
+        parts.append(f"the model's CM moved by ({cm}) cm in the {off['segment']}'s frame")
+    again.warnings = [*notes, "corrected from the reference's estimates and fitted "
+                      "again: " + "; ".join(parts),
+                      *(w for w in again.warnings if w not in notes)]
+    again.corrections = {"first_pass": first, "applied": applied}
+    again.step_s["first_pass"] = runtime
+    again.runtime_s += runtime
+    return again
