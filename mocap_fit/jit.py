@@ -4,11 +4,8 @@ The compiled kernels (``mocap_fit.fit.kernels``) and the numpy code they replace
 thing; the numpy code stays the reference, and the tests hold the two equal. numba is imported
 only when a kernel is first called, never at start-up.
 
-Signals. A compiled kernel must not be interrupted by a Python signal handler: numba's own C code
-would then return with the handler's exception set (SystemError, or a crash at exit). Every kernel
-entry point therefore runs with SIGTERM and SIGINT blocked in its thread
-(:func:`signals_deferred`); a signal that arrives meanwhile is delivered as soon as the kernel
-returns, and the CLI's handler then unwinds as usual.
+Signals: the kernels and their import run with SIGTERM and SIGINT deferred
+(:mod:`mocap_fit.signals`).
 
 ``MOCAP_FIT_KERNELS`` chooses: ``numba`` (the default where numba imports), or ``numpy`` (the
 reference, always available). A compiled kernel is cached on disk after its first compilation
@@ -17,11 +14,11 @@ reference, always available). A compiled kernel is cached on disk after its firs
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
-import signal
 from pathlib import Path
+
+from mocap_fit.signals import signals_deferred
 
 ENV = "MOCAP_FIT_KERNELS"
 
@@ -63,29 +60,99 @@ def warm_up() -> float:
     return time.perf_counter() - t0
 
 
+def kernels_folder() -> Path | None:
+    """The compiled kernels' package folder (``mocap_fit/fit/kernels``), found without importing
+    it (nor numba); None where it cannot be found."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("mocap_fit.fit")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    folder = Path(list(spec.submodule_search_locations)[0]) / "kernels"
+    return folder if folder.is_dir() else None
+
+
+def kernels_digest() -> str | None:
+    """A digest (SHA-256) of every module of the kernels' package: numba keys a kernel's cache
+    on its own file, this on all of them (a kernel calls the shared ones of ``linalg.py``)."""
+    import hashlib
+
+    folder = kernels_folder()
+    if folder is None:
+        return None
+    h = hashlib.sha256()
+    try:
+        for f in sorted(folder.glob("*.py")):
+            h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    except OSError:
+        return None
+    return h.hexdigest()
+
+
+def _cache_folders() -> list[Path]:
+    """Where numba keeps the kernels' cache: their ``__pycache__`` (the folder numba uses where
+    the package is writable) and, with ``NUMBA_CACHE_DIR``, the same package path under it."""
+    folder = kernels_folder()
+    if folder is None:
+        return []
+    out = [folder / "__pycache__"]
+    root = os.environ.get("NUMBA_CACHE_DIR")
+    if root:
+        out += [p for p in Path(root).glob("**/kernels") if p.is_dir()]
+    return out
+
+
+def clear_stale_cache(digest: str | None = None, folders: list[Path] | None = None) -> bool:
+    """Remove the kernels' numba cache (in ``folders``, default :func:`_cache_folders`) where
+    their ``digest`` (default :func:`kernels_digest`) differs from the one recorded beside it
+    (a module of the package was edited since it was compiled, and a kernel calling into the
+    edited one would load stale code); record the digest. True where it removed anything."""
+    digest = kernels_digest() if digest is None else digest
+    folders = _cache_folders() if folders is None else folders
+    if digest is None or not folders:
+        return False
+    mark = folders[0] / "mocap_fit_kernels.digest"
+    try:
+        if mark.read_text() == digest:
+            return False
+    except OSError:
+        pass
+    removed = False
+    for d in folders:
+        for f in list(d.glob("*.nbi")) + list(d.glob("*.nbc")):
+            try:
+                f.unlink()
+                removed = True
+            except OSError:
+                pass
+    try:
+        mark.parent.mkdir(exist_ok=True)
+        mark.write_text(digest)
+    except OSError:
+        pass  # a read-only install: its sources do not change
+    return removed
+
+
 def _stamp() -> tuple[Path, str] | None:
     """Where the warm-up's stamp lives (beside numba's cache of the kernels, in the kernels'
-    ``__pycache__``) and what it must say: the kernels' source (size and modification time, as
-    numba's own index keys it), Python's and numba's versions, the machine and the cache folder
-    setting. None where the kernels' source cannot be found."""
-    import importlib.util
+    ``__pycache__``) and what it must say: the kernels' digest (:func:`kernels_digest`),
+    Python's and numba's versions, the machine and the cache folder setting. None where the
+    kernels' source cannot be found."""
     import platform
     import sys
     from importlib.metadata import PackageNotFoundError, version
 
-    spec = importlib.util.find_spec("mocap_fit.fit.kernels")
-    if spec is None or not spec.origin:
+    digest, folder = kernels_digest(), kernels_folder()
+    if digest is None or folder is None:
         return None
-    src = Path(spec.origin)
     try:
-        st = src.stat()
         nb = version("numba")
-    except (OSError, PackageNotFoundError):
+    except PackageNotFoundError:
         return None
-    text = (f"{st.st_size} {st.st_mtime_ns} python {sys.version.split()[0]} numba {nb} "
+    text = (f"{digest} python {sys.version.split()[0]} numba {nb} "
             f"{platform.machine()} {platform.processor()} "
             f"{os.environ.get('NUMBA_CACHE_DIR', '')}\n")
-    return src.parent / "__pycache__" / "mocap_fit_kernels.warm", text
+    return folder / "__pycache__" / "mocap_fit_kernels.warm", text
 
 
 def cache_is_warm() -> bool:
@@ -123,32 +190,7 @@ def kernels():
 
     mod = sys.modules.get("mocap_fit.fit.kernels")
     if mod is None:
+        clear_stale_cache()
         with signals_deferred():
             mod = importlib.import_module("mocap_fit.fit.kernels")
     return mod
-
-
-@contextlib.contextmanager
-def signals_deferred():
-    """Block SIGTERM and SIGINT in this thread for the block; one that arrives is delivered when
-    it ends (where ``pthread_sigmask`` exists: not on Windows)."""
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
-def deferring_signals(fn):
-    """``fn`` called inside :func:`signals_deferred` (for the kernels' entry points)."""
-
-    @functools.wraps(fn)
-    def call(*args, **kwargs):
-        with signals_deferred():
-            return fn(*args, **kwargs)
-
-    call.kernel = fn
-    return call

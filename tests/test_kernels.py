@@ -20,10 +20,12 @@ from mocap_fit.fit import kernels
 from mocap_fit.fit.determination import determination
 from mocap_fit.fit.exact1 import exact_stage1
 from mocap_fit.fit.independent import independent_fit, segment_points, segment_wahba
+from mocap_fit.fit.kernels import linalg
 from mocap_fit.fit.kinematics import com
 from mocap_fit.fit.problem import build_problem
 from mocap_fit.fit.reference import Reference
 from mocap_fit.fit.stage2 import differentiate, exact_stage2, momentum_reference
+from mocap_fit.fit.tree import tree_layout
 from mocap_fit.geometry.quaternion import davenport_k, quat_to_matrix
 from mocap_fit.pipeline import fit_trial
 from mocap_fit.simulate.body14 import (
@@ -140,7 +142,7 @@ def test_block_ldl_no_fill_and_solves():
     prob_parent = np.array([body.model.names.index(j.parent) for j in body.model.joints])
     prob_child = np.array([body.model.names.index(j.child) for j in body.model.joints])
     n_s = len(body.model.names)
-    lay = kernels.tree_layout(prob_parent, prob_child, n_s, -np.ones(n_s, dtype=int))
+    lay = tree_layout(prob_parent, prob_child, n_s, -np.ones(n_s, dtype=int))
     # ancestor pairs (both orders, and the diagonal) plus the translation's row and column
     anc = sum(len(lay["path_seg"][s][lay["path_seg"][s] >= 0]) for s in range(n_s))
     assert lay["fill"] == 2 * anc - n_s + 2 * n_s + 1
@@ -159,10 +161,10 @@ def test_block_ldl_no_fill_and_solves():
     blocks = dense.reshape(nb, 3, nb, 3).transpose(0, 2, 1, 3).copy()
     lmat = np.zeros_like(blocks)
     dinv = np.zeros((nb, 3, 3))
-    kernels._ldl(blocks, lay["col_ptr"], lay["col_idx"], lmat, dinv)
+    linalg.ldl(blocks, lay["col_ptr"], lay["col_idx"], lmat, dinv)
     b = rng.normal(size=(nb, 3))
     x = np.zeros((nb, 3))
-    kernels._ldl_solve(lay["col_ptr"], lay["col_idx"], lmat, dinv, b.copy(), x)
+    linalg.ldl_solve(lay["col_ptr"], lay["col_idx"], lmat, dinv, b.copy(), x)
     assert np.allclose(x.ravel(), np.linalg.solve(dense, b.ravel()), rtol=1e-12, atol=1e-14)
 
 
@@ -217,3 +219,22 @@ def test_backend_choice(monkeypatch):
         jit.backend()
     monkeypatch.delenv(jit.ENV)
     assert jit.backend() == "numba"
+
+
+def test_a_changed_kernel_module_clears_the_whole_cache(tmp_path):
+    """numba keys a kernel's cache on its own file: the digest of every module of the package
+    (jit.kernels_digest) clears the package's cache when any of them changed, and only then."""
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    for name in ("exact1._assemble-1.py311.nbi", "exact1._assemble-1.py311.1.nbc"):
+        (cache / name).write_text("x")
+    assert jit.clear_stale_cache("a", [cache])  # no digest recorded: cleared, recorded
+    assert not list(cache.glob("*.nb*"))
+    (cache / "smooth._roughness-9.py311.nbi").write_text("x")
+    assert not jit.clear_stale_cache("a", [cache])  # the same sources: kept
+    assert (cache / "smooth._roughness-9.py311.nbi").exists()
+    assert jit.clear_stale_cache("b", [cache])  # linalg.py edited, say: cleared
+    assert not list(cache.glob("*.nb*"))
+    digest = jit.kernels_digest()
+    assert digest is not None and len(digest) == 64
+    assert jit.kernels_folder().name == "kernels"

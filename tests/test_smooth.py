@@ -474,8 +474,8 @@ def test_newton_blocks_are_the_hessian(flight, cm_reference):
     largest entry (Gauss-Newton's blocks are off by 8e-4 there), with the CM reference and with
     the root free, in every segment: also the hands, whose roll rests on the roll prior (stage
     1's own Newton steps leave their terms out). The numpy reference's matrix is the kernel's."""
-    from mocap_fit.fit.exact1 import _gauss_newton, kernel_arrays, rotvec_quat, stage1_setup
-    from mocap_fit.fit.smooth import GAUSS_NEWTON, NEWTON
+    from mocap_fit.fit.exact1 import kernel_arrays, normal_equations, rotvec_quat, stage1_setup
+    from mocap_fit.fit.smooth import Level
     from mocap_fit.geometry.quaternion import canonical_sign, quat_mul, quat_normalize
 
     _, per_frame, _ = flight
@@ -496,14 +496,14 @@ def test_newton_blocks_are_the_hessian(flight, cm_reference):
     n = 3 * prob.n_segments
 
     def blocks(qq, level):
-        out = np.empty((len(frames), n, n) if level >= GAUSS_NEWTON else (0, n, n))
+        out = np.empty((len(frames), n, n) if level.matrix else (0, n, n))
         _, h, g, _ = kernels.normal_equations(np.ascontiguousarray(qq), *data,
-                                              not cm_reference, mat, *tree, frames, level, out,
+                                              not cm_reference, mat, *tree, frames, int(level), out,
                                               np.arange(len(frames)))
         return h, g
 
-    newton, g0 = blocks(q, NEWTON)
-    gauss = blocks(q, GAUSS_NEWTON)[0]
+    newton, g0 = blocks(q, Level.NEWTON)
+    gauss = blocks(q, Level.GAUSS_NEWTON)[0]
     assert np.abs(g0).max() < 1e-8  # a stationary point of the per-frame problems
     eps = 1e-6
     fd = np.empty_like(newton)
@@ -511,18 +511,17 @@ def test_newton_blocks_are_the_hessian(flight, cm_reference):
         d = np.zeros((len(frames), n))
         d[:, k] = eps
         d = d.reshape(len(frames), -1, 3)
-        gp = blocks(canonical_sign(quat_normalize(quat_mul(rotvec_quat(d), q))), 1)[1]
-        gm = blocks(canonical_sign(quat_normalize(quat_mul(rotvec_quat(-d), q))), 1)[1]
+        gp = blocks(canonical_sign(quat_normalize(quat_mul(rotvec_quat(d), q))), Level.GRADIENT)[1]
+        gm = blocks(canonical_sign(quat_normalize(quat_mul(rotvec_quat(-d), q))), Level.GRADIENT)[1]
         fd[:, :, k] = (gp - gm) / (2 * eps)
     assert roll_rows[frames].any()  # the hands' rolls rest on the roll prior here
     scale = np.abs(fd).max()
     err_newton = np.abs(newton - fd).max() / scale
     err_gauss = np.abs(gauss - fd).max() / scale
     assert err_newton < 1e-8 < 1e-4 < err_gauss, (err_newton, err_gauss)
-    _, h_ref, g_ref = _gauss_newton(prob, q, prob.meas[frames], prob.weight[frames],
-                                    per_frame.ref_com[frames] if cm_reference else None, mat,
-                                    roll_rows[frames], roll_w[frames], 1, 0.0, newton=False,
-                                    assemble_only=True, second_order=True)
+    _, h_ref, g_ref = normal_equations(prob, q, prob.meas[frames], prob.weight[frames],
+                                       per_frame.ref_com[frames] if cm_reference else None, mat,
+                                       roll_rows[frames], roll_w[frames], second_order=True)
     if not cm_reference:  # eliminate the root translation (the last block), as the kernel does
         sol = np.linalg.solve(h_ref[:, n:, n:], np.swapaxes(h_ref[:, :n, n:], 1, 2))
         h_ref = h_ref[:, :n, :n] - h_ref[:, :n, n:] @ sol

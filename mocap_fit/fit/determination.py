@@ -22,6 +22,7 @@ import numpy as np
 from mocap_fit import jit
 from mocap_fit.fit.kinematics import predicted_markers
 from mocap_fit.fit.problem import Problem
+from mocap_fit.fit.tree import tree_layout
 
 WEAK_M2 = 1e-4
 
@@ -57,7 +58,7 @@ def determination(prob: Problem, R: np.ndarray, r: np.ndarray, backend: str | No
         member[k, sub] = True
     if jit.backend(backend) == "numba":
         kernels = jit.kernels()
-        pivot = kernels.tree_layout(prob.parent, prob.child, prob.n_segments,
+        pivot = tree_layout(prob.parent, prob.child, prob.n_segments,
                                     prob.roll_ref)["pj"]  # each segment's proximal joint
         ca = np.ascontiguousarray
         return kernels.determination(ca(R, dtype=float), ca(r, dtype=float),

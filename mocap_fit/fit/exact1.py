@@ -60,6 +60,7 @@ from mocap_fit.fit.problem import (
     segment_joint_points,
 )
 from mocap_fit.fit.stage1 import coupled_degenerate
+from mocap_fit.fit.tree import tree_layout
 from mocap_fit.geometry.quaternion import (
     canonical_sign,
     quat_mul,
@@ -231,38 +232,15 @@ def exact_stage1(prob: Problem, ref_com: np.ndarray | None = None,
     valid_p = (np.zeros(n_f, dtype=bool) if ref_valid is None or ref_com is None
                else np.asarray(ref_valid, dtype=bool))
     prob, amat, a_tilde, deg, roll_rows, roll_w, frozen = stage1_setup(prob)
-    its_max = [0]
-
-    def solve(rows: np.ndarray, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Gauss-Newton from ``seed`` (len(rows), S, 4) on frames ``rows``: q and final cost."""
-        q_out, c_out = seed.copy(), np.zeros(len(rows))
-        for with_p in (True, False):
-            pos = np.flatnonzero(valid_p[rows] == with_p)
-            for start in range(0, len(pos), CHUNK):
-                pp = pos[start:start + CHUNK]
-                sl = rows[pp]
-                qs, its, cs = _gauss_newton(prob, seed[pp], prob.meas[sl], prob.weight[sl],
-                                            ref_com[sl] if with_p else None,
-                                            a_tilde if with_p else amat, roll_rows[sl],
-                                            roll_w[sl], max_iter, tol, frozen=frozen[sl])
-                q_out[pp], c_out[pp] = qs, cs
-                its_max[0] = max(its_max[0], its)
-        return q_out, c_out
-
-    if jit.backend(backend) == "numba":
-        compiled = _compiled_solver(prob, valid_p, ref_com, a_tilde, amat, roll_rows, roll_w,
-                                    max_iter, tol, its_max, frozen)
-        solve = compiled  # noqa: F811  (the same solve, compiled)
-    every = np.arange(n_f)
-    q, cost = solve(every, q)
+    solver = CompiledSolve if jit.backend(backend) == "numba" else NumpySolve
+    solve = solver(prob, valid_p, ref_com, a_tilde, amat, roll_rows, roll_w, max_iter, tol,
+                   frozen)
+    q, cost = solve(np.arange(n_f), q)
     q, n_fixed = follow_motion(q, cost, solve)
-    if hasattr(solve, "positions"):
-        r = solve.positions(q)
-    else:
-        r = positions(prob, q, ref_com, valid_p, amat, a_tilde)
+    r = solve.positions(q)
     no_markers = marker_prob.weight.sum(-1) == 0
     undetermined = (deg & (prob.roll_ref[None, :] < 0) & no_markers) | frozen
-    return Exact1Result(q=q, r=r, iterations=its_max[0], undetermined=undetermined,
+    return Exact1Result(q=q, r=r, iterations=solve.iterations, undetermined=undetermined,
                         reseeded=n_fixed, roll_prior=roll_rows)
 
 
@@ -307,10 +285,9 @@ def kernel_arrays(prob: Problem, roll_rows: np.ndarray, roll_w: np.ndarray,
     their argument order: the tree layout, the data (meas, wgt, body, markers per segment, CM
     reference) and the tree and prior arrays (parent .. pos). The whole trial's arrays are read
     in place (a missing marker has weight 0 and its NaN position is never read)."""
-    kernels = jit.kernels()
     c = np.ascontiguousarray
     n_s = prob.n_segments
-    lay = kernels.tree_layout(prob.parent, prob.child, n_s, prob.roll_ref)
+    lay = tree_layout(prob.parent, prob.child, n_s, prob.roll_ref)
     nmk = np.full(n_s, prob.body.shape[1], dtype=np.int64)
     has = (prob.weight > 0).any(axis=0)  # (S, K): trailing padding is never valid
     for s in range(n_s):
@@ -328,42 +305,77 @@ def kernel_arrays(prob: Problem, roll_rows: np.ndarray, roll_w: np.ndarray,
     return lay, data, tree
 
 
-def _compiled_solver(prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, roll_w,
-                     max_iter, tol, its_max, frozen):
-    """The ``solve`` of :func:`exact_stage1` on the compiled kernel (same arguments, same
-    results as the numpy reference's, to rounding)."""
-    kernels = jit.kernels()
-    c = np.ascontiguousarray
-    n_s = prob.n_segments
-    lay, data, tree = kernel_arrays(prob, roll_rows, roll_w, ref_com)
-    frozen_c = c(frozen)
+class NumpySolve:
+    """The solve of :func:`exact_stage1` (the numpy reference, :func:`_gauss_newton`): called
+    on frames ``rows`` from ``seed`` (len(rows), S, 4), it returns the orientations and their
+    final costs; ``iterations`` is the largest count so far, ``positions(q)`` the CMs of
+    orientations q under the constraints."""
 
-    def solve(rows: np.ndarray, seed: np.ndarray, iterations: int = max_iter
-              ) -> tuple[np.ndarray, np.ndarray]:
+    def __init__(self, prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, roll_w,
+                 max_iter: int, tol: float, frozen):
+        self.prob, self.valid_p, self.ref_com = prob, valid_p, ref_com
+        self.a_tilde, self.amat, self.roll_rows, self.roll_w = a_tilde, amat, roll_rows, roll_w
+        self.max_iter, self.tol, self.frozen = max_iter, tol, frozen
+        self.iterations = 0
+
+    def __call__(self, rows: np.ndarray, seed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        prob, ref_com = self.prob, self.ref_com
         q_out, c_out = seed.copy(), np.zeros(len(rows))
         for with_p in (True, False):
-            pp = np.flatnonzero(valid_p[rows] == with_p)
+            pos = np.flatnonzero(self.valid_p[rows] == with_p)
+            for start in range(0, len(pos), CHUNK):
+                pp = pos[start:start + CHUNK]
+                sl = rows[pp]
+                qs, its, cs = _gauss_newton(prob, seed[pp], prob.meas[sl], prob.weight[sl],
+                                            ref_com[sl] if with_p else None,
+                                            self.a_tilde if with_p else self.amat,
+                                            self.roll_rows[sl], self.roll_w[sl], self.max_iter,
+                                            self.tol, frozen=self.frozen[sl])
+                q_out[pp], c_out[pp] = qs, cs
+                self.iterations = max(self.iterations, its)
+        return q_out, c_out
+
+    def positions(self, q: np.ndarray) -> np.ndarray:
+        return positions(self.prob, q, self.ref_com, self.valid_p, self.amat, self.a_tilde)
+
+
+class CompiledSolve(NumpySolve):
+    """:class:`NumpySolve` on the compiled kernel :func:`mocap_fit.fit.kernels.gauss_newton`
+    (the same arguments, the same results to rounding); its ``positions`` are the kernel's
+    CMs at zero iterations."""
+
+    def __init__(self, prob: Problem, valid_p, ref_com, a_tilde, amat, roll_rows, roll_w,
+                 max_iter: int, tol: float, frozen):
+        super().__init__(prob, valid_p, ref_com, a_tilde, amat, roll_rows, roll_w, max_iter,
+                         tol, frozen)
+        self.kernels = jit.kernels()
+        self.lay, self.data, self.tree = kernel_arrays(prob, roll_rows, roll_w, ref_com)
+        self.frozen_c = np.ascontiguousarray(frozen)
+        self.r_out = np.full((prob.n_frames, prob.n_segments, 3), np.nan)
+
+    def __call__(self, rows: np.ndarray, seed: np.ndarray, iterations: int | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        c = np.ascontiguousarray
+        n_its = self.max_iter if iterations is None else iterations
+        q_out, c_out = seed.copy(), np.zeros(len(rows))
+        for with_p in (True, False):
+            pp = np.flatnonzero(self.valid_p[rows] == with_p)
             if pp.size == 0:
                 continue
             sl = rows[pp].astype(np.int64)
-            qs, its, cs, rs = kernels.gauss_newton(
-                c(seed[pp], dtype=float), *data, not with_p, c(a_tilde if with_p else amat),
-                *tree, lay["col_ptr"], lay["col_idx"], int(iterations), float(tol), True,
-                DAMPING, frozen_c, sl)
+            qs, its, cs, rs = self.kernels.gauss_newton(
+                c(seed[pp], dtype=float), *self.data, not with_p,
+                c(self.a_tilde if with_p else self.amat), *self.tree, self.lay["col_ptr"],
+                self.lay["col_idx"], int(n_its), float(self.tol), True, DAMPING, self.frozen_c,
+                sl)
             q_out[pp], c_out[pp] = qs, cs
-            its_max[0] = max(its_max[0], int(its.max()))
-            r_out[sl] = rs
+            self.iterations = max(self.iterations, int(its.max()))
+            self.r_out[sl] = rs
         return q_out, c_out
 
-    r_out = np.full((prob.n_frames, n_s, 3), np.nan)
-
-    def positions(q: np.ndarray) -> np.ndarray:
-        """The CMs (F, S, 3) of orientations q under the constraints (no iteration)."""
-        solve(np.arange(prob.n_frames), q, iterations=0)
-        return r_out.copy()
-
-    solve.positions = positions
-    return solve
+    def positions(self, q: np.ndarray) -> np.ndarray:
+        self(np.arange(self.prob.n_frames), q, iterations=0)
+        return self.r_out.copy()
 
 
 STEP_RAD = np.radians(20.0)  # a larger rotation between frames is a jump to another minimum
@@ -429,6 +441,16 @@ def follow_motion(q: np.ndarray, cost: np.ndarray, solve) -> tuple[np.ndarray, i
         changed[rows[take]] = True
         refused[rows[take]] = False
     return q, int(changed.sum())
+
+
+def normal_equations(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w,
+                     second_order: bool = False):
+    """The cost (F,), Gauss-Newton matrix (F, n, n) and gradient (F, n) of exact stage 1 at q,
+    without iterating (the numpy reference of the smoother's marker pass, ``fit.smooth``; n =
+    3S with the CM reference ``ref``, 3S + 3 with the root translation free, last); with
+    ``second_order`` the matrix is the Hessian (:func:`_gauss_newton`'s ``assemble_only``)."""
+    return _gauss_newton(prob, q, meas, wgt, ref, amat, roll_rows, roll_w, 1, 0.0,
+                         newton=False, assemble_only=True, second_order=second_order)
 
 
 def _gauss_newton(prob: Problem, q, meas, wgt, ref, amat, roll_rows, roll_w, max_iter, tol,

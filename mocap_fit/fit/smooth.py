@@ -85,14 +85,15 @@ segments is left out.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 
 from mocap_fit import jit
 from mocap_fit.errors import InputError
 from mocap_fit.fit.exact1 import (
-    _gauss_newton,
     kernel_arrays,
+    normal_equations,
     rotvec_quat,
     stage1_setup,
 )
@@ -107,9 +108,31 @@ from mocap_fit.geometry.quaternion import (
 )
 
 CUTOFF_GRID_HZ = np.geomspace(0.5, 60.0, 48)  # the cut-offs ``auto`` chooses among
-# the marker pass's levels (smooth_stage1.markers): the gradient, Gauss-Newton's or Newton's
-# normal matrix, or the gradient and only the diagonal of Gauss-Newton's
-GRADIENT, GAUSS_NEWTON, NEWTON, DIAGONAL = 1, 2, 3, 4
+
+
+class Level(IntEnum):
+    """What the marker pass (``smooth_stage1.markers``) computes besides the cost: nothing
+    more, the gradient, the gradient and Gauss-Newton's or Newton's normal matrix, or the
+    gradient and only the diagonal of Gauss-Newton's. The compiled ``normal_equations`` takes
+    the same numbers (as a plain int)."""
+
+    COST = 0
+    GRADIENT = 1
+    GAUSS_NEWTON = 2
+    NEWTON = 3
+    DIAGONAL = 4
+
+    @property
+    def gradient(self) -> bool:
+        """The gradient is computed (every level but COST)."""
+        return self is not Level.COST
+
+    @property
+    def matrix(self) -> bool:
+        """A full normal matrix is computed (Gauss-Newton's or Newton's)."""
+        return self in (Level.GAUSS_NEWTON, Level.NEWTON)
+
+
 # about as many frames, evenly spread, of the median in marginal_information: with 50 the
 # penalties of the four real trials of tests/test_real_trials.py are within 0.9 % of all
 # frames' (0.016° in the smoothed orientations; with 100 0.9 % and 0.010°). Each frame costs
@@ -610,25 +633,25 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         ca = np.ascontiguousarray
         _, data, tree = kernel_arrays(prob, roll_rows, roll_w, ref_com)
 
-    def markers(q: np.ndarray, level: int, frames: np.ndarray | None = None):
-        """Marker cost (F,), and the reduced gradient (F, n) (level ≥ GRADIENT) and normal
-        matrix (F, n, n): Gauss-Newton's (GAUSS_NEWTON) or Newton's (NEWTON), or the diagonal
-        of Gauss-Newton's alone (DIAGONAL, (F, 1, n)); with the compiled kernel also the CMs
-        (F, S, 3), else None. With ``frames``, of those frames only (q is the whole trial's)."""
+    def markers(q: np.ndarray, level: Level, frames: np.ndarray | None = None):
+        """Marker cost (F,), and as ``level`` says the reduced gradient (F, n) and normal
+        matrix (F, n, n): Gauss-Newton's or Newton's, or the diagonal of Gauss-Newton's alone
+        ((F, 1, n)); with the compiled kernel also the CMs (F, S, 3), else None. With
+        ``frames``, of those frames only (q is the whole trial's)."""
         sel = np.arange(n_f) if frames is None else np.asarray(frames)
         m = len(sel)
         cost = np.zeros(m)
         hm = None
-        if level in (GAUSS_NEWTON, NEWTON):
+        if level.matrix:
             if frames is not None:
                 hm = np.empty((m, n, n))
             else:  # one array for every pass: a long trial's memory is allocated once
                 if "hm" not in work:
                     work["hm"] = np.empty((n_f, n, n))
                 hm = work["hm"]
-        elif level == DIAGONAL:
+        elif level is Level.DIAGONAL:
             hm = np.empty((m, 1, n))
-        g = np.zeros((m, n)) if level >= GRADIENT else None
+        g = np.zeros((m, n)) if level.gradient else None
         r = np.empty((m, n_s, 3)) if compiled else None
         kinds = valid_p[sel]
         for with_p in (True, False):
@@ -641,23 +664,22 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                 rows = rows.astype(np.int64)
                 c, _, gg, rr = kernels.normal_equations(
                     ca(q if whole else q[rows], dtype=float), *data, not with_p,
-                    ca(a_tilde if with_p else amat), *tree, rows, level,
+                    ca(a_tilde if with_p else amat), *tree, rows, int(level),
                     empty if hm is None else hm, at.astype(np.int64))  # blocks to hm[at]
                 if whole:
-                    return c, hm, gg if level >= GRADIENT else None, rr
+                    return c, hm, gg if level.gradient else None, rr
                 cost[at], r[at] = c, rr
-                if level >= GRADIENT:
+                if level.gradient:
                     g[at] = gg
                 continue
             for start in range(0, len(rows), 512):
                 sl, pl = rows[start:start + 512], at[start:start + 512]
-                c, h, gg = _gauss_newton(prob, q[sl], prob.meas[sl], prob.weight[sl],
-                                         ref[sl] if with_p else None,
-                                         a_tilde if with_p else amat, roll_rows[sl], roll_w[sl],
-                                         1, 0.0, newton=False, assemble_only=True,
-                                         second_order=level == NEWTON)
+                c, h, gg = normal_equations(prob, q[sl], prob.meas[sl], prob.weight[sl],
+                                            ref[sl] if with_p else None,
+                                            a_tilde if with_p else amat, roll_rows[sl],
+                                            roll_w[sl], second_order=level is Level.NEWTON)
                 cost[pl] = c
-                if level == 0:
+                if level is Level.COST:
                     continue
                 if not with_p:  # eliminate the free root translation (the last block)
                     htt = h[:, n:, n:]
@@ -666,18 +688,19 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                     h = h[:, :n, :n] - hdt @ sol
                     gg = gg[:, :n] - np.einsum("fab,fa->fb", sol, gg[:, n:])
                 g[pl] = gg
-                if level == DIAGONAL:
+                if level is Level.DIAGONAL:
                     hm[pl, 0] = np.einsum("fii->fi", h)
-                elif level >= GAUSS_NEWTON:
+                elif level.matrix:
                     hm[pl] = h
         return cost, hm, g, r
 
     q = canonical_sign(quat_normalize(q0.copy()))
     # at the per-frame solution: the diagonal of the marker blocks (each segment's information
     # per frame, for the start and the SD), and the full blocks of information_frames only
-    cost_m, hd, g_m, _ = markers(q, DIAGONAL)
+    cost_m, hd, g_m, _ = markers(q, Level.DIAGONAL)
     h_frames = hd[:, 0].reshape(n_f, n_s, 3).sum(axis=-1) / 3.0  # (F, S), m²
-    info = marginal_information(markers(q, GAUSS_NEWTON, information_frames(n_f))[1], compiled)
+    info = marginal_information(markers(q, Level.GAUSS_NEWTON, information_frames(n_f))[1],
+                                compiled)
     a0 = kernels.roughness(ca(q), np.zeros(n_s), False)[0] if compiled else increments(q)
     phi = np.concatenate([np.zeros((1, n_s, 3)), np.cumsum(a0, axis=0)])  # each segment's path
     cut = gcv_cutoff(phi, rate) if cutoff == "auto" else np.full(n_s, float(cutoff))
@@ -733,7 +756,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     total0 = (float(cost_m.sum()) + 0.5 * float(np.einsum("s,fsa,fsa->", lam, e0, e0))
               + momentum(q, a0)[0])
     q_start = rotate(q, presmooth(phi, h_frames, lam, never, compiled))
-    cm_s, hm_s, gm_s, _ = markers(q_start, NEWTON)
+    cm_s, hm_s, gm_s, _ = markers(q_start, Level.NEWTON)
     a, _, cost_p, jac, g_p = prior(q_start, True)
     cost_h, g_h, jac_h = momentum(q_start, a)
     if float(cm_s.sum()) + cost_p + cost_h < total0:
@@ -773,7 +796,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         while True:
             if factor is None:
                 if hm is None:
-                    _, hm, _, _ = markers(q, NEWTON)
+                    _, hm, _, _ = markers(q, Level.NEWTON)
                 if jac is None:
                     jac = prior(q, True)[3]
                 if never.size:
@@ -798,7 +821,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                 step = _anderson(hist, disp, delta.ravel()).reshape(delta.shape)
             while True:
                 q_new = rotate(q, step)
-                cm_new, _, gm_new, r_new = markers(q_new, GRADIENT)
+                cm_new, _, gm_new, r_new = markers(q_new, Level.GRADIENT)
                 a_new, _, cp_new, _, gp_new = prior(q_new)
                 ch_new, gh_new, jh_new = momentum(q_new, a_new)
                 new_total = float(cm_new.sum()) + cp_new + ch_new

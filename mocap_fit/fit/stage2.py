@@ -39,6 +39,7 @@ from mocap_fit.fit.memory import chunk_length
 from mocap_fit.fit.problem import Problem
 from mocap_fit.fit.reference import Reference, cumtrapz
 from mocap_fit.fit.savgol import savgol
+from mocap_fit.fit.tree import joint_layout, tree_layout
 from mocap_fit.geometry.quaternion import quat_conj, quat_mul, skew
 from mocap_fit.runs import intervals
 
@@ -335,8 +336,8 @@ def exact_stage2(prob: Problem, R, r, w0, v0, mref: MomentumReference | None,
         kernels = jit.kernels()
 
         n_f = r.shape[0]
-        lay = kernels.joint_layout(prob.parent, prob.child,
-                                   kernels.tree_layout(prob.parent, prob.child, prob.n_segments,
+        lay = joint_layout(prob.parent, prob.child,
+                                   tree_layout(prob.parent, prob.child, prob.n_segments,
                                                        prob.roll_ref)["depth"])
         use = np.zeros(n_f, dtype=bool) if mref is None else np.asarray(mref.valid, dtype=bool)
         use_h = use if mref is None else np.asarray(mref.h_mask, dtype=bool)
