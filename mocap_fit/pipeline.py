@@ -671,6 +671,12 @@ class _FitRun:
     runtime: float = 0.0
 
 
+def _per_segment(prob: Problem, mask: np.ndarray) -> list[str]:
+    """"name (n frames)" for each segment with frames in ``mask`` (F, S)."""
+    counts = mask.sum(axis=0)
+    return [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
+
+
 def _load(run: _FitRun, trial) -> None:
     """The trial, read and checked against the options."""
     from mocap_fit.io import load_trial
@@ -786,8 +792,7 @@ def _stage1(run: _FitRun) -> None:
     prob, ref, pre, ind, say = run.prob, run.ref, run.pre, run.ind, run.say
     und = ~ind.determined
     if und.any():
-        counts = und.sum(axis=0)
-        parts = [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
+        parts = _per_segment(prob, und)
         run.warns.append("independent fit undetermined (fewer than two non-parallel marker "
                          f"vectors) for: {', '.join(parts)}; stage 1 fixes them through their "
                          "joints")
@@ -825,16 +830,14 @@ def _check_stage1(run: _FitRun) -> None:
     run.roll_prior = roll_prior
     weak = ~((det >= WEAK_M2) | roll_prior)
     if weak.any():
-        counts = weak.sum(axis=0)
-        parts = [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
+        parts = _per_segment(prob, weak)
         warns.append(f"orientation weakly determined (normal-equation λ_min < {WEAK_M2:g} m²) "
                      f"for: {', '.join(parts)}; see determination.csv")
     if s1.reseeded:
         run.iterations["stage1_frames_reseeded"] = s1.reseeded
     undetermined = s1.undetermined
     if undetermined is not None and undetermined.any():
-        counts = undetermined.sum(axis=0)
-        parts = [f"{prob.names[s]} ({counts[s]} frames)" for s in np.flatnonzero(counts)]
+        parts = _per_segment(prob, undetermined)
         warns.append("orientation not determined even through the joints (kept from the nearest "
                      f"frame): {', '.join(parts)}")
 

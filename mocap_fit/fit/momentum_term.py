@@ -101,6 +101,33 @@ def flight_pairs(h_mask: np.ndarray, phase_id: np.ndarray, valid_p: np.ndarray) 
 H_TOLERANCE = 0.01
 
 
+def _departures(prob: Problem, phases, kind: str, ref_valid: np.ndarray, q: np.ndarray,
+                r: np.ndarray, rate: float, height: float, tolerance: float,
+                impulse: np.ndarray | None = None) -> tuple[list, float]:
+    """[(phase, dev)] for the phases of ``kind`` where the reference applies (``ref_valid``):
+    the RMS departure (kg m²/s) of the H of the motion q, r, less ``impulse`` (F, 3) where
+    given, from its mean over the phase; and the limit, ``tolerance`` m h² per second."""
+    from mocap_fit.fit.kinematics import angular_momentum
+    from mocap_fit.fit.stage2 import differentiate
+
+    valid = np.asarray(ref_valid, dtype=bool)
+    chosen = [p for p in phases if p.kind == kind and valid[p.start:p.stop].any()]
+    if not chosen:
+        return [], 0.0
+    limit = tolerance * prob.total_mass * height ** 2
+    w, v = differentiate(q, r, rate)
+    h = angular_momentum(prob, quat_to_matrix(q), r, w, v)
+    if impulse is not None:
+        h = h - impulse
+    out = []
+    for p in chosen:
+        sl = slice(p.start, p.stop)
+        hp = h[sl][valid[sl] & np.isfinite(h[sl]).all(axis=1)]
+        if len(hp) >= 2:
+            out.append((p, float(np.sqrt(np.mean(np.sum((hp - hp.mean(axis=0)) ** 2, axis=1))))))
+    return out, limit
+
+
 def credible_flights(prob: Problem, phases, ref_valid: np.ndarray, q: np.ndarray,
                      r: np.ndarray, rate: float, height: float,
                      tolerance: float = H_TOLERANCE) -> tuple[np.ndarray, list[str]]:
@@ -112,26 +139,12 @@ def credible_flights(prob: Problem, phases, ref_valid: np.ndarray, q: np.ndarray
     floor) or with markers the model cannot follow departs by several, and holding it there
     bends the lightest segments, in their least determined directions, to it. The pipeline
     asks this of the flights found from the markers alone (no plates, no ``--flight``)."""
-    from mocap_fit.fit.kinematics import angular_momentum
-    from mocap_fit.fit.stage2 import differentiate
-
-    valid = np.asarray(ref_valid, dtype=bool)
-    keep = np.ones(len(valid), dtype=bool)
+    found, limit = _departures(prob, phases, "flight", ref_valid, q, r, rate, height, tolerance)
+    keep = np.ones(len(ref_valid), dtype=bool)
     notes: list[str] = []
-    flights = [p for p in phases if p.kind == "flight" and valid[p.start:p.stop].any()]
-    if not flights:
-        return keep, notes
-    w, v = differentiate(q, r, rate)
-    h = angular_momentum(prob, quat_to_matrix(q), r, w, v)
-    limit = tolerance * prob.total_mass * height ** 2
-    for p in flights:
-        sl = slice(p.start, p.stop)
-        hp = h[sl][valid[sl] & np.isfinite(h[sl]).all(axis=1)]
-        if len(hp) < 2:
-            continue
-        dev = float(np.sqrt(np.mean(np.sum((hp - hp.mean(axis=0)) ** 2, axis=1))))
+    for p, dev in found:
         if dev > limit:
-            keep[sl] = False
+            keep[p.start:p.stop] = False
             notes.append(f"{p.start / rate:.3f}-{(p.stop - 1) / rate:.3f} s: the jointed fit's "
                          f"angular momentum departs from a constant by {dev:.1f} kg m²/s RMS "
                          f"(over {limit:.1f}: a contact not measured, or markers the model cannot "
@@ -183,27 +196,14 @@ def credible_contacts(prob: Problem, phases, ref_valid: np.ndarray, q: np.ndarra
     :func:`credible_flights` asks of a flight. A model whose CM sits a centimetre off under a
     body's weight makes the impulse drift by several kg m²/s over a stance (the shared walks:
     3.3-3.4 kg m²/s, over 1.1-2.4); there H is left free and the note says so."""
-    from mocap_fit.fit.kinematics import angular_momentum
-    from mocap_fit.fit.stage2 import differentiate
-
+    found, limit = _departures(prob, phases, "contact", ref_valid, q, r, rate, height,
+                               tolerance, impulse)
     valid = np.asarray(ref_valid, dtype=bool)
     held = np.zeros(len(valid), dtype=bool)
     notes: list[str] = []
-    contacts = [p for p in phases if p.kind == "contact" and valid[p.start:p.stop].any()]
-    if not contacts:
-        return held, notes
-    w, v = differentiate(q, r, rate)
-    h = angular_momentum(prob, quat_to_matrix(q), r, w, v) - impulse
-    limit = tolerance * prob.total_mass * height ** 2
-    for p in contacts:
-        sl = slice(p.start, p.stop)
-        good = valid[sl] & np.isfinite(h[sl]).all(axis=1)
-        hp = h[sl][good]
-        if len(hp) < 2:
-            continue
-        dev = float(np.sqrt(np.mean(np.sum((hp - hp.mean(axis=0)) ** 2, axis=1))))
+    for p, dev in found:
         if dev <= limit:
-            held[sl] = valid[sl]
+            held[p.start:p.stop] = valid[p.start:p.stop]
         else:
             notes.append(f"{p.start / rate:.3f}-{(p.stop - 1) / rate:.3f} s: the jointed fit's "
                          f"angular momentum departs from the plates' angular impulse by "
