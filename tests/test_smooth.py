@@ -391,17 +391,17 @@ def test_gradient_only_pass_equals_the_full_one(flight):
     q = np.ascontiguousarray(per_frame.after.q)
     rows = np.arange(len(q), dtype=np.int64)
     for free, mat in ((True, amat), (False, a_tilde)):
-        c1, _, g1, r1 = kernels.normal_equations(q, *data, free, mat, *tree, rows, 1,
+        c1, _, g1, r1 = kernels.normal_equations(q, data, free, mat, tree, rows, 1,
                                                  np.empty((0, 42, 42)), rows)
-        c2, _, g2, r2 = kernels.normal_equations(q, *data, free, mat, *tree, rows, 2,
+        c2, _, g2, r2 = kernels.normal_equations(q, data, free, mat, tree, rows, 2,
                                                  np.empty((len(q), 42, 42)), rows)
         assert np.array_equal(c1, c2) and np.array_equal(r1, r2)
         assert np.array_equal(g1, g2)
         # the diagonal alone (the smoother's first pass) is the matrix's diagonal
-        c4, hd, g4, r4 = kernels.normal_equations(q, *data, free, mat, *tree, rows, 4,
+        c4, hd, g4, r4 = kernels.normal_equations(q, data, free, mat, tree, rows, 4,
                                                   np.empty((len(q), 1, 42)), rows)
         assert np.array_equal(c4, c1) and np.array_equal(r4, r1) and np.array_equal(g4, g1)
-        _, h2, _, _ = kernels.normal_equations(q, *data, free, mat, *tree, rows, 2,
+        _, h2, _, _ = kernels.normal_equations(q, data, free, mat, tree, rows, 2,
                                                np.empty((len(q), 42, 42)), rows)
         diag = np.einsum("fii->fi", h2)
         assert np.abs(hd[:, 0] - diag).max() <= 1e-12 * np.abs(diag).max()
@@ -497,8 +497,8 @@ def test_newton_blocks_are_the_hessian(flight, cm_reference):
 
     def blocks(qq, level):
         out = np.empty((len(frames), n, n) if level.matrix else (0, n, n))
-        _, h, g, _ = kernels.normal_equations(np.ascontiguousarray(qq), *data,
-                                              not cm_reference, mat, *tree, frames, int(level), out,
+        _, h, g, _ = kernels.normal_equations(np.ascontiguousarray(qq), data,
+                                              not cm_reference, mat, tree, frames, int(level), out,
                                               np.arange(len(frames)))
         return h, g
 

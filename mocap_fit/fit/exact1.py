@@ -60,7 +60,7 @@ from mocap_fit.fit.problem import (
     segment_joint_points,
 )
 from mocap_fit.fit.stage1 import coupled_degenerate
-from mocap_fit.fit.tree import tree_layout
+from mocap_fit.fit.tree import ChainArrays, MarkerData, tree_layout
 from mocap_fit.geometry.quaternion import (
     canonical_sign,
     quat_mul,
@@ -280,7 +280,7 @@ def frozen_segments(prob: Problem, deg: np.ndarray, roll_rows: np.ndarray) -> np
 
 
 def kernel_arrays(prob: Problem, roll_rows: np.ndarray, roll_w: np.ndarray,
-                  ref_com: np.ndarray | None) -> tuple[dict, tuple, tuple]:
+                  ref_com: np.ndarray | None) -> tuple[dict, MarkerData, ChainArrays]:
     """What the compiled stage-1 kernels (``gauss_newton``, ``normal_equations``) read, in
     their argument order: the tree layout, the data (meas, wgt, body, markers per segment, CM
     reference) and the tree and prior arrays (parent .. pos). The whole trial's arrays are read
@@ -294,14 +294,14 @@ def kernel_arrays(prob: Problem, roll_rows: np.ndarray, roll_w: np.ndarray,
         cols = np.flatnonzero(has[s])
         nmk[s] = cols[-1] + 1 if cols.size else 0
     ref_all = np.zeros((prob.n_frames, 3)) if ref_com is None else np.nan_to_num(ref_com)
-    data = (c(prob.meas, dtype=float), c(prob.weight, dtype=float), c(prob.body, dtype=float),
-            nmk, c(ref_all, dtype=float))
-    tree = (prob.parent.astype(np.int64), prob.child.astype(np.int64),
-            c(prob.l_parent, dtype=float), c(prob.l_child, dtype=float), lay["jorder"],
-            lay["root"], lay["pj"], lay["path_seg"], lay["path_len"],
-            prob.masses / prob.total_mass, prob.roll_ref.astype(np.int64), c(roll_rows),
-            c(roll_w, dtype=float), c(roll_prior_weights(prob.weight, roll_rows), dtype=float),
-            lay["pos"])
+    data = MarkerData(c(prob.meas, dtype=float), c(prob.weight, dtype=float),
+                      c(prob.body, dtype=float), nmk, c(ref_all, dtype=float))
+    tree = ChainArrays(prob.parent.astype(np.int64), prob.child.astype(np.int64),
+                       c(prob.l_parent, dtype=float), c(prob.l_child, dtype=float),
+                       lay["jorder"], lay["root"], lay["pj"], lay["path_seg"], lay["path_len"],
+                       prob.masses / prob.total_mass, prob.roll_ref.astype(np.int64),
+                       c(roll_rows), c(roll_w, dtype=float),
+                       c(roll_prior_weights(prob.weight, roll_rows), dtype=float), lay["pos"])
     return lay, data, tree
 
 
@@ -364,8 +364,8 @@ class CompiledSolve(NumpySolve):
                 continue
             sl = rows[pp].astype(np.int64)
             qs, its, cs, rs = self.kernels.gauss_newton(
-                c(seed[pp], dtype=float), *self.data, not with_p,
-                c(self.a_tilde if with_p else self.amat), *self.tree, self.lay["col_ptr"],
+                c(seed[pp], dtype=float), self.data, not with_p,
+                c(self.a_tilde if with_p else self.amat), self.tree, self.lay["col_ptr"],
                 self.lay["col_idx"], int(n_its), float(self.tol), True, DAMPING, self.frozen_c,
                 sl)
             q_out[pp], c_out[pp] = qs, cs

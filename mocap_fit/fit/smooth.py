@@ -663,8 +663,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                 whole = at.size == n_f  # every frame, of one kind: the kernel's arrays are it
                 rows = rows.astype(np.int64)
                 c, _, gg, rr = kernels.normal_equations(
-                    ca(q if whole else q[rows], dtype=float), *data, not with_p,
-                    ca(a_tilde if with_p else amat), *tree, rows, int(level),
+                    ca(q if whole else q[rows], dtype=float), data, not with_p,
+                    ca(a_tilde if with_p else amat), tree, rows, int(level),
                     empty if hm is None else hm, at.astype(np.int64))  # blocks to hm[at]
                 if whole:
                     return c, hm, gg if level.gradient else None, rr

@@ -7,6 +7,7 @@ and their numpy references alike; it imports no numba.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import numpy as np
 
@@ -96,3 +97,38 @@ def joint_layout(parent: np.ndarray, child: np.ndarray, depth: np.ndarray) -> di
     return {"pos": pos, "col_ptr": col_ptr, "col_idx": col_idx, "fill": fill}
 
 
+
+
+class MarkerData(NamedTuple):
+    """The data the compiled stage-1 kernels read (``mocap_fit.fit.exact1.kernel_arrays``), the
+    whole trial's: markers meas (F, S, K, 3) and their weights wgt (F, S, K), the markers' body
+    coordinates body (S, K, 3), the markers per segment nmk (S,), the CM reference ref (F, 3)."""
+
+    meas: np.ndarray
+    wgt: np.ndarray
+    body: np.ndarray
+    nmk: np.ndarray
+    ref: np.ndarray
+
+
+class ChainArrays(NamedTuple):
+    """The chain and the roll prior, as the compiled stage-1 kernels read them: the joints'
+    parent and child segments and lever arms, their order, the root, each segment's parent
+    joint and path to the root (:func:`tree_layout`), the mass fractions, the roll prior's
+    reference segments, rows and vectors and weights, and the block positions."""
+
+    parent: np.ndarray
+    child: np.ndarray
+    lpar: np.ndarray
+    lchd: np.ndarray
+    jorder: np.ndarray
+    root: int
+    pj: np.ndarray
+    path_seg: np.ndarray
+    path_len: np.ndarray
+    mu: np.ndarray
+    roll_ref: np.ndarray
+    roll_rows: np.ndarray
+    roll_w: np.ndarray
+    prior_w: np.ndarray
+    pos: np.ndarray

@@ -34,7 +34,7 @@ from mocap_fit.fit.kernels.smooth import (
     scalar_smoothers,
 )
 from mocap_fit.fit.kernels.stage2 import stage2_exact
-from mocap_fit.fit.tree import joint_layout, tree_layout
+from mocap_fit.fit.tree import ChainArrays, MarkerData, joint_layout, tree_layout
 
 __all__ = ["band4_factor", "band4_solve", "determination", "gauss_newton",
            "inverse_block_traces", "left_rotate", "normal_equations", "penta_factor",
@@ -67,11 +67,12 @@ def warm_up() -> None:
     left_rotate(q0, np.zeros((1, 2, 3)))
     for with_jac in (True, False):
         roughness(np.repeat(q0, 3, axis=0), np.ones(2), with_jac)
-    normal_equations(q0, meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)), True, amat, parent,
-                     child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"], lay["path_seg"],
-                     lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool), np.zeros((1, 2, 3)),
-                     np.zeros((1, 2)), lay["pos"], np.zeros(1, np.int64), 4,
-                     np.empty((1, 1, 6)), np.zeros(1, np.int64))
+    data = MarkerData(meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)))
+    tree = ChainArrays(parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
+                       lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
+                       np.zeros((1, 2, 3)), np.zeros((1, 2)), lay["pos"])
+    normal_equations(q0, data, True, amat, tree, np.zeros(1, np.int64), 4, np.empty((1, 1, 6)),
+                     np.zeros(1, np.int64))
     determination(np.broadcast_to(np.eye(3), (1, 2, 3, 3)).copy(), np.zeros((1, 2, 3)), body,
                   wgt, np.ones((2, 2), np.bool_), np.array([-1, 0]), parent, lpar)
     jl = joint_layout(parent, child, lay["depth"])
@@ -84,16 +85,9 @@ def warm_up() -> None:
                      kinetic, jl["pos"], jl["col_ptr"], jl["col_idx"])
     q_method(np.eye(3)[None])
     for free_t in (True, False):
-        normal_equations(q0, meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)), free_t, amat,
-                         parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
-                         lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
-                         np.zeros((1, 2, 3)), np.zeros((1, 2)), lay["pos"],
-                         np.zeros(1, np.int64), 2, np.empty((1, 6, 6)), np.zeros(1, np.int64))
-        gauss_newton(q0, meas, wgt, body, np.array([3, 3]), np.zeros((1, 3)), free_t, amat,
-                     parent, child, lpar, lchd, lay["jorder"], lay["root"], lay["pj"],
-                     lay["path_seg"], lay["path_len"], mu, roll_ref, np.zeros((1, 2), bool),
-                     np.zeros((1, 2, 3)), np.zeros((1, 2)), lay["pos"], lay["col_ptr"],
-                     lay["col_idx"], 5, 1e-7, True, 1e-9, np.zeros((1, 2), np.bool_),
-                     np.zeros(1, np.int64))
+        normal_equations(q0, data, free_t, amat, tree, np.zeros(1, np.int64), 2,
+                         np.empty((1, 6, 6)), np.zeros(1, np.int64))
+        gauss_newton(q0, data, free_t, amat, tree, lay["col_ptr"], lay["col_idx"], 5, 1e-7, True,
+                     1e-9, np.zeros((1, 2), np.bool_), np.zeros(1, np.int64))
 
 

@@ -363,9 +363,8 @@ def _evaluation_buffers(n_s, n_j, k_max, width):
 
 
 @njit(cache=True)
-def _gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpar, lchd, jorder,
-                 root, pj, path_seg, path_len, mu, roll_ref, roll_rows, roll_w, prior_w, pos,
-                 col_ptr, col_idx, max_iter, tol, newton, damping, frozen, rows):
+def _gauss_newton(q0, data, free_t, amat, tree, col_ptr, col_idx, max_iter, tol, newton, damping,
+                  frozen, rows):
     """Exact stage 1 on frames (F, ...): q (F, S, 4), iterations per frame (F,), final cost
     (F,) and the CMs (F, S, 3) of the final orientations under the constraints.
 
@@ -375,6 +374,9 @@ def _gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lp
     marks segments whose increment is held at zero (exact1.frozen_segments). The data arrays
     (meas, wgt, ref, roll_rows, roll_w, prior_w, frozen) are the whole trial's, read at the frames
     ``rows`` (one per starting value in q0), so that no copy of them is made."""
+    meas, wgt, body, nmk, ref = data  # fit.tree.MarkerData
+    (parent, child, lpar, lchd, jorder, root, pj, path_seg, path_len, mu, roll_ref, roll_rows,
+     roll_w, prior_w, pos) = tree  # fit.tree.ChainArrays
     n_f, n_s = q0.shape[0], q0.shape[1]
     n_j = parent.shape[0]
     k_max = body.shape[1]
@@ -572,9 +574,7 @@ def _gauss_newton(q0, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lp
 
 
 @njit(cache=True)
-def _normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child, lpar, lchd,
-                     jorder, root, pj, path_seg, path_len, mu, roll_ref, roll_rows, roll_w,
-                     prior_w, pos, rows, with_eq, hred, hrow):
+def _normal_equations(q, data, free_t, amat, tree, rows, with_eq, hred, hrow):
     """Per frame ``rows[i]`` at orientations q[i]: the marker (and roll-prior) cost and the
     CMs (F, S, 3), and stage 1's Gauss-Newton gradient (``with_eq`` ≥ 1) and matrix
     (``with_eq`` = 2; the Hessian, with Newton's second-order terms in every segment, for
@@ -584,6 +584,9 @@ def _normal_equations(q, meas, wgt, body, nmk, ref, free_t, amat, parent, child,
     allocates hred once, for every frame of the trial. ``with_eq`` = 4: the gradient and only
     the diagonal of Gauss-Newton's reduced matrix, to hred[hrow[i], 0] (hred (·, 1, n)); it
     skips the blocks between segments, which is most of the matrix's assembly."""
+    meas, wgt, body, nmk, ref = data  # fit.tree.MarkerData
+    (parent, child, lpar, lchd, jorder, root, pj, path_seg, path_len, mu, roll_ref, roll_rows,
+     roll_w, prior_w, pos) = tree  # fit.tree.ChainArrays
     n_f, n_s = q.shape[0], q.shape[1]
     n_j = parent.shape[0]
     k_max = body.shape[1]
