@@ -239,8 +239,8 @@ def calibrate(static, config, mass, height, sex, subject, functional, output, fo
             click.echo(f"  {s.name:<11} length {s.length * 1000:6.1f} mm  mass {s.mass:6.2f} kg"
                        f"  markers {', '.join(s.markers)}")
         for n in model.notes:
-            if n.startswith("functional"):
-                click.echo(f"  {n}")
+            if n.kind == "functional":
+                click.echo(f"  {n.text}")
 
 
 def parse_flight(values: tuple[str, ...]) -> list[tuple[float, float]]:

@@ -55,7 +55,7 @@ from mocap_fit.fit.stage2 import (
 )
 from mocap_fit.geometry.quaternion import quat_to_matrix
 from mocap_fit.model.body import BodyModel
-from mocap_fit.model.calibrate import WARNING_NOTES, calibrate
+from mocap_fit.model.calibrate import calibrate
 from mocap_fit.options import FitOptions, OutputOptions
 from mocap_fit.runs import intervals
 from mocap_fit.trial import Trial
@@ -710,7 +710,7 @@ def _prepare(run: _FitRun, model, static) -> None:
     tr, run.cleaning = clean_trial(tr, mdl, cfg, opts.outliers)
     jmeas = rule_joint_centres(tr, mdl, cfg, opts.subject)
     prob = build_problem(mdl, tr, joint_meas=jmeas)
-    run.calibration_warns = [n for n in mdl.notes if n.startswith(WARNING_NOTES)]
+    run.calibration_warns = [n.text for n in mdl.notes if n.kind == "warning"]
     warns += run.calibration_warns
     run.logged = set(run.calibration_warns) if model is None else set()  # calibrate logged them
     if prob.unused_markers:

@@ -160,5 +160,5 @@ def test_a_walk_does_not_determine_functional_hips(walk):
         warnings.simplefilter("ignore")
         model = calibrate(tr, "pig_fullbody15", sex="male", functional="self")
     assert not {"hip_l", "hip_r"} & set(model.functional)
-    notes = [n for n in model.notes if n.startswith("functional") and ": hip_" in n]
+    notes = [n.text for n in model.notes if n.kind == "functional" and ": hip_" in n.text]
     assert len(notes) == 2 and all("not determined by this range of motion" in n for n in notes)

@@ -215,7 +215,7 @@ def test_chord_rule_without_medial_markers():
     # the chord rule puts knees and ankles within 2 cm of the epicondyle/malleolus midpoints
     for j in centres[True]:
         assert np.linalg.norm(centres[True][j] - centres[False][j]) < 0.02, j
-    assert any("knee_l: chord" in n for n in make_body(medial=False).model.notes)
+    assert any("knee_l: chord" in n.text for n in make_body(medial=False).model.notes)
 
 
 def test_config_loads_and_names_rules():

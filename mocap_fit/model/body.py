@@ -62,6 +62,19 @@ class Joint:
     in_child: np.ndarray  # (3,) L_ji
 
 
+@dataclass(frozen=True)
+class Note:
+    """One note of how a model was made (``BodyModel.notes``): ``kind`` is "warning" (logged
+    by the calibration and repeated in a fit's warnings), "functional" (a functional joint's
+    centre or axis) or "info"; ``text`` says it."""
+
+    kind: str
+    text: str
+
+    def __str__(self) -> str:
+        return self.text
+
+
 @dataclass
 class BodyModel:
     """A multibody model: segments in a tree (one root), joints between them.
@@ -73,7 +86,7 @@ class BodyModel:
     height : float, m
     segments : list of Segment (root first is not required)
     joints : list of Joint
-    notes : list of str (how the model was made; not part of the JSON contract)
+    notes : list of :class:`Note` (how the model was made; not part of the JSON contract)
     """
 
     sex: str
@@ -81,7 +94,7 @@ class BodyModel:
     height: float
     segments: list[Segment]
     joints: list[Joint]
-    notes: list[str] = field(default_factory=list)
+    notes: list[Note] = field(default_factory=list)
     config: str | None = None  # the marker-set configuration of the calibration
     measurements: dict[str, float] = field(default_factory=dict)  # subject measurements, SI
     functional: dict[str, dict] = field(default_factory=dict)  # joint -> functional rule

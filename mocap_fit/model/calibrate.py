@@ -30,7 +30,7 @@ from mocap_fit.errors import InputError
 from mocap_fit.geometry.quaternion import quat_to_matrix
 from mocap_fit.geometry.rigid import register
 from mocap_fit.model import deleva
-from mocap_fit.model.body import BodyModel, Joint, Segment
+from mocap_fit.model.body import BodyModel, Joint, Note, Segment
 from mocap_fit.model.config import (
     Config,
     Landmarks,
@@ -44,8 +44,6 @@ from mocap_fit.robust import nanmedian
 from mocap_fit.trial import Trial
 
 log = logging.getLogger(__name__)
-#: Calibration notes that are warnings (logged, and repeated in a fit's warnings).
-WARNING_NOTES = ("sex not given", "height not given", "mass not given", "implausible value")
 
 
 def resolve_markers(trial: Trial, config: Config) -> tuple[dict[str, list[str]], list[str]]:
@@ -131,11 +129,11 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     >>> model.to_json("model.json")  # doctest: +SKIP
     """
     cfg = config if isinstance(config, Config) else load_config(config)
-    notes: list[str] = []
+    notes: list[Note] = []
     src = trial.source
     if sex is None:
         sex = "male"
-        notes.append("sex not given: male de Leva parameters used (give --sex)")
+        notes.append(Note("warning", "sex not given: male de Leva parameters used (give --sex)"))
     if sex not in ("male", "female"):
         raise InputError("--sex", f"must be male or female, not {sex!r}")
     sub = subject_measurements(trial, subject)
@@ -149,21 +147,19 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         if quiet is not None:
             weight, t0, t1 = quiet
             mass = weight / (cfg.gravity or G0)
-            notes.append(f"mass not given: {mass:.1f} kg from the force plates (quiet standing "
-                         f"{t0:.2f}-{t1:.2f} s; give --mass)")
+            notes.append(Note("warning", f"mass not given: {mass:.1f} kg from the force plates "
+                                         f"(quiet standing {t0:.2f}-{t1:.2f} s; give --mass)"))
         elif trial.force_plates and not any(sp.mass_kg for sp in cfg.segments.values()):
             mass, from_dynamics = 1.0, True  # provisional: the masses scale with it, below
         else:
             raise InputError(src, "body mass unknown: give --mass (no PROCESSING:Bodymass, and "
                                   "no force plates to weigh the subject)")
-    from mocap_fit import validate
-
     if not from_dynamics:
-        mass = validate.number(mass, "--mass", "body mass", "mass_kg", notes)
+        mass = _checked(mass, "--mass", "body mass", "mass_kg", notes)
     if height is None:
         height = sub.get("Height")
     if height is not None:
-        height = validate.number(height, "--height", "height", "height_m", notes)
+        height = _checked(height, "--height", "height", "height_m", notes)
 
     functional_rules: dict = {}
     if functional is not None:
@@ -183,11 +179,13 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         functional_rules, fnotes = functional_joints(
             rom, cfg, rom_markers,
             rule_centre=lambda j: joint_centres(rom, cfg, [j], rom_sub, sex)[:, 0])
-        notes += [f"functional ({rom.source or 'trial'}): {n}" for n in fnotes]
+        notes += [Note("functional", f"functional ({rom.source or 'trial'}): {n}")
+                  for n in fnotes]
         cfg = with_joint_rules(cfg, functional_rules)
     seg_markers, unused = resolve_markers(trial, cfg)
     if unused:
-        notes.append(f"markers not in the configuration, ignored: {', '.join(unused)}")
+        notes.append(Note("info", f"markers not in the configuration, ignored: "
+                                  f"{', '.join(unused)}"))
     sub["Bodymass"] = mass
     if height is not None:
         sub["Height"] = float(height)
@@ -206,8 +204,8 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     if height is None:
         height = _height_from_lengths(lm, cfg, sex)
         sub["Height"] = height
-        notes.append(f"height not given: {height:.3f} m derived from the calibrated segment "
-                     "lengths (give --height)")
+        notes.append(Note("warning", f"height not given: {height:.3f} m derived from the "
+                                     "calibrated segment lengths (give --height)"))
     height = float(height)
 
     names = list(cfg.segments)
@@ -234,12 +232,12 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
     if from_dynamics:
         from mocap_fit.io.forceplates import G0
 
-        mass = validate.number(_mass_from_dynamics(trial, cms, fractions, cfg.gravity or G0),
-                               src, "body mass from the plates", "mass_kg", notes)
+        mass = _checked(_mass_from_dynamics(trial, cms, fractions, cfg.gravity or G0), src,
+                        "body mass from the plates", "mass_kg", notes)
         fractions = {n: f * mass for n, f in fractions.items()}
         sub["Bodymass"] = mass
-        notes.append(f"mass not given: {mass:.1f} kg from the force plates' impulse and the "
-                     "markers' CM trajectory (give --mass)")
+        notes.append(Note("warning", f"mass not given: {mass:.1f} kg from the force plates' "
+                                     "impulse and the markers' CM trajectory (give --mass)"))
 
     body_coords: dict[str, np.ndarray] = {}
     poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -295,12 +293,12 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
             vals.append(v)
         joints.append(Joint(name=jname, parent=p, child=c, in_parent=vals[0], in_child=vals[1]))
     rules = sorted({f"{k}: {v}" for k, v in lm.used_rule.items() if k in cfg.topology})
-    notes.append("joint-centre rules used: " + "; ".join(rules))
+    notes.append(Note("info", "joint-centre rules used: " + "; ".join(rules)))
     measurements = {k: float(v) for k, v in sub.items()
                     if isinstance(v, int | float) and np.isfinite(v)}
     for n in notes:
-        if n.startswith(WARNING_NOTES):
-            log.warning("%s", n)
+        if n.kind == "warning":
+            log.warning("%s", n.text)
     model = BodyModel(sex=sex, mass=mass, height=height, segments=segments, joints=joints,
                       notes=notes, config=cfg.ident, measurements=measurements,
                       functional=functional_rules)
@@ -359,7 +357,17 @@ def _mass_from_dynamics(trial: Trial, cms: dict[str, np.ndarray], fractions: dic
     return float(1.0 / coef[2])
 
 
-def _mass_fractions(cfg: Config, sex: str, mass: float, notes: list[str] | None = None
+def _checked(value, where, field: str, quantity: str, notes: list[Note]) -> float:
+    """``validate.number``, its warning (an implausible value) added to ``notes``."""
+    from mocap_fit import validate
+
+    warned: list[str] = []
+    out = validate.number(value, where, field, quantity, warned)
+    notes += [Note("warning", w) for w in warned]
+    return out
+
+
+def _mass_fractions(cfg: Config, sex: str, mass: float, notes: list[Note] | None = None
                     ) -> dict[str, float]:
     """Segment masses (kg): ``mass_kg`` as given; the others from their percentages
     (``mass_percent``, ``mass_fraction`` × 100, else the de Leva row's), scaled so that all add up
@@ -378,8 +386,8 @@ def _mass_fractions(cfg: Config, sex: str, mass: float, notes: list[str] | None 
     total = sum(pct.values())
     covered = total + 100.0 * sum(fixed.values()) / mass
     if notes is not None and pct and abs(covered - 100.0) > 1.0:
-        notes.append(f"segment masses: the configuration's percentages cover {covered:.1f} % of "
-                     "the body mass; scaled to 100 %")
+        notes.append(Note("info", f"segment masses: the configuration's percentages cover "
+                                  f"{covered:.1f} % of the body mass; scaled to 100 %"))
     out = dict(fixed)
     for n, f in pct.items():
         out[n] = rest * f / total

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from mocap_fit.io.forceplates import G0
-from mocap_fit.model.body import BodyModel, Joint, Segment
+from mocap_fit.model.body import BodyModel, Joint, Note, Segment
 from mocap_fit.simulate.record import NpzRecord
 from mocap_fit.trial import Trial
 
@@ -86,7 +86,8 @@ def model(p: Planar3Params | None = None) -> BodyModel:
                                 in_parent=np.array([p.lengths[i - 1] / 2, 0, 0]),
                                 in_child=np.array([-l / 2, 0, 0])))
     return BodyModel(sex="male", mass=float(sum(p.masses)), height=float(sum(p.lengths)),
-                     segments=segs, joints=joints, notes=["three-link planar model (simulator)"])
+                     segments=segs, joints=joints,
+                     notes=[Note("info", "three-link planar model (simulator)")])
 
 
 def _lever_arms(p: Planar3Params) -> np.ndarray:
