@@ -620,54 +620,58 @@ class _FitRun:
     """What the steps of one :func:`fit_trial` share, in the order they fill it in."""
 
     opts: FitOptions
-    say: Any
-    t0: float
-    schedule: Any = None
-    velocity_schedule: Any = None
-    step_s: dict = field(default_factory=dict)
+    say: Any  # progress(stage, detail)
+    t0: float  # perf_counter at the start
+    schedule: Schedule | None = None  # the paper's stage 1 weighting
+    velocity_schedule: VelocitySchedule | None = None  # ... and its stage 2
+    step_s: dict = field(default_factory=dict)  # wall time of the main steps
     iterations: dict = field(default_factory=dict)
-    warns: list = field(default_factory=list)
-    logged: set = field(default_factory=set)
-    # _load, _prepare
-    tr: Any = None
-    raw_trial: Any = None
+    warns: list[str] = field(default_factory=list)
+    logged: set[str] = field(default_factory=set)  # warnings the calibration logged already
+    # _load, _prepare: the trial (cleaned of outliers) and the file's, the model, its
+    # configuration (given and used), the cleaning and the problem
+    tr: Trial | None = None
+    raw_trial: Trial | None = None
     config: Any = None
-    mdl: Any = None
+    mdl: BodyModel | None = None
     cfg: Any = None
-    cleaning: Any = None
-    prob: Any = None
-    calibration_warns: list = field(default_factory=list)
-    # _reference
+    cleaning: Any = None  # fit.outliers.Cleaning
+    prob: Problem | None = None
+    calibration_warns: list[str] = field(default_factory=list)
+    # _reference: g, the event markers and events, the independent fit, the CM reference and
+    # the jointed pre-fit it was fitted to
     g: float = G0
     gm: Any = None
-    events: Any = None
-    ind: Any = None
-    ref: Any = None
-    pre: Any = None
-    # _held_momentum
-    h_held: Any = None
-    contact_held: Any = None
-    impulse: Any = None
-    # _stage1, _check_stage1, _smooth
+    events: list | None = None
+    ind: Any = None  # fit.independent.IndependentFit
+    ref: Any = None  # fit.reference.Reference
+    pre: Any = None  # fit.exact1.Exact1Result, or None
+    # _held_momentum: where H is held (flights), follows the plates (contacts), the impulse
+    h_held: np.ndarray | None = None
+    contact_held: np.ndarray | None = None
+    impulse: np.ndarray | None = None
+    # _stage1: its result, the CM target and where it is held, the orientations and CMs
     s1: Any = None
-    target: Any = None
-    on: Any = None
-    q1: Any = None
-    r1: Any = None
-    R1: Any = None
-    det: Any = None
-    roll_prior: Any = None
-    smoothing: Any = None
-    orientation_sd: Any = None
-    w0: Any = None
-    v0: Any = None
-    # _stage2
+    target: np.ndarray | None = None
+    on: np.ndarray | None = None
+    q1: np.ndarray | None = None
+    r1: np.ndarray | None = None
+    # _check_stage1, _smooth: rotation matrices, determination, roll prior, the smoother's
+    # summary and SDs, and the velocities stage 2 starts from
+    R1: np.ndarray | None = None
+    det: np.ndarray | None = None
+    roll_prior: np.ndarray | None = None
+    smoothing: dict | None = None
+    orientation_sd: np.ndarray | None = None
+    w0: np.ndarray | None = None
+    v0: np.ndarray | None = None
+    # _stage2: the momentum reference and the velocities
     mref: Any = None
-    w2: Any = None
-    v2: Any = None
+    w2: np.ndarray | None = None
+    v2: np.ndarray | None = None
     # _result: the reference's estimates, their notes and the first pass's run time
     first: Any = None
-    notes: list = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
     runtime: float = 0.0
 
 
