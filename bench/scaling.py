@@ -50,7 +50,7 @@ import json, time
 t0 = time.perf_counter()
 from mocap_fit import jit
 t1 = time.perf_counter()
-w = jit.warm_up()
+w = jit.warm_up(force=True)
 print(json.dumps({"import_s": t1 - t0, "warm_s": w}))
 """
 

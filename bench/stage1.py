@@ -32,7 +32,7 @@ def main(argv=None) -> None:
                     help="Algo_p is timed on this many frames (its cost is linear in frames)")
     args = ap.parse_args(argv)
     body, trial, R, r = long_trial(args.frames)
-    warm = jit.warm_up()
+    warm = jit.warm_up(force=True)
     prob = build_problem(body.model, trial)
     ref = com(prob, r)
     valid = np.ones(trial.n_frames, dtype=bool)

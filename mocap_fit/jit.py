@@ -44,12 +44,13 @@ def backend(requested: str | None = None) -> str:
     return want
 
 
-def warm_up() -> float:
+def warm_up(force: bool = False) -> float:
     """Compile (or load from numba's cache) every kernel, so that a batch's workers do not each
     pay for it; returns the seconds it took (0 with the numpy backend, or where
-    :func:`cache_is_warm` says that an earlier warm-up left every kernel in the cache)."""
+    :func:`cache_is_warm` says that an earlier warm-up left every kernel in the cache, unless
+    ``force``: a benchmark that times the loading)."""
     want = (os.environ.get(ENV) or "numba").strip().lower()
-    if want == "numpy" or cache_is_warm() or backend() != "numba":
+    if want == "numpy" or (cache_is_warm() and not force) or backend() != "numba":
         return 0.0
     import time
 

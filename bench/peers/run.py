@@ -317,7 +317,7 @@ def run_all(long_frames: int, methods: list[str]) -> str:
     from mocap_fit import jit
 
     # compiled kernels loaded (or compiled) once per process, as a batch does, before any timing
-    warm = jit.warm_up()
+    warm = jit.warm_up(force=True)
     print(f"mocap-fit kernels ({jit.backend()}): loaded in {warm:.2f} s")
     rows = []
     for name, trial, truth, model, flight in trials(long_frames):
