@@ -49,8 +49,8 @@ def _fit(name):
 
 
 #: measured (summary.json dynamic_consistency, omega_integration_max_deg): pycgm 0.85 (foot_l),
-#: btk 0.70 (shank_r), Sample_Jump2 0.51, the samples 0.14 / 0.15; before issue 26's trajectory
-#: term and with the per-frame fit still the default: 1.06, 0.82, 2.56, 6.15, 8.32
+#: btk 0.70 (shank_r), Sample_Jump2 0.92 (its contacts follow the plates' angular impulse), the
+#: samples 0.14 / 0.15
 @pytest.mark.parametrize("name", list(TRIALS))
 def test_omega_integrates_to_the_orientation_change(name):
     """Every segment's ω integrated over any 0.1 s window gives that window's orientation
