@@ -15,7 +15,7 @@ import glob
 import os
 import time
 import traceback
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -137,8 +137,7 @@ def batch_options(options: FitOptions | dict | None, output: OutputOptions | Non
     out_names = {f.name for f in fields(OutputOptions)}
     out_values = {k: values.pop(k) for k in list(values) if k in out_names}
     if out_values:
-        output = OutputOptions(**{**{f.name: getattr(output, f.name)
-                                     for f in fields(OutputOptions)}, **out_values})
+        output = replace(output, **out_values)
     return FitOptions.from_mapping(values), output
 
 

@@ -33,10 +33,16 @@ def _numba_importable() -> bool:
     return True
 
 
+def _requested(requested: str | None = None) -> str:
+    """The backend asked for (``requested``, else the environment's, else numba), lower case,
+    without importing numba."""
+    return (requested or os.environ.get(ENV) or "numba").strip().lower()
+
+
 def backend(requested: str | None = None) -> str:
     """``"numba"`` or ``"numpy"``: the requested backend (or the environment's), falling back to
     the numpy reference where numba is not importable."""
-    want = (requested or os.environ.get(ENV) or "numba").strip().lower()
+    want = _requested(requested)
     if want not in ("numba", "numpy"):
         raise ValueError(f"{ENV}={want!r}: expected 'numba' or 'numpy'")
     if want == "numba" and not _numba_importable():
@@ -49,8 +55,7 @@ def warm_up(force: bool = False) -> float:
     pay for it; returns the seconds it took (0 with the numpy backend, or where
     :func:`cache_is_warm` says that an earlier warm-up left every kernel in the cache, unless
     ``force``: a benchmark that times the loading)."""
-    want = (os.environ.get(ENV) or "numba").strip().lower()
-    if want == "numpy" or (cache_is_warm() and not force) or backend() != "numba":
+    if _requested() == "numpy" or (cache_is_warm() and not force) or backend() != "numba":
         return 0.0
     import time
 

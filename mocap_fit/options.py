@@ -112,16 +112,16 @@ class FitOptions:
     def from_mapping(cls, values: dict | None) -> FitOptions:
         """From a mapping of option names (a batch's options, keyword arguments); a name that is
         not an option is bad input."""
-        values = dict(values or {})
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - names)
+        return cls().updated(**dict(values or {}))
+
+    def updated(self, **changes) -> FitOptions:
+        """A copy with ``changes`` (validated again); a name that is not an option is bad
+        input."""
+        names = {f.name for f in fields(self)}
+        unknown = sorted(set(changes) - names)
         if unknown:
             raise InputError("options", f"not a fit option: {', '.join(unknown)} (the fit "
                                         f"options: {', '.join(sorted(names))})")
-        return cls(**values)
-
-    def updated(self, **changes) -> FitOptions:
-        """A copy with ``changes`` (validated again)."""
         return replace(self, **changes)
 
     def calibration(self) -> dict:

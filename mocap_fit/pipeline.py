@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import time as _time
 import warnings as _warnings
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -540,10 +540,7 @@ def before_state(prob: Problem, ind, rate: float) -> State:
 def _fit_options(options: FitOptions | None, values: dict) -> FitOptions:
     """``options`` (default ``FitOptions()``) updated by the keyword arguments ``values``."""
     base = options if options is not None else FitOptions()
-    if not values:
-        return base
-    return FitOptions.from_mapping({**{f.name: getattr(base, f.name) for f in fields(base)},
-                                    **values})
+    return base.updated(**values) if values else base
 
 
 def fit_trial(trial: str | Path | Trial, model: BodyModel | str | Path | None = None,
