@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from mocap_fit.errors import InputError
+from mocap_fit.fit.blend import cm_target
 from mocap_fit.fit.determination import WEAK_M2, determination
 from mocap_fit.fit.exact1 import exact_stage1
 from mocap_fit.fit.independent import independent_fit
@@ -89,6 +90,9 @@ class FitResult:
     roll_prior: np.ndarray | None = None  # (F, S) roll taken from the roll reference
     gravity: float = G0
     reference_intervals: list = field(default_factory=list)  # [(start, stop, kind)]
+    #: {start frame: (k, its estimate, the estimate's standard error)} per plate interval, each
+    #: (3,) (Reference.force_bias)
+    force_bias: dict = field(default_factory=dict)
     smoothing: dict | None = None  # --smooth: cut-offs (Hz) per segment, iterations; None: off
     # the model corrected from a first pass's reference estimates: {first_pass, applied}
     corrections: dict | None = None
@@ -248,7 +252,8 @@ class FitResult:
             "phases": [{"kind": p.kind, "start_s": float(t[p.start]),
                         "end_s": float(t[p.stop - 1])} for p in self.phases],
             "reference": self.reference_source,
-            "reference_intervals": [{"kind": k, "start_s": float(t[a]), "end_s": float(t[b - 1])}
+            "reference_intervals": [{"kind": k, "start_s": float(t[a]), "end_s": float(t[b - 1]),
+                                     **self.force_bias_summary(a)}
                                     for a, b, k in self.reference_intervals],
             "before": block(self.before), "after": block(self.after),
             "gravity_m_s2": self.gravity,
@@ -266,6 +271,30 @@ class FitResult:
             "frames_per_s": self.trial.n_frames / self.runtime_s if self.runtime_s else None,
             "warnings": self.warnings,
         }
+
+    def bias_force(self) -> np.ndarray:
+        """(F, 3) N: the force error the CM reference allowed for, k Σ F_z of the plates (as
+        the kinetics filter them) inside each plate interval (:mod:`mocap_fit.fit.reference`,
+        "Force bias"), zero elsewhere. The residual force after the fit is this, to rounding,
+        inside those intervals."""
+        out = np.zeros((self.trial.n_frames, 3))
+        fz = np.nansum(self.kinetics().external.force[..., 2], axis=1)
+        for a, b, _ in self.reference_intervals:
+            if a in self.force_bias:
+                out[a:b] = self.force_bias[a][0] * fz[a:b, None]
+        return out
+
+    def force_bias_summary(self, start: int) -> dict:
+        """The force bias the CM reference allowed for on the interval from frame ``start``
+        (:mod:`mocap_fit.fit.reference`, "Force bias"), or nothing for a flight."""
+        if start not in self.force_bias:
+            return {}
+        k, est, se = self.force_bias[start]
+        weight = self.model.mass * self.gravity
+        return {"force_bias": {"per_vertical_force": [float(x) for x in k],
+                               "at_body_weight_n": [float(x * weight) for x in k],
+                               "estimate": [float(x) for x in est],
+                               "estimate_se": [float(x) for x in se]}}
 
     def foot_stances(self) -> np.ndarray | None:
         """(F, n_feet) each foot segment on a support as the phases had it where the trial is a
@@ -423,39 +452,6 @@ def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subje
         functional = trial  # for a fit, "self" is the fitted trial (not the static)
     return calibrate(st, config, mass=mass, height=height, sex=sex, subject=subject,
                      functional=functional)
-
-
-BLEND_S = 0.25
-
-
-def blended_cm_target(ref_com: np.ndarray, valid: np.ndarray, free_com: np.ndarray, rate: float
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """The CM stage 1 holds: the reference where it applies; elsewhere the unconstrained
-    jointed fit's CM plus the reference's offset from it, interpolated between referenced
-    intervals and faded out (cosine, ``BLEND_S`` s) beyond the outermost ones, and joined C¹ to
-    each interval's edge (:func:`mocap_fit.fit.blend.join_edges`, over 0.1 s). Without the offset
-    the body would jump at an interval's ends by it (up to the 3 cm the reference may depart
-    from the markers); without the join its velocity would step there by the difference
-    between the reference's velocity and the unconstrained fit's (the trajectory fit
-    differentiates the CM it holds). Returns the target (F, 3) and where it is held (F,)."""
-    from mocap_fit.fit.blend import join_edges
-
-    n = len(valid)
-    idx = np.arange(n)
-    use = valid & np.isfinite(free_com).all(axis=1)
-    good = np.flatnonzero(use)
-    if good.size == 0:
-        return ref_com, valid
-    bias = ref_com[good] - free_com[good]
-    b = np.stack([np.interp(idx, good, bias[:, a]) for a in range(3)], axis=1)
-    dist = np.where(idx < good[0], good[0] - idx, np.where(idx > good[-1], idx - good[-1], 0))
-    span = BLEND_S * rate
-    w = np.where(dist < span, 0.5 * (1.0 + np.cos(np.pi * dist / span)), 0.0)
-    on = (w > 0) & np.isfinite(free_com).all(axis=1)
-    corr = np.where(use[:, None], ref_com - free_com, 0.0)
-    b = join_edges(w[:, None] * b, corr, use, rate)
-    target = np.where(valid[:, None], ref_com, free_com + b)
-    return target, on | valid
 
 
 def model_config(config, model: BodyModel, warns: list[str]):
@@ -742,7 +738,9 @@ def _reference(run: _FitRun) -> None:
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore", RuntimeWarning)
         raw = com(prob, ind.r_init)  # the hands of Plug-in Gait have a CM, not a full pose
-    ref = com_reference(tr, raw, prob.total_mass, flight, phases, feet, g, contacts)
+    bias = opts.method == "exact"  # the paper's reference is the plates' own
+    ref = com_reference(tr, raw, prob.total_mass, flight, phases, feet, g, contacts,
+                        force_bias=bias)
     pre = None
     if opts.method == "exact" and ref.valid.any():
         # the exact method fits the reference's initial conditions to the CM of an exactly
@@ -753,7 +751,7 @@ def _reference(run: _FitRun) -> None:
         pre = exact_stage1(prob, None, None, init=ind)
         run.step_s["reference_prefit"] = _time.perf_counter() - t_pre
         ref = com_reference(tr, com(prob, pre.r), prob.total_mass, flight, phases, feet, g,
-                            contacts)
+                            contacts, force_bias=bias)
     warns += ref.notes
     run.ref, run.pre = ref, pre
 
@@ -806,7 +804,7 @@ def _stage1(run: _FitRun) -> None:
     else:
         say("stage 1", "exact (Newton on the joint chain)")
         if pre is not None and ref.valid.any():
-            target, on = blended_cm_target(ref.com, ref.valid, com(prob, pre.r), run.tr.rate)
+            target, on = cm_target(ref.com, ref.valid, com(prob, pre.r), run.tr.rate)
         else:
             target, on = ref.com, ref.valid
         if pre is not None and not on.any():
@@ -920,7 +918,8 @@ def _result(run: _FitRun, model) -> FitResult:
                     iterations=run.iterations, runtime_s=runtime, warnings=run.warns,
                     before_valid=run.ind.determined, determination=run.det,
                     roll_prior=run.roll_prior, gravity=run.g,
-                    reference_intervals=list(ref.intervals), smoothing=run.smoothing,
+                    reference_intervals=list(ref.intervals), force_bias=dict(ref.force_bias),
+                    smoothing=run.smoothing,
                     orientation_sd=run.orientation_sd, step_s=run.step_s,
                     grf_filter=run.opts.grf_filter,
                     free_fit=None if method == "paper" else

@@ -271,19 +271,27 @@ def test_fit_writes_events_gait_and_cycles(btk_fit):
 
 def test_walk_residuals_are_measured_where_the_fit_is_referenced(btk_fit):
     """The kinetics take the feet's contacts from the same events: the residual is known only
-    where every loaded foot stands on a plate, and after the fit it stays under 1 % of body
-    weight there (it was 263 N outside the fit's reference when the kinetics judged the feet
-    by their own rule)."""
+    where every loaded foot stands on a plate. After the fit, inside the reference it is the
+    plates' force error the reference allows for (k F_z: 5.1 % of the vertical force, 24 N at
+    body weight), to under 1 % of body weight; and nowhere is it above the independent fit's
+    peak (161 N after, 171 N before, at 1.18 s where the left foot comes off; it was 338 N after
+    at 1.42 s, where the CM turned onto a reference that held the plates exact)."""
     res, _ = btk_fit
-    f = np.linalg.norm(res.kinetics().after.force, axis=-1)
-    known = np.isfinite(f)
+    f = res.kinetics().after.force
+    known = np.isfinite(f).all(axis=1)
     assert known.sum() > 40
-    a, b, _ = res.reference_intervals[0]
-    inside = np.zeros_like(known)
-    inside[a:b] = True
-    assert np.nanmax(f[inside]) < 0.01 * res.model.mass * res.gravity
-    print("peak after inside / outside the reference:", np.nanmax(f[inside]),
-          np.nanmax(np.where(known & ~inside, f, np.nan)) if (known & ~inside).any() else None)
+    (a, b, _), = res.reference_intervals
+    k = res.force_bias[a][0]
+    assert k[2] == pytest.approx(0.051, abs=0.01) and k[0] == k[1] == 0.0
+    beyond = np.linalg.norm(f - res.bias_force(), axis=-1)
+    weight = res.model.mass * res.gravity
+    assert np.nanmax(beyond[a:b]) < 0.01 * weight
+    before = np.linalg.norm(res.kinetics().before.force, axis=-1)
+    after = np.linalg.norm(f, axis=-1)
+    assert np.nanmax(after) <= np.nanmax(before)
+    print("peak after inside / outside the reference, before:", np.nanmax(after[a:b]),
+          np.nanmax(np.where(known & (np.arange(len(f)) < a), after, np.nan)),
+          np.nanmax(before))
 
 
 def test_events_command(tmp_path):

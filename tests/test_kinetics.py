@@ -116,9 +116,11 @@ def test_residual_force_after_the_fit_is_rounding_inside_the_reference(jump):
 
 def test_residual_force_is_rounding_up_to_the_reference_edges_on_a_walk():
     """On the btk walk the fitted momentum is the plates' impulse over its referenced interval
-    (1.38-2.03 s), and the CM's acceleration and the plates' filter are differentiated on
-    either side of its edges on their own: the residual force stays small up to the edges
-    (0.32 N; it was 80 N when the window reached across them), under 1 % of body weight."""
+    (1.46-2.03 s), with the force error the reference allows for (k F_z, "Force bias" in
+    mocap_fit.fit.reference), and the CM's acceleration and the plates' filter are
+    differentiated on either side of its edges on their own: beyond that allowance the
+    residual force stays small up to the edges (0.33 N; it was 80 N when the window reached
+    across them), under 1 % of body weight."""
     from mocap_fit.fit.stage2 import savgol_pieces, segment_cuts
     from mocap_fit.pipeline import fit_trial
 
@@ -128,7 +130,7 @@ def test_residual_force_is_rounding_up_to_the_reference_edges_on_a_walk():
         res = fit_trial(C3D_DIR / "btk/PiG_Motion-FlatFoot-Full.c3d",
                         static=C3D_DIR / "btk/PiG_Calibration-FlatFoot-Full.c3d")
     (a, b, _), = res.reference_intervals
-    f = np.linalg.norm(res.kinetics().after.force[a:b], axis=-1)
+    f = np.linalg.norm((res.kinetics().after.force - res.bias_force())[a:b], axis=-1)
     assert np.isfinite(f).all()
     assert f.max() < 0.01 * res.model.mass * res.gravity
     x = np.arange(40.0)[:, None] ** 2
@@ -383,9 +385,8 @@ def test_sagittal_moments_match_vicon(vicon_walks, walk, joint):
 #: angular velocity relative to the shank differs from Vicon's (its roll and axial rotation
 #: about the heel-toe line reach 1-2 rad/s RMS in stance on pycgm), and pycgm's right knee and
 #: hips follow Vicon's moments (0.06-0.13 N m/kg) but not its angular velocities
-POWER_MISSES = {("btk", "ankle_r"): 0.43, ("pycgm", "ankle_l"): 0.77,
-                ("pycgm", "ankle_r"): 0.48, ("pycgm", "knee_r"): 0.54, ("pycgm", "hip_l"): 0.39,
-                ("pycgm", "hip_r"): 0.44}
+POWER_MISSES = {("pycgm", "ankle_l"): 0.75, ("pycgm", "ankle_r"): 0.49,
+                ("pycgm", "knee_r"): 0.34, ("pycgm", "hip_l"): 0.35, ("pycgm", "hip_r"): 0.31}
 POWER_CASES = [pytest.param(w, j, marks=pytest.mark.xfail(
     strict=True, reason=f"{POWER_MISSES[(w, j)]} W/kg RMS against Vicon (see POWER_MISSES)"))
     if (w, j) in POWER_MISSES else (w, j) for w, j in MOMENT_CASES]
@@ -512,15 +513,16 @@ def test_type4_plate_without_calibration_is_bad_input(tmp_path):
 def test_plate_offsets_from_frames_nobody_stands_on(vicon_walks):
     """pycgm's plates read 8-13 N at rest (plate 2's noise crosses the 20 N load threshold):
     their offsets, from the frames no foot marker is near a plate, are removed for the fit's
-    reference and the kinetics alike, and the residual force inside every referenced interval is
-    under 1 % of body weight (it was 19 N = 2.3 % with the threshold deciding)."""
+    reference and the kinetics alike, and the residual force inside every referenced interval,
+    beyond the force error the reference allows for (k F_z), is under 1 % of body weight (it was
+    19 N = 2.3 % with the threshold deciding)."""
     res = vicon_walks["pycgm"]
     notes = [w for w in res.warnings if "with nobody on it" in w]
     assert [w.split(" reads")[0] for w in notes] == [f"force plate {k}" for k in (1, 2, 3, 4)]
     assert "force plate 2 reads 12.8 N" in notes[1], notes
     est = res.reference_estimates()[0]["plate_offsets"]
     assert np.linalg.norm(est[1]["offset_n"]) == pytest.approx(12.8, abs=0.05)
-    f = np.linalg.norm(res.kinetics().after.force, axis=-1)
+    f = np.linalg.norm(res.kinetics().after.force - res.bias_force(), axis=-1)
     weight = res.model.mass * res.gravity
     # two intervals: the walk's first stretch on plate 4 (0.34-0.50 s) is not one, as the left
     # foot still stands on its step until it comes off at 0.47 s (the events)

@@ -26,6 +26,21 @@ interval of at least ``MIN_REFERENCE_FRAMES`` frames has its own constants:
   squares to the raw whole-body CM. Without plates a flight interval is a parabola.
 - An interval whose reference departs from the raw CM by more than ``MAX_RMS_M`` (RMS) is dropped
   with a note: a wrong constraint is worse than none.
+- **Force bias.** On an interval with plates the reference also estimates the plates' force
+  error, in proportion to their vertical force: r_c*'' = (Σ GRF + k F_z)/M + g, k (3,) fitted
+  with the initial conditions (r_c* = r0 + v0 t + ∬((Σ GRF)/M + g) + k ∬ F_z/M). k_z is a gain
+  or body-mass error (the mass the plates imply is M / (1 + k_z)), k_x and k_y a tilt or
+  cross-talk of the plates; in flight the term is zero, so a flight's parabola keeps g alone.
+  Without it, an error of a few per cent of the body weight (btk's walk: 5 %, 24 N) bends the
+  reference away from the markers towards its edges, and the fit's CM, continued beyond them,
+  had to turn within a fade: 340-440 N of residual force on the shared walks, against 160 and
+  133 N with it (and the C² edges of :func:`mocap_fit.fit.blend.cm_target`). The residual
+  force inside the interval is then k F_z, what the plates and the markers disagree by, and
+  the summary gives k per interval with its standard error (the residuals counted as one
+  independent sample per ``CORRELATION_S``). A component of k is allowed for only beyond
+  ``BIAS_SIGMAS`` standard errors and ``BIAS_FRACTION`` (zero else): where the plates and the
+  markers agree, the reference stays the plates' own. The paper's method keeps the plates'
+  own reference throughout (``force_bias=False``).
 - The angular-momentum reference (stage 2) uses the same analog-rate wrench
   (:attr:`Reference.wrench`): H*(t) = H*_k + ∫ M_ext dt with one constant per interval (constant
   H* in flight).
@@ -86,6 +101,10 @@ class Reference:
     intervals: list = field(default_factory=list)  # [(start, stop, "flight" | "plates")]
     wrench: tuple | None = None  # (ratio, F (m, 3), Σ COP × F + free (m, 3)) at the analog rate
     gravity: float = G0
+    #: per plate interval (keyed by its first frame): k (3,), the plates' force error per unit
+    #: of vertical force that the reference allows for, its estimate (3,) and the estimate's
+    #: standard error (3,)
+    force_bias: dict = field(default_factory=dict)
 
 
 def plate_totals(trial: Trial) -> tuple[np.ndarray, np.ndarray] | None:
@@ -286,9 +305,11 @@ def _bridge_short_gaps(measured: np.ndarray, kind: np.ndarray, finite: np.ndarra
 def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
                   flight: list[tuple[float, float]] | None = None, phases: str = "auto",
                   feet: list[np.ndarray] | None = None, gravity: float = G0,
-                  contacts: tuple[np.ndarray, np.ndarray] | None = None) -> Reference:
+                  contacts: tuple[np.ndarray, np.ndarray] | None = None,
+                  force_bias: bool = True) -> Reference:
     """The CM reference trajectory for a trial, given the raw whole-body CM (F, 3);
-    ``contacts`` as for :func:`make_phases`."""
+    ``contacts`` as for :func:`make_phases`; ``force_bias``: allow for the plates' force
+    error (module docstring; the exact method's; the paper's reference is the plates' own)."""
     n = trial.n_frames
     t = trial.time
     g = gravity_vector(gravity)
@@ -301,11 +322,15 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
     totals = plate_totals(trial)
     source = "none"
     ref_intervals: list[tuple[int, int, str]] = []
+    biases: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     wrench = _analog_wrench(trial, kind, notes, feet) if totals is not None else None
     if phases != "none":
         if totals is not None:
             v_part, p_part = _plate_integrals(trial, mass, kind, g, wrench)
+            vz_part, pz_part = (x[:, 2] for x in _plate_integrals(trial, mass, kind,
+                                                                   np.zeros(3), wrench))
         else:
+            vz_part = pz_part = None
             v_part = g * t[:, None]
             p_part = 0.5 * g * t[:, None] ** 2
         for a, b in intervals(measured):
@@ -313,14 +338,21 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
                 continue
             sl = slice(a, b)
             what = "flight" if (kind[sl] == "flight").all() else "plates"
-            fitted = _fit_initial(t[sl], p_part[sl], raw_com[sl], ok_raw[sl])
+            fitted = _fit_initial(t[sl], p_part[sl], raw_com[sl], ok_raw[sl],
+                                  pz_part[sl] if force_bias and what == "plates"
+                                  and pz_part is not None else None, trial.rate)
             span = f"{t[a]:.3f}-{t[b - 1]:.3f} s"
             if fitted is None:
                 notes.append(f"{span}: too few frames with a complete body to fit the CM "
                              "reference's constants; not constrained")
                 continue
-            r0, v0 = fitted
+            r0, v0, k, k_est = fitted
             c = r0 + v0 * t[sl, None] + p_part[sl]
+            if k is not None:  # the plates' force error (module docstring, "Force bias")
+                c += k * pz_part[sl, None]
+                v_bias = k * vz_part[sl, None]
+            else:
+                v_bias = 0.0
             d = np.linalg.norm(c - raw_com[sl], axis=1)[ok_raw[sl]]
             rms = float(np.sqrt(np.mean(d**2))) if d.size else 0.0
             if rms > MAX_RMS_M:
@@ -328,7 +360,19 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
                              f"{rms * 1000:.0f} mm RMS (a contact not measured?): no CM or "
                              "momentum constraint there")
                 continue
-            com[sl], vel[sl], valid[sl] = c, v0 + v_part[sl], True
+            com[sl], vel[sl], valid[sl] = c, v0 + v_part[sl] + v_bias, True
+            if k is not None:
+                biases[a] = (k, *k_est)
+                k_se = k_est[1]
+                if k.any():
+                    w = k * mass * float(gravity)
+                    notes.append(
+                        f"{span}: the plates' force and the markers' CM disagree by "
+                        f"({', '.join(f'{x:.0f}' for x in w)}) N at body weight "
+                        f"(± {', '.join(f'{x:.1f}' for x in k_se * mass * float(gravity))} N; "
+                        f"a gain, tilt or body-mass error of "
+                        f"{', '.join(f'{x * 100:.1f}' for x in k)} %): the CM reference allows "
+                        "for it, and the residual force there shows it")
             ref_intervals.append((a, b, what))
         if ref_intervals:
             source = "plates" if totals is not None else "flight"
@@ -339,7 +383,7 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
             notes.append("no interval in which every contact is measured: only the joint "
                          "(integrity) constraints apply")
     ref = Reference(com, vel, valid, plist, source, notes, intervals=ref_intervals,
-                    wrench=wrench, gravity=float(gravity))
+                    wrench=wrench, gravity=float(gravity), force_bias=biases)
     if totals is not None:
         ref.grf, ref.moment_cop = totals
         ref.plates = trial.force_plates
@@ -478,11 +522,39 @@ def _plate_integrals(trial: Trial, mass: float, kind: np.ndarray, g: np.ndarray,
     return v, cumtrapz(v, dt)
 
 
-def _fit_initial(t, p_part, raw, ok):
-    """Least squares r0, v0 with raw ≈ r0 + v0 t + p_part, over frames ``ok``."""
-    if ok.sum() < 3:
-        return None
-    a = np.column_stack([np.ones(ok.sum()), t[ok]])
+#: a force bias (module docstring) is allowed for, with a warning, beyond this many standard
+#: errors and this fraction of the vertical force (1 % of the body weight in a stance)
+BIAS_SIGMAS, BIAS_FRACTION = 2.0, 0.01
+#: the CM reference's residuals are correlated over about this long (s): its standard errors
+#: count one independent sample per window
+CORRELATION_S = 0.1
+
+
+def _fit_initial(t, p_part, raw, ok, pz=None, rate: float = 100.0):
+    """Least squares r0, v0 (3,) with raw ≈ r0 + v0 t + p_part, over frames ``ok``; with the
+    vertical force's double integral ``pz`` (∬ F_z / M dt², m), also k (3,) in
+    raw ≈ r0 + v0 t + p_part + k pz (module docstring, "Force bias": its components zero
+    where not significant) and (its estimate, the estimate's standard error); else k and that
+    pair are None. None with too few frames."""
+    n_ok = int(ok.sum())
+    cols = [np.ones(n_ok), t[ok]] + ([] if pz is None else [pz[ok] - pz[ok][0]])
+    if n_ok < 3 * len(cols) or (pz is not None and np.ptp(pz[ok]) <= 0.0):
+        if pz is None or n_ok < 3:
+            return None
+        return _fit_initial(t, p_part, raw, ok, None, rate)
+    a = np.column_stack(cols)
     y = raw[ok] - p_part[ok]
     coef, *_ = np.linalg.lstsq(a, y, rcond=None)
-    return coef[0], coef[1]
+    if pz is None:
+        return coef[0], coef[1], None, None
+    res = y - a @ coef
+    n_eff = max(n_ok / max(CORRELATION_S * rate, 1.0), 4.0)
+    s2 = (res**2).sum(axis=0) / max(n_ok - 3, 1) * (n_ok / n_eff)
+    se = np.sqrt(s2 * np.linalg.pinv(a.T @ a)[2, 2])
+    # allowed for only beyond its uncertainty and a size that matters: where the plates and
+    # the markers agree, the reference stays the plates' own (the sample jump's residual force
+    # stays rounding, not the 0.1-0.3 N of its noise's k)
+    k = np.where((np.abs(coef[2]) > BIAS_SIGMAS * se) & (np.abs(coef[2]) > BIAS_FRACTION),
+                 coef[2], 0.0)
+    r0, v0, *_ = _fit_initial(t, p_part + k * (pz[:, None] - pz[ok][0]), raw, ok, None, rate)
+    return r0 - k * pz[ok][0], v0, k, (coef[2], se)

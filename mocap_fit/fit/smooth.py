@@ -407,8 +407,9 @@ def smooth_free_cm(r: np.ndarray, masses: np.ndarray, held: np.ndarray, rate: fl
                    ) -> np.ndarray:
     """The CMs r (F, S, 3) shifted rigidly, frame by frame, so that the whole-body CM c(t) is
     smoothed where the CM reference does not hold it (``held`` (F,)): there the root
-    translation is each frame's own least-squares fit to the markers (or, within 0.25 s of a
-    referenced interval, that of the per-frame fit plus the reference's offset), whose noise
+    translation is each frame's own least-squares fit to the markers (or, within a fade of a
+    referenced interval, that of the per-frame fit plus the reference's offset continued,
+    :func:`mocap_fit.fit.blend.cm_target`), whose noise
     the CM velocity (the central difference) would carry into L and dL/dt. The scalar smoother
     (diag(h) + λ D2ᵀD2) ĉ = diag(h) c per axis, with h = 1 and ``HELD_WEIGHT`` where held
     (those frames then keep c to rounding, and stay exactly as they were), and λ from the
@@ -423,7 +424,16 @@ def smooth_free_cm(r: np.ndarray, masses: np.ndarray, held: np.ndarray, rate: fl
     c = np.einsum("s,fsa->fa", masses, r) / masses.sum()
     lam = float(penalty_for_cutoff(gcv_cutoff(c, rate), rate, 1.0))
     h = np.where(held, HELD_WEIGHT, 1.0)
-    cs = solveh_banded(_scalar_bands(h, lam), h[:, None] * c, check_finite=False)
+    # solved for the change δ = ĉ − c, (diag(h) + λ D2ᵀD2) δ = −λ D2ᵀD2 c: the banded solve's
+    # floor (1e-12 of the mean diagonal, 5e-4 with the held frames' weight) then damps δ, not
+    # c itself (solved for ĉ, it pulled pycgm's free frames 0.5 mm towards the lab's origin
+    # and stepped back at each held edge: 3.4 kg m/s of vertical momentum within one frame)
+    d2 = np.diff(c, 2, axis=0)
+    dtd = np.zeros_like(c)
+    dtd[:-2] += d2
+    dtd[1:-1] -= 2.0 * d2
+    dtd[2:] += d2
+    cs = c + solveh_banded(_scalar_bands(h, lam), -lam * dtd, check_finite=False)
     cs[held] = c[held]
     return r + (cs - c)[:, None]
 
