@@ -589,6 +589,132 @@ def _roughness(q: np.ndarray, lam: np.ndarray):
     return a, e, cost, jac, grad
 
 
+class NumpyTerms:
+    """The trajectory fit's terms on numpy, the reference of :class:`CompiledTerms`: each
+    frame's marker equations, the roughness term, the increments and the left rotation; the
+    backend is chosen once (:func:`terms_for`) and :func:`smooth_stage1` calls these alone.
+    ``compiled`` tells the module's other two-backend functions (presmooth,
+    marginal_information, _factor) which of their bodies to run."""
+
+    compiled = False
+
+    def __init__(self, prob: Problem, ref: np.ndarray, amat, a_tilde, roll_rows, roll_w):
+        self.prob, self.ref, self.amat, self.a_tilde = prob, ref, amat, a_tilde
+        self.roll_rows, self.roll_w = roll_rows, roll_w
+        self.n = 3 * prob.n_segments
+
+    def marker_equations(self, q: np.ndarray, rows: np.ndarray, with_p: bool, level: Level,
+                         hm: np.ndarray | None, at: np.ndarray):
+        """The marker cost (R,) of the frames ``rows`` (R,) of q (the whole trial's), all with
+        (``with_p``) or without the CM held, and as ``level`` says their reduced gradient
+        (R, n) (else None); their normal blocks written to hm[at] (the diagonal alone, to
+        hm[at, 0], for ``Level.DIAGONAL``); the CMs (R, S, 3), or None where not computed."""
+        prob, n = self.prob, self.n
+        cost = np.zeros(len(rows))
+        g = np.zeros((len(rows), n)) if level.gradient else None
+        for start in range(0, len(rows), 512):
+            sl, pl = rows[start:start + 512], at[start:start + 512]
+            loc = slice(start, start + len(sl))
+            c, h, gg = normal_equations(prob, q[sl], prob.meas[sl], prob.weight[sl],
+                                        self.ref[sl] if with_p else None,
+                                        self.a_tilde if with_p else self.amat,
+                                        self.roll_rows[sl], self.roll_w[sl],
+                                        second_order=level is Level.NEWTON)
+            cost[loc] = c
+            if level is Level.COST:
+                continue
+            if not with_p:  # eliminate the free root translation (the last block)
+                htt = h[:, n:, n:]
+                hdt = h[:, :n, n:]
+                sol = np.linalg.solve(htt + 1e-300 * np.eye(3), np.swapaxes(hdt, 1, 2))
+                h = h[:, :n, :n] - hdt @ sol
+                gg = gg[:, :n] - np.einsum("fab,fa->fb", sol, gg[:, n:])
+            g[loc] = gg
+            if level is Level.DIAGONAL:
+                hm[pl, 0] = np.einsum("fii->fi", h)
+            elif level.matrix:
+                hm[pl] = h
+        return cost, g, None
+
+    def roughness(self, q: np.ndarray, lam: np.ndarray, with_jac: bool):
+        """a, e, the cost, the Jacobians (None unless ``with_jac``) and the gradient of the
+        roughness term (:func:`_roughness`)."""
+        a, e, cost, jac, grad = _roughness(q, lam)
+        return a, e, cost, jac if with_jac else None, grad
+
+    def increments(self, q: np.ndarray) -> np.ndarray:
+        return increments(q)
+
+    def rotate(self, q: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """exp([δ]×) R for each frame and segment (left rotation), canonical signs."""
+        return canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
+
+    def posterior_variance(self, h_frames: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        """(F, S) each segment's scalar smoother's diagonal inverse (NaN where it is not
+        positive definite): :func:`_penta_inverse_diagonal`."""
+        from scipy.linalg import LinAlgError
+
+        n_f, n_s = h_frames.shape
+        var = np.full((n_f, n_s), np.nan)
+        for s in range(n_s):
+            try:
+                var[:, s] = _penta_inverse_diagonal(h_frames[:, s], lam[s])
+            except LinAlgError:
+                continue
+        return var
+
+
+class CompiledTerms(NumpyTerms):
+    """:class:`NumpyTerms` on the compiled kernels (:mod:`mocap_fit.fit.kernels.smooth`, the
+    same arguments, the same results to rounding); its marker equations also give the CMs."""
+
+    compiled = True
+
+    def __init__(self, prob: Problem, ref: np.ndarray, amat, a_tilde, roll_rows, roll_w,
+                 ref_com: np.ndarray | None):
+        super().__init__(prob, ref, amat, a_tilde, roll_rows, roll_w)
+        self.kernels = jit.kernels()
+        _, self.data, self.tree = kernel_arrays(prob, roll_rows, roll_w, ref_com)
+        self.empty = np.empty((0, self.n, self.n))
+
+    def marker_equations(self, q, rows, with_p, level, hm, at):
+        ca = np.ascontiguousarray
+        whole = rows.size == q.shape[0]  # every frame, of one kind: the kernel's arrays are it
+        rows = rows.astype(np.int64)
+        c, _, gg, rr = self.kernels.normal_equations(
+            ca(q if whole else q[rows], dtype=float), self.data, not with_p,
+            ca(self.a_tilde if with_p else self.amat), self.tree, rows, int(level),
+            self.empty if hm is None else hm, at.astype(np.int64))  # blocks to hm[at]
+        return c, gg if level.gradient else None, rr
+
+    def roughness(self, q, lam, with_jac):
+        a, e, cost, *jac, grad = self.kernels.roughness(np.ascontiguousarray(q), lam, with_jac)
+        return a, e, cost, tuple(jac) if with_jac else None, grad
+
+    def increments(self, q):
+        n_s = q.shape[1]
+        return self.kernels.roughness(np.ascontiguousarray(q), np.zeros(n_s), False)[0]
+
+    def rotate(self, q, delta):
+        return self.kernels.left_rotate(np.ascontiguousarray(q), np.ascontiguousarray(delta))
+
+    def posterior_variance(self, h_frames, lam):
+        n_f, n_s = h_frames.shape
+        _, var, ok = self.kernels.scalar_smoothers(np.ascontiguousarray(h_frames), lam,
+                                                   np.zeros((n_f, n_s, 0)))
+        var[:, ~ok] = np.nan  # not positive definite: no SD
+        return var
+
+
+def terms_for(backend: str | None, prob: Problem, ref: np.ndarray, amat, a_tilde, roll_rows,
+              roll_w, ref_com: np.ndarray | None) -> NumpyTerms:
+    """The smoother's terms on ``backend`` (mocap_fit.jit): :class:`CompiledTerms` with
+    numba, else their numpy reference."""
+    if jit.backend(backend) == "numba":
+        return CompiledTerms(prob, ref, amat, a_tilde, roll_rows, roll_w, ref_com)
+    return NumpyTerms(prob, ref, amat, a_tilde, roll_rows, roll_w)
+
+
 def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                   ref_valid: np.ndarray | None, cutoff: str | float = "auto",
                   max_iter: int | None = None, tol: float = 1e-7,
@@ -635,13 +761,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     if n_f < 3:
         raise InputError("--smooth", "a trial of fewer than 3 frames cannot be smoothed")
 
-    compiled = jit.backend(backend) == "numba"
+    terms = terms_for(backend, prob, ref, amat, a_tilde, roll_rows, roll_w, ref_com)
     work: dict = {}  # the marker blocks, reused pass to pass (the factor is stored in them)
-    empty = np.empty((0, n, n))
-    if compiled:
-        kernels = jit.kernels()
-        ca = np.ascontiguousarray
-        _, data, tree = kernel_arrays(prob, roll_rows, roll_w, ref_com)
 
     def markers(q: np.ndarray, level: Level, frames: np.ndarray | None = None):
         """Marker cost (F,), and as ``level`` says the reduced gradient (F, n) and normal
@@ -662,46 +783,20 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
         elif level is Level.DIAGONAL:
             hm = np.empty((m, 1, n))
         g = np.zeros((m, n)) if level.gradient else None
-        r = np.empty((m, n_s, 3)) if compiled else None
+        r = np.empty((m, n_s, 3)) if terms.compiled else None
         kinds = valid_p[sel]
         for with_p in (True, False):
             at = np.flatnonzero(kinds == with_p)  # positions in sel
             if at.size == 0:
                 continue
-            rows = sel[at]
-            if compiled:
-                whole = at.size == n_f  # every frame, of one kind: the kernel's arrays are it
-                rows = rows.astype(np.int64)
-                c, _, gg, rr = kernels.normal_equations(
-                    ca(q if whole else q[rows], dtype=float), data, not with_p,
-                    ca(a_tilde if with_p else amat), tree, rows, int(level),
-                    empty if hm is None else hm, at.astype(np.int64))  # blocks to hm[at]
-                if whole:
-                    return c, hm, gg if level.gradient else None, rr
-                cost[at], r[at] = c, rr
-                if level.gradient:
-                    g[at] = gg
-                continue
-            for start in range(0, len(rows), 512):
-                sl, pl = rows[start:start + 512], at[start:start + 512]
-                c, h, gg = normal_equations(prob, q[sl], prob.meas[sl], prob.weight[sl],
-                                            ref[sl] if with_p else None,
-                                            a_tilde if with_p else amat, roll_rows[sl],
-                                            roll_w[sl], second_order=level is Level.NEWTON)
-                cost[pl] = c
-                if level is Level.COST:
-                    continue
-                if not with_p:  # eliminate the free root translation (the last block)
-                    htt = h[:, n:, n:]
-                    hdt = h[:, :n, n:]
-                    sol = np.linalg.solve(htt + 1e-300 * np.eye(3), np.swapaxes(hdt, 1, 2))
-                    h = h[:, :n, :n] - hdt @ sol
-                    gg = gg[:, :n] - np.einsum("fab,fa->fb", sol, gg[:, n:])
-                g[pl] = gg
-                if level is Level.DIAGONAL:
-                    hm[pl, 0] = np.einsum("fii->fi", h)
-                elif level.matrix:
-                    hm[pl] = h
+            c, gg, rr = terms.marker_equations(q, sel[at], with_p, level, hm, at)
+            if at.size == n_f:  # every frame, of one kind
+                return c, hm, gg, rr
+            cost[at] = c
+            if level.gradient:
+                g[at] = gg
+            if r is not None:
+                r[at] = rr
         return cost, hm, g, r
 
     q = canonical_sign(quat_normalize(q0.copy()))
@@ -710,8 +805,8 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     cost_m, hd, g_m, _ = markers(q, Level.DIAGONAL)
     h_frames = hd[:, 0].reshape(n_f, n_s, 3).sum(axis=-1) / 3.0  # (F, S), m²
     info = marginal_information(markers(q, Level.GAUSS_NEWTON, information_frames(n_f))[1],
-                                compiled)
-    a0 = kernels.roughness(ca(q), np.zeros(n_s), False)[0] if compiled else increments(q)
+                                terms.compiled)
+    a0 = terms.increments(q)
     phi = np.concatenate([np.zeros((1, n_s, 3)), np.cumsum(a0, axis=0)])  # each segment's path
     cut = gcv_cutoff(phi, rate) if cutoff == "auto" else np.full(n_s, float(cutoff))
     lam = penalty_for_cutoff(cut, rate, info)
@@ -719,11 +814,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     def prior(q: np.ndarray, with_jac: bool = False):
         """a, e, the cost, the Jacobians (None unless ``with_jac``: only a factorisation needs
         them) and the gradient of the roughness term (_roughness)."""
-        if compiled:
-            a, e, cost, *jac, grad = kernels.roughness(ca(q), lam, with_jac)
-            return a, e, cost, tuple(jac) if with_jac else None, grad
-        a, e, cost, jac, grad = _roughness(q, lam)
-        return a, e, cost, jac if with_jac else None, grad
+        return terms.roughness(q, lam, with_jac)
 
     pairs = None if h_pairs is None or len(h_pairs) == 0 else np.asarray(h_pairs, dtype=int)
     wh = H_WEIGHT if h_weight is None else float(h_weight)
@@ -755,17 +846,14 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
             grad[pairs - 1 + k] += wh * np.einsum("pcn,pc->pn", gm[:, :, k], e)
         return 0.5 * wh * float(np.einsum("pc,pc->", e, e)), grad, gm
 
-    def rotate(q: np.ndarray, delta: np.ndarray) -> np.ndarray:
-        if compiled:
-            return kernels.left_rotate(ca(q), ca(delta))
-        return canonical_sign(quat_normalize(quat_mul(rotvec_quat(delta), q)))
+    rotate = terms.rotate
 
     # the start: the per-frame solution smoothed segment by segment, kept if it lowers the cost
     # (the roughness cost at the per-frame solution, ½ Σ λ |e|², from its increments a0)
     e0 = a0[1:] - a0[:-1]
     total0 = (float(cost_m.sum()) + 0.5 * float(np.einsum("s,fsa,fsa->", lam, e0, e0))
               + momentum(q, a0)[0])
-    q_start = rotate(q, presmooth(phi, h_frames, lam, never, compiled))
+    q_start = rotate(q, presmooth(phi, h_frames, lam, never, terms.compiled))
     cm_s, hm_s, gm_s, _ = markers(q_start, Level.NEWTON)
     a, _, cost_p, jac, g_p = prior(q_start, True)
     cost_h, g_h, jac_h = momentum(q_start, a)
@@ -813,10 +901,10 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
                     hm[:, fixed_cols, :] = 0.0
                     hm[:, :, fixed_cols] = 0.0
                     hm[:, fixed_cols, fixed_cols] = 1.0
-                factor = _factor(hm, jac, lam, never, mu_lm, compiled,
+                factor = _factor(hm, jac, lam, never, mu_lm, terms.compiled,
                                  momentum=None if pairs is None else (pairs, jac_h, wh))
                 hist, disp = [], np.zeros(n_f * n)
-                if compiled:  # the compiled factor is written over the marker blocks
+                if terms.compiled:  # the compiled factor is written over the marker blocks
                     hm = None
                 if factor is None:
                     mu_lm *= 10.0
@@ -891,16 +979,7 @@ def smooth_stage1(prob: Problem, q0: np.ndarray, ref_com: np.ndarray | None,
     # the noise variance from the marker residuals (σ² = 2 cost / (observations − unknowns))
     n_obs = float((marker_prob.weight > 0).sum() * 3)
     sigma2 = 2.0 * float(cost_m.sum()) / max(n_obs - 3 * n_s * n_f, 1.0)
-    if compiled:  # the S scalar smoothers in one kernel
-        _, var, ok = kernels.scalar_smoothers(ca(h_frames), lam, np.zeros((n_f, n_s, 0)))
-        var[:, ~ok] = np.nan  # not positive definite: no SD
-    else:
-        var = np.full((n_f, n_s), np.nan)
-        for s in range(n_s):
-            try:
-                var[:, s] = _penta_inverse_diagonal(h_frames[:, s], lam[s])
-            except LinAlgError:
-                continue
+    var = terms.posterior_variance(h_frames, lam)
     sd = np.sqrt(sigma2 * var)
     return SmoothResult(q=q, r=r, w=w, v=v, cutoff_hz=cut, penalty=lam, iterations=its,
                         orientation_sd=sd, cost=total, converged=converged, last_step=size)
