@@ -91,7 +91,7 @@ class FitResult:
     gravity: float = G0
     reference_intervals: list = field(default_factory=list)  # [(start, stop, kind)]
     #: {start frame: (k, its estimate, the estimate's standard error)} per plate interval, each
-    #: (3,) (Reference.force_bias)
+    #: (P, 3) (Reference.force_bias)
     force_bias: dict = field(default_factory=dict)
     smoothing: dict | None = None  # --smooth: cut-offs (Hz) per segment, iterations; None: off
     # the model corrected from a first pass's reference estimates: {first_pass, applied}
@@ -273,28 +273,30 @@ class FitResult:
         }
 
     def bias_force(self) -> np.ndarray:
-        """(F, 3) N: the force error the CM reference allowed for, k Σ F_z of the plates (as
-        the kinetics filter them) inside each plate interval (:mod:`mocap_fit.fit.reference`,
+        """(F, 3) N: the force error the CM reference allowed for, Σ_p k_p F_z,p of the plates
+        (as the kinetics filter them) inside each plate interval (:mod:`mocap_fit.fit.reference`,
         "Force bias"), zero elsewhere. The residual force after the fit is this, to rounding,
         inside those intervals."""
         out = np.zeros((self.trial.n_frames, 3))
-        fz = np.nansum(self.kinetics().external.force[..., 2], axis=1)
+        fz = self.kinetics().external.force[..., 2]  # (F, P)
         for a, b, _ in self.reference_intervals:
             if a in self.force_bias:
-                out[a:b] = self.force_bias[a][0] * fz[a:b, None]
+                out[a:b] = np.nan_to_num(fz[a:b]) @ np.nan_to_num(self.force_bias[a][0])
         return out
 
     def force_bias_summary(self, start: int) -> dict:
-        """The force bias the CM reference allowed for on the interval from frame ``start``
-        (:mod:`mocap_fit.fit.reference`, "Force bias"), or nothing for a flight."""
+        """The force bias the CM reference allowed for on the interval from frame ``start``,
+        per plate loaded in it (:mod:`mocap_fit.fit.reference`, "Force bias"), or nothing for a
+        flight."""
         if start not in self.force_bias:
             return {}
         k, est, se = self.force_bias[start]
         weight = self.model.mass * self.gravity
-        return {"force_bias": {"per_vertical_force": [float(x) for x in k],
-                               "at_body_weight_n": [float(x * weight) for x in k],
-                               "estimate": [float(x) for x in est],
-                               "estimate_se": [float(x) for x in se]}}
+        return {"force_bias": [
+            {"plate": p.index, "per_vertical_force": [float(x) for x in k[i]],
+             "at_body_weight_n": [float(x * weight) for x in k[i]],
+             "estimate": [float(x) for x in est[i]], "estimate_se": [float(x) for x in se[i]]}
+            for i, p in enumerate(self.trial.force_plates) if np.isfinite(k[i]).all()]}
 
     def foot_stances(self) -> np.ndarray | None:
         """(F, n_feet) each foot segment on a support as the phases had it where the trial is a

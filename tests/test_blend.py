@@ -99,22 +99,25 @@ def _sample_jump(gain: float):
 
 def test_reference_allows_for_a_plate_gain_error_and_only_where_it_is_significant():
     """The sample jump's plates agree with its markers: no bias is allowed for (the reference
-    stays the plates' own; its estimate is within its noise). With the plates' gain 3 % high
-    the reference finds k_z = 1/1.03 − 1 = −2.9 % (within a sixth of it), warns, and its
-    residual force inside the interval is that error, k F_z."""
+    stays the plates' own; its estimate is within its noise). With both plates' gain 3 % high
+    the reference finds k_z = 1/1.03 − 1 = −2.9 % (within a sixth of it), the same for the two
+    plates (a foot on each: loaded together, they share one k), warns, and its residual force
+    inside the interval is that error, Σ k_p F_z,p."""
     clean = _sample_jump(1.0)
     (a, _, _), = clean.reference_intervals
     k, est, se = clean.force_bias[a]
-    assert not k.any() and (np.abs(est) < 2 * se + 0.01).all()
-    assert not [w for w in clean.warnings if "disagree by" in w]
+    assert k.shape == (2, 3) and not k.any() and (np.abs(est) < 2 * se + 0.01).all()
+    assert not [w for w in clean.warnings if "disagree" in w]
     high = _sample_jump(1.03)
     (a, b, _), = high.reference_intervals
     k = high.force_bias[a][0]
-    assert k[2] == pytest.approx(1 / 1.03 - 1, abs=0.03 / 6)
-    assert any("the plates' force and the markers' CM disagree by" in w for w in high.warnings)
+    assert k[:, 2] == pytest.approx([1 / 1.03 - 1] * 2, abs=0.03 / 6)
+    assert k[0, 2] == k[1, 2]
+    assert any("the plates' force and the markers' CM disagree" in w for w in high.warnings)
     beyond = high.kinetics().after.force - high.bias_force()
     half = 5
     assert np.nanmax(np.abs(beyond[a + half:b - half])) < 1e-6 * high.model.mass * 9.81
     fb = high.summary()["reference_intervals"][0]["force_bias"]
-    assert fb["per_vertical_force"][2] == pytest.approx(k[2])
-    assert fb["at_body_weight_n"][2] == pytest.approx(k[2] * high.model.mass * high.gravity)
+    assert [e["plate"] for e in fb] == [p.index for p in high.trial.force_plates]
+    assert fb[0]["per_vertical_force"][2] == pytest.approx(k[0, 2])
+    assert fb[0]["at_body_weight_n"][2] == pytest.approx(k[0, 2] * high.model.mass * high.gravity)

@@ -271,27 +271,27 @@ def test_fit_writes_events_gait_and_cycles(btk_fit):
 
 def test_walk_residuals_are_measured_where_the_fit_is_referenced(btk_fit):
     """The kinetics take the feet's contacts from the same events: the residual is known only
-    where every loaded foot stands on a plate. After the fit, inside the reference it is the
-    plates' force error the reference allows for (k F_z: 5.1 % of the vertical force, 24 N at
-    body weight), to under 1 % of body weight; and nowhere is it above the independent fit's
-    peak (161 N after, 171 N before, at 1.18 s where the left foot comes off; it was 338 N after
-    at 1.42 s, where the CM turned onto a reference that held the plates exact)."""
+    where every loaded foot stands on a plate, and the fit's reference covers those frames
+    (1.18-2.03 s: the right heel marker 4.5 cm behind plate 1's edge counts, the plate's centre
+    of pressure being under that foot). Inside it the residual force after the fit is the
+    plates' force error the reference allows for (3.7 and 5.8 % of plates 1 and 2's vertical
+    force), to under 1 % of body weight; nowhere is it above 40 N (RRA's guideline is 10-25 N;
+    the independent fit's peak is 159 N)."""
     res, _ = btk_fit
     f = res.kinetics().after.force
     known = np.isfinite(f).all(axis=1)
-    assert known.sum() > 40
+    assert known.sum() > 80
     (a, b, _), = res.reference_intervals
+    assert round(res.time[a], 2) == 1.18 and round(res.time[b - 1], 2) == 2.03
     k = res.force_bias[a][0]
-    assert k[2] == pytest.approx(0.051, abs=0.01) and k[0] == k[1] == 0.0
+    assert k[:, 2] == pytest.approx([0.037, 0.058], abs=0.01)
     beyond = np.linalg.norm(f - res.bias_force(), axis=-1)
     weight = res.model.mass * res.gravity
     assert np.nanmax(beyond[a:b]) < 0.01 * weight
     before = np.linalg.norm(res.kinetics().before.force, axis=-1)
     after = np.linalg.norm(f, axis=-1)
-    assert np.nanmax(after) <= np.nanmax(before)
-    print("peak after inside / outside the reference, before:", np.nanmax(after[a:b]),
-          np.nanmax(np.where(known & (np.arange(len(f)) < a), after, np.nan)),
-          np.nanmax(before))
+    assert np.nanmax(after) < 40.0 < np.nanmax(before)
+    print("peak after, before:", np.nanmax(after), np.nanmax(before))
 
 
 def test_events_command(tmp_path):

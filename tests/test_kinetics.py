@@ -116,7 +116,7 @@ def test_residual_force_after_the_fit_is_rounding_inside_the_reference(jump):
 
 def test_residual_force_is_rounding_up_to_the_reference_edges_on_a_walk():
     """On the btk walk the fitted momentum is the plates' impulse over its referenced interval
-    (1.46-2.03 s), with the force error the reference allows for (k F_z, "Force bias" in
+    (1.18-2.03 s), with the force error the reference allows for (Σ k_p F_z,p, "Force bias" in
     mocap_fit.fit.reference), and the CM's acceleration and the plates' filter are
     differentiated on either side of its edges on their own: beyond that allowance the
     residual force stays small up to the edges (0.33 N; it was 80 N when the window reached
@@ -385,8 +385,8 @@ def test_sagittal_moments_match_vicon(vicon_walks, walk, joint):
 #: angular velocity relative to the shank differs from Vicon's (its roll and axial rotation
 #: about the heel-toe line reach 1-2 rad/s RMS in stance on pycgm), and pycgm's right knee and
 #: hips follow Vicon's moments (0.06-0.13 N m/kg) but not its angular velocities
-POWER_MISSES = {("pycgm", "ankle_l"): 0.75, ("pycgm", "ankle_r"): 0.49,
-                ("pycgm", "knee_r"): 0.34, ("pycgm", "hip_l"): 0.35, ("pycgm", "hip_r"): 0.31}
+POWER_MISSES = {("pycgm", "ankle_l"): 0.72, ("pycgm", "ankle_r"): 0.50,
+                ("pycgm", "knee_r"): 0.37, ("pycgm", "hip_l"): 0.34, ("pycgm", "hip_r"): 0.35}
 POWER_CASES = [pytest.param(w, j, marks=pytest.mark.xfail(
     strict=True, reason=f"{POWER_MISSES[(w, j)]} W/kg RMS against Vicon (see POWER_MISSES)"))
     if (w, j) in POWER_MISSES else (w, j) for w, j in MOMENT_CASES]
@@ -514,8 +514,8 @@ def test_plate_offsets_from_frames_nobody_stands_on(vicon_walks):
     """pycgm's plates read 8-13 N at rest (plate 2's noise crosses the 20 N load threshold):
     their offsets, from the frames no foot marker is near a plate, are removed for the fit's
     reference and the kinetics alike, and the residual force inside every referenced interval,
-    beyond the force error the reference allows for (k F_z), is under 1 % of body weight (it was
-    19 N = 2.3 % with the threshold deciding)."""
+    beyond the force error the reference allows for (Σ k_p F_z,p), is under 1 % of body weight
+    (it was 19 N = 2.3 % with the threshold deciding)."""
     res = vicon_walks["pycgm"]
     notes = [w for w in res.warnings if "with nobody on it" in w]
     assert [w.split(" reads")[0] for w in notes] == [f"force plate {k}" for k in (1, 2, 3, 4)]
@@ -524,8 +524,9 @@ def test_plate_offsets_from_frames_nobody_stands_on(vicon_walks):
     assert np.linalg.norm(est[1]["offset_n"]) == pytest.approx(12.8, abs=0.05)
     f = np.linalg.norm(res.kinetics().after.force - res.bias_force(), axis=-1)
     weight = res.model.mass * res.gravity
-    # two intervals: the walk's first stretch on plate 4 (0.34-0.50 s) is not one, as the left
-    # foot still stands on its step until it comes off at 0.47 s (the events)
-    assert len(res.reference_intervals) == 2
+    # one interval from 0.47 s: the walk's first stretch on plate 4 (0.34-0.50 s) is not in it,
+    # as the left foot still stands on its step until it comes off at 0.47 s (the events)
+    (a, _, _), = res.reference_intervals
+    assert round(res.time[a], 2) == 0.47
     for a, b, _ in res.reference_intervals:
         assert np.nanmax(f[a:b]) < 0.01 * weight, (a, b, np.nanmax(f[a:b]))

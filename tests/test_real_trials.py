@@ -35,9 +35,12 @@ def walks():
 
 
 # measured by `make tables` (the README's real-trial table): largest frame-to-frame rotation (°),
-# largest |ω| (rad/s) and marker RMS after the fit (mm); the regression bounds sit 25 % above
-MEASURED = {"pycgm": {"step": 8.9, "w": 18.4, "rms": 21.1},
-            "btk": {"step": 4.7, "w": 8.2, "rms": 10.4}}  # the trajectory fit (issue 26)
+# largest |ω| (rad/s) and marker RMS after the fit (mm); the regression bounds sit 25 % above.
+# pycgm's largest is its left foot's roll at 1.53 s, just after it leaves its step (a
+# two-marker foot, its roll taken from the shank: its markers turn 3° a frame there, the fit 11°;
+# 8.9° before its plates' reference spanned that swing, 1.47-2.49 s)
+MEASURED = {"pycgm": {"step": 11.3, "w": 23.5, "rms": 20.9},
+            "btk": {"step": 4.8, "w": 8.2, "rms": 9.7}}  # the trajectory fit (issue 26)
 MARGIN = 1.25
 
 

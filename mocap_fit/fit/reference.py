@@ -26,21 +26,22 @@ interval of at least ``MIN_REFERENCE_FRAMES`` frames has its own constants:
   squares to the raw whole-body CM. Without plates a flight interval is a parabola.
 - An interval whose reference departs from the raw CM by more than ``MAX_RMS_M`` (RMS) is dropped
   with a note: a wrong constraint is worse than none.
-- **Force bias.** On an interval with plates the reference also estimates the plates' force
-  error, in proportion to their vertical force: r_c*'' = (Σ GRF + k F_z)/M + g, k (3,) fitted
-  with the initial conditions (r_c* = r0 + v0 t + ∬((Σ GRF)/M + g) + k ∬ F_z/M). k_z is a gain
-  or body-mass error (the mass the plates imply is M / (1 + k_z)), k_x and k_y a tilt or
-  cross-talk of the plates; in flight the term is zero, so a flight's parabola keeps g alone.
-  Without it, an error of a few per cent of the body weight (btk's walk: 5 %, 24 N) bends the
-  reference away from the markers towards its edges, and the fit's CM, continued beyond them,
-  had to turn within a fade: 340-440 N of residual force on the shared walks, against 160 and
-  133 N with it (and the C² edges of :func:`mocap_fit.fit.blend.cm_target`). The residual
-  force inside the interval is then k F_z, what the plates and the markers disagree by, and
-  the summary gives k per interval with its standard error (the residuals counted as one
-  independent sample per ``CORRELATION_S``). A component of k is allowed for only beyond
-  ``BIAS_SIGMAS`` standard errors and ``BIAS_FRACTION`` (zero else): where the plates and the
-  markers agree, the reference stays the plates' own. The paper's method keeps the plates'
-  own reference throughout (``force_bias=False``).
+- **Force bias.** On an interval with plates the reference also estimates each plate's force
+  error, in proportion to its vertical force: r_c*'' = (Σ GRF + Σ_p k_p F_z,p)/M + g, k_p (3,)
+  fitted with the initial conditions (r_c* = r0 + v0 t + ∬((Σ GRF)/M + g) + Σ_p k_p ∬ F_z,p/M).
+  k_z is a gain error of the plate (or, shared by all, a body-mass error: the mass the plates
+  imply is M / (1 + k_z)), k_x and k_y a tilt or cross-talk; in flight the term is zero, so a
+  flight's parabola keeps g alone. Plates loaded together over most of the interval (a jump
+  with a foot on each, ``SHARED_BIAS_OVERLAP``) share one k, which is all the CM can tell
+  apart. Without it, an error of a few per cent of the body weight bends the reference away
+  from the markers towards its edges (btk's walk: 3.5 and 6 % on its two plates), and the fit
+  had to hold the motion to it. The residual force inside the interval is then Σ k_p F_z,p,
+  what the plates and the markers disagree by, and the summary gives k per plate and interval
+  with its standard error (the residuals counted as one independent sample per
+  ``CORRELATION_S``). A component of k is allowed for only beyond ``BIAS_SIGMAS`` standard
+  errors and ``BIAS_FRACTION`` (zero else): where the plates and the markers agree, the
+  reference stays the plates' own. The paper's method keeps the plates' own reference
+  throughout (``force_bias=False``).
 - The angular-momentum reference (stage 2) uses the same analog-rate wrench
   (:attr:`Reference.wrench`): H*(t) = H*_k + ∫ M_ext dt with one constant per interval (constant
   H* in flight).
@@ -72,6 +73,13 @@ LEVEL_MERGE_M = 0.02
 MIN_PHASE_S = 0.03
 MIN_REFERENCE_FRAMES = 5
 PLATE_MARGIN_M = 0.02
+FOOT_MARGIN_M = 0.05
+COP_FOOT_M = 0.06
+#: gaps in the measured frames up to this long (s) are bridged inside one contact
+BRIDGE_S = 0.05
+#: plates loaded together over more than this share of the shorter one's loaded frames in an
+#: interval share one force bias (their errors are not separable there)
+SHARED_BIAS_OVERLAP = 0.5
 
 
 def gravity_vector(g: float = G0) -> np.ndarray:
@@ -101,9 +109,9 @@ class Reference:
     intervals: list = field(default_factory=list)  # [(start, stop, "flight" | "plates")]
     wrench: tuple | None = None  # (ratio, F (m, 3), Σ COP × F + free (m, 3)) at the analog rate
     gravity: float = G0
-    #: per plate interval (keyed by its first frame): k (3,), the plates' force error per unit
-    #: of vertical force that the reference allows for, its estimate (3,) and the estimate's
-    #: standard error (3,)
+    #: per plate interval (keyed by its first frame): k (P, 3), each plate's force error per
+    #: unit of its vertical force that the reference allows for, its estimate and the
+    #: estimate's standard error (P, 3) (NaN for a plate not loaded in the interval)
     force_bias: dict = field(default_factory=dict)
 
 
@@ -170,7 +178,13 @@ def foot_contacts(trial: Trial, feet: list[np.ndarray]) -> tuple[np.ndarray, np.
     A marker is on a support where it is within ``FLOOR_TOL_M`` above (or below) one of its own
     support levels (:func:`support_levels`, learned from the trial: shoes, marker bases, a floor
     that is not at z = 0 and the steps of a staircase do not matter) and slower than
-    ``CONTACT_SPEED``, or where it stays still (below ``STILL_SPEED`` over ``STILL_S``)."""
+    ``CONTACT_SPEED``, or where it stays still (below ``STILL_SPEED`` over ``STILL_S``).
+
+    A supporting marker is over a loaded plate within ``PLATE_MARGIN_M`` of its outline, or
+    within ``FOOT_MARGIN_M`` where the plate's centre of pressure lies under this foot (within
+    ``COP_FOOT_M`` of its markers' horizontal extent): a heel marker stands 4-5 cm behind the
+    shoe's heel, and so behind the plate's edge while the heel is on it (btk's right foot on
+    plate 1 for 0.28 s), but a foot beside a plate carrying the other foot stays unmeasured."""
     n = trial.n_frames
     if not feet:
         return np.zeros((n, 0), dtype=bool), np.zeros((n, 0), dtype=bool)
@@ -198,12 +212,20 @@ def foot_contacts(trial: Trial, feet: list[np.ndarray]) -> tuple[np.ndarray, np.
         touch = low | still  # (F, K)
         on[:, i] = touch.any(axis=1)
         over = np.zeros(z.shape, dtype=bool)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            f_lo = np.nanmin(x[..., :2], axis=1) - COP_FOOT_M  # (F, 2): the foot's footprint
+            f_hi = np.nanmax(x[..., :2], axis=1) + COP_FOOT_M
         for p in plates:  # horizontally: a toe over a step's edge hangs over the plate below
             lo, hi = p.corners[:, :2].min(axis=0), p.corners[:, :2].max(axis=0)
-            inside = ((x[..., 0] >= lo[0] - PLATE_MARGIN_M) & (x[..., 0] <= hi[0] + PLATE_MARGIN_M)
-                      & (x[..., 1] >= lo[1] - PLATE_MARGIN_M)
-                      & (x[..., 1] <= hi[1] + PLATE_MARGIN_M))
-            over |= inside & p.loaded()[:n, None]
+            loaded = p.loaded()[:n]
+            with np.errstate(invalid="ignore"):
+                mine = loaded & np.all((p.cop_pt[:n, :2] >= f_lo) & (p.cop_pt[:n, :2] <= f_hi),
+                                       axis=1)
+            margin = np.where(mine, FOOT_MARGIN_M, PLATE_MARGIN_M)[:, None]
+            inside = ((x[..., 0] >= lo[0] - margin) & (x[..., 0] <= hi[0] + margin)
+                      & (x[..., 1] >= lo[1] - margin) & (x[..., 1] <= hi[1] + margin))
+            over |= inside & loaded[:, None]
         measured[:, i] = ~(touch & ~over).any(axis=1)
     return on, measured
 
@@ -281,7 +303,7 @@ def make_phases(trial: Trial, flight: list[tuple[float, float]] | None, phases: 
     finite = (np.isfinite(totals[0]).all(axis=1) if totals is not None
               else np.ones(n, dtype=bool))
     measured = _bridge_short_gaps(measured, kind, finite,
-                                  max(3, int(np.ceil(MIN_PHASE_S * trial.rate))))
+                                  max(3, int(np.ceil(BRIDGE_S * trial.rate)) + 1))
     out = [Phase(str(kind[a]), a, b) for a, b in _runs(kind)]
     return out, kind, measured
 
@@ -290,10 +312,12 @@ def _bridge_short_gaps(measured: np.ndarray, kind: np.ndarray, finite: np.ndarra
                       max_len: int) -> np.ndarray:
     """``measured`` with its gaps shorter than ``max_len`` frames filled where they lie inside
     one contact phase and the plates read there (``finite``): a foot that leaves a plate's
-    outline for a frame or two (a heel marker over the plate's edge) would otherwise split one
-    stance into two reference intervals, each with its own integration constants, whose CMs
-    then step against each other across the gap. The plates still measure those frames; at
-    most their impulse misses a frame's load. Missing plate samples are never bridged."""
+    outline for a frame or two (a heel marker over the plate's edge), or touches its plate a
+    few frames before the plate's load passes its threshold (pycgm's left foot at 0.84 s, 4
+    frames), would otherwise split one stance into two reference intervals, each with its own
+    integration constants, whose CMs then step against each other across the gap (300 N within
+    its 4 frames). The plates still measure those frames; at most their impulse misses a few
+    frames of a light load. Missing plate samples are never bridged."""
     out = measured.copy()
     for a, b in intervals(~measured):
         if (0 < a and b < len(measured) and b - a < max_len and finite[a:b].all()
@@ -323,14 +347,14 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
     source = "none"
     ref_intervals: list[tuple[int, int, str]] = []
     biases: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-    wrench = _analog_wrench(trial, kind, notes, feet) if totals is not None else None
+    per = plate_wrenches(trial, kind, notes, feet) if totals is not None else None
+    wrench = None if per is None else (per[0], per[1].sum(axis=0), per[2].sum(axis=0))
     if phases != "none":
         if totals is not None:
             v_part, p_part = _plate_integrals(trial, mass, kind, g, wrench)
-            vz_part, pz_part = (x[:, 2] for x in _plate_integrals(trial, mass, kind,
-                                                                   np.zeros(3), wrench))
+            vz_part, pz_part, loaded = _vertical_integrals(trial, mass, kind, per)
         else:
-            vz_part = pz_part = None
+            vz_part = pz_part = loaded = None
             v_part = g * t[:, None]
             p_part = 0.5 * g * t[:, None] ** 2
         for a, b in intervals(measured):
@@ -338,9 +362,11 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
                 continue
             sl = slice(a, b)
             what = "flight" if (kind[sl] == "flight").all() else "plates"
-            fitted = _fit_initial(t[sl], p_part[sl], raw_com[sl], ok_raw[sl],
-                                  pz_part[sl] if force_bias and what == "plates"
-                                  and pz_part is not None else None, trial.rate)
+            groups = (_bias_groups(loaded[sl]) if force_bias and what == "plates"
+                      and pz_part is not None else [])
+            pz_g = (np.stack([pz_part[sl][:, gr].sum(axis=1) for gr in groups], axis=1)
+                    if groups else None)
+            fitted = _fit_initial(t[sl], p_part[sl], raw_com[sl], ok_raw[sl], pz_g, trial.rate)
             span = f"{t[a]:.3f}-{t[b - 1]:.3f} s"
             if fitted is None:
                 notes.append(f"{span}: too few frames with a complete body to fit the CM "
@@ -349,8 +375,9 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
             r0, v0, k, k_est = fitted
             c = r0 + v0 * t[sl, None] + p_part[sl]
             if k is not None:  # the plates' force error (module docstring, "Force bias")
-                c += k * pz_part[sl, None]
-                v_bias = k * vz_part[sl, None]
+                vz_g = np.stack([vz_part[sl][:, gr].sum(axis=1) for gr in groups], axis=1)
+                c += pz_g @ k
+                v_bias = vz_g @ k
             else:
                 v_bias = 0.0
             d = np.linalg.norm(c - raw_com[sl], axis=1)[ok_raw[sl]]
@@ -362,17 +389,13 @@ def com_reference(trial: Trial, raw_com: np.ndarray, mass: float,
                 continue
             com[sl], vel[sl], valid[sl] = c, v0 + v_part[sl] + v_bias, True
             if k is not None:
-                biases[a] = (k, *k_est)
-                k_se = k_est[1]
+                n_p = pz_part.shape[1]
+                kp, ep, sp = (np.full((n_p, 3), np.nan) for _ in range(3))
+                for gi, gr in enumerate(groups):
+                    kp[gr], ep[gr], sp[gr] = k[gi], k_est[0][gi], k_est[1][gi]
+                biases[a] = (kp, ep, sp)
                 if k.any():
-                    w = k * mass * float(gravity)
-                    notes.append(
-                        f"{span}: the plates' force and the markers' CM disagree by "
-                        f"({', '.join(f'{x:.0f}' for x in w)}) N at body weight "
-                        f"(± {', '.join(f'{x:.1f}' for x in k_se * mass * float(gravity))} N; "
-                        f"a gain, tilt or body-mass error of "
-                        f"{', '.join(f'{x * 100:.1f}' for x in k)} %): the CM reference allows "
-                        "for it, and the residual force there shows it")
+                    notes.append(_bias_note(span, trial, kp, sp, mass * float(gravity)))
             ref_intervals.append((a, b, what))
         if ref_intervals:
             source = "plates" if totals is not None else "flight"
@@ -492,15 +515,59 @@ def plate_wrenches(trial: Trial, kind: np.ndarray, notes: list[str] | None = Non
     return ratio, f, np.cross(cop, f) + free
 
 
-def _analog_wrench(trial: Trial, kind: np.ndarray, notes: list[str] | None = None,
-                   feet: list[np.ndarray] | None = None):
-    """(ratio, ΣF (m, 3), Σ COP × F + free moment (m, 3)) at the analog rate over the trial's
-    frames: the sum of :func:`plate_wrenches`; None where it is None."""
-    per = plate_wrenches(trial, kind, notes, feet)
-    if per is None:
-        return None
-    ratio, f, mo = per
-    return ratio, f.sum(axis=0), mo.sum(axis=0)
+def _vertical_integrals(trial: Trial, mass: float, kind: np.ndarray, per
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """∫ and ∬ of each plate's vertical force over M (F, P), m/s and m, and where each plate
+    is loaded at the frames (F, P): from the analog-rate wrenches ``per``
+    (:func:`plate_wrenches`) where they cover the trial, else from the point-rate forces."""
+    n = trial.n_frames
+    if per is not None:
+        ratio, f, _ = per
+        dta = 1.0 / (trial.rate * ratio)
+        fz = f[..., 2].T / mass  # (m, P)
+        v = cumtrapz(fz, dta)
+        return v[::ratio][:n], cumtrapz(v, dta)[::ratio][:n], (f[:, ::ratio, 2].T > 0)[:n]
+    fz = np.stack([np.nan_to_num(p.force_pt[:n, 2]) * p.loaded()[:n]
+                   for p in trial.force_plates], axis=1)
+    fz[kind == "flight"] = 0.0
+    v = cumtrapz(fz / mass, 1.0 / trial.rate)
+    return v, cumtrapz(v, 1.0 / trial.rate), fz > 0
+
+
+def _bias_groups(loaded: np.ndarray) -> list[list[int]]:
+    """The plates loaded in an interval (its frames' ``loaded`` (n, P)), grouped where two are
+    loaded together over more than ``SHARED_BIAS_OVERLAP`` of the shorter one's loaded frames
+    (a jump with a foot on each plate): one force bias per group."""
+    used = [k for k in range(loaded.shape[1]) if loaded[:, k].any()]
+    group = {k: k for k in used}
+
+    def root(k):
+        while group[k] != k:
+            k = group[k]
+        return k
+
+    for i, a in enumerate(used):
+        for b in used[i + 1:]:
+            both = (loaded[:, a] & loaded[:, b]).sum()
+            if both > SHARED_BIAS_OVERLAP * min(loaded[:, a].sum(), loaded[:, b].sum()):
+                group[root(b)] = root(a)
+    out: dict[int, list[int]] = {}
+    for k in used:
+        out.setdefault(root(k), []).append(k)
+    return list(out.values())
+
+
+def _bias_note(span: str, trial: Trial, k: np.ndarray, se: np.ndarray, weight: float) -> str:
+    """The warning for an interval's force bias k (P, 3) with its standard errors."""
+    parts = []
+    for p, kp, sp in zip(trial.force_plates, k, se, strict=True):
+        if np.isfinite(kp).all() and kp.any():
+            parts.append(f"plate {p.index} by ({', '.join(f'{x * weight:.0f}' for x in kp)}) N "
+                         f"at body weight, {', '.join(f'{x * 100:.1f}' for x in kp)} % of its "
+                         f"vertical force (± {', '.join(f'{x * 100:.1f}' for x in sp)} %)")
+    return (f"{span}: the plates' force and the markers' CM disagree: " + "; ".join(parts)
+            + ". The CM reference allows for it (a gain, tilt or body-mass error), and the "
+            "residual force there shows it")
 
 
 def _plate_integrals(trial: Trial, mass: float, kind: np.ndarray, g: np.ndarray, wrench):
@@ -532,16 +599,17 @@ CORRELATION_S = 0.1
 
 def _fit_initial(t, p_part, raw, ok, pz=None, rate: float = 100.0):
     """Least squares r0, v0 (3,) with raw ≈ r0 + v0 t + p_part, over frames ``ok``; with the
-    vertical force's double integral ``pz`` (∬ F_z / M dt², m), also k (3,) in
-    raw ≈ r0 + v0 t + p_part + k pz (module docstring, "Force bias": its components zero
-    where not significant) and (its estimate, the estimate's standard error); else k and that
-    pair are None. None with too few frames."""
+    vertical forces' double integrals ``pz`` (n, G) (∬ F_z / M dt² of each group of plates,
+    m), also k (G, 3) in raw ≈ r0 + v0 t + p_part + pz k (module docstring, "Force bias": its
+    components zero where not significant) and (its estimate, the estimate's standard error),
+    each (G, 3); else k and that pair are None. None with too few frames."""
     n_ok = int(ok.sum())
-    cols = [np.ones(n_ok), t[ok]] + ([] if pz is None else [pz[ok] - pz[ok][0]])
-    if n_ok < 3 * len(cols) or (pz is not None and np.ptp(pz[ok]) <= 0.0):
-        if pz is None or n_ok < 3:
-            return None
+    n_g = 0 if pz is None else pz.shape[1]
+    if pz is not None and n_ok < 3 * (2 + n_g):
         return _fit_initial(t, p_part, raw, ok, None, rate)
+    if n_ok < 3:
+        return None
+    cols = [np.ones(n_ok), t[ok]] + [pz[ok, j] - pz[ok][0, j] for j in range(n_g)]
     a = np.column_stack(cols)
     y = raw[ok] - p_part[ok]
     coef, *_ = np.linalg.lstsq(a, y, rcond=None)
@@ -549,12 +617,12 @@ def _fit_initial(t, p_part, raw, ok, pz=None, rate: float = 100.0):
         return coef[0], coef[1], None, None
     res = y - a @ coef
     n_eff = max(n_ok / max(CORRELATION_S * rate, 1.0), 4.0)
-    s2 = (res**2).sum(axis=0) / max(n_ok - 3, 1) * (n_ok / n_eff)
-    se = np.sqrt(s2 * np.linalg.pinv(a.T @ a)[2, 2])
+    s2 = (res**2).sum(axis=0) / max(n_ok - a.shape[1], 1) * (n_ok / n_eff)
+    est = coef[2:]
+    se = np.sqrt(np.outer(np.diag(np.linalg.pinv(a.T @ a))[2:], s2))
     # allowed for only beyond its uncertainty and a size that matters: where the plates and
     # the markers agree, the reference stays the plates' own (the sample jump's residual force
     # stays rounding, not the 0.1-0.3 N of its noise's k)
-    k = np.where((np.abs(coef[2]) > BIAS_SIGMAS * se) & (np.abs(coef[2]) > BIAS_FRACTION),
-                 coef[2], 0.0)
-    r0, v0, *_ = _fit_initial(t, p_part + k * (pz[:, None] - pz[ok][0]), raw, ok, None, rate)
-    return r0 - k * pz[ok][0], v0, k, (coef[2], se)
+    k = np.where((np.abs(est) > BIAS_SIGMAS * se) & (np.abs(est) > BIAS_FRACTION), est, 0.0)
+    r0, v0, *_ = _fit_initial(t, p_part + (pz - pz[ok][0]) @ k, raw, ok, None, rate)
+    return r0 - pz[ok][0] @ k, v0, k, (est, se)
