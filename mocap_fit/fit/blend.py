@@ -203,22 +203,22 @@ def _fade_span(v, r, q, rate: float, room: float, accel: float) -> float:
 
 def continue_c2(corr: np.ndarray, valid: np.ndarray, rate: float, accel: float = FADE_ACCEL
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """``corr`` (F, ...) where ``valid`` (F,), continued to every frame, its value and rate
-    continuous at the intervals' edges and its second derivative zero there (the continued
-    quantity keeps the acceleration of what it corrects), and value, rate and second
-    derivative continuous wherever the continuation ends. Two parts:
+    """``corr`` (F, ...) where ``valid`` (F,), continued to every frame with its value, rate and
+    curvature continuous at the intervals' edges, and all three continuous where a fade ends:
 
-    - the edges' values: between two intervals the quintic from one edge's value to the
-      next's with zero slopes and curvatures at both (across the whole gap); beyond the
-      outermost edges the value faded to zero by a quintic (:func:`_p0`) over the shortest
-      fade in ``FADE_CHOICES_S`` whose acceleration stays under ``accel`` (m/s², for a
-      correction in metres);
-    - each edge's rate, faded by :func:`_p1` (zero value at both ends, zero slope at the far
-      one) over the shortest fade within ``accel``, but no longer than keeps the shift it
-      carries under ``FADE_SHIFT_M``, and within half the gap to the next interval.
+    - at each edge, the value is the interval's own edge sample and the rate and curvature
+      those of the least-squares quadratic through its first (last) ``CURVE_FRAMES`` frames or
+      0.1 s, through that sample (:func:`_edge_quadratic`);
+    - beyond the outermost edges the three fade together by quintic polynomials (:func:`_p0`,
+      :func:`_p1`, :func:`_p2`, each with zero value, slope and curvature at the far end) over
+      the shortest fade in ``FADE_CHOICES_S`` whose acceleration stays within ``accel`` (m/s²,
+      for a correction in metres) of the edge's own curvature, else the longest, no longer than
+      keeps the shift a carried rate gives under ``FADE_SHIFT_M`` (:func:`_fade_span`), and at
+      most the room to the trial's end;
+    - between two intervals the edges' values are joined by the quintic with zero slopes and
+      curvatures at both ends across the whole gap, and each edge's rate and curvature fade as
+      above within half the gap.
 
-    Edge values are the interval's own first (last) samples, its rates the slope of the
-    least-squares line through its first (last) ``EDGE_FRAMES`` through that sample.
     Returns the continued correction (F, ...) and where it is held (F,): valid, between
     intervals, or within a fade."""
     n = len(valid)
