@@ -272,11 +272,11 @@ def cm_target(ref_com: np.ndarray, valid: np.ndarray, free_com: np.ndarray, rate
     """The whole-body CM (F, 3) that stage 1 and the trajectory fit hold, and where (F,): the
     reference ``ref_com`` where it applies (``valid``); elsewhere the unconstrained jointed
     fit's CM ``free_com`` plus the reference's offset from it, continued by
-    :func:`continue_c2` (across short gaps, faded beyond the others). Without the offset the
-    body would jump by it at an interval's ends (up to the 3 cm the reference may depart from
-    the markers); with a continuation that is only C¹ (the earlier 0.25 s cosine fade and its
-    0.1 s join), the acceleration stepped at the edge by the fade's curvature: a 1 cm offset
-    faded by a 0.25 s cosine is 0.8 m/s², 70 N on a 90 kg walker."""
+    :func:`continue_c2` (joined across the gaps between intervals, faded beyond the outermost
+    edges). Without the offset the body would jump by it at an interval's ends (up to the 3 cm
+    the reference may depart from the markers); with a continuation that is only C¹ (a 0.25 s
+    cosine fade), the acceleration steps at the edge by the fade's curvature: a 1 cm offset
+    faded so is 0.8 m/s², 70 N on a 90 kg walker."""
     finite = np.isfinite(free_com).all(axis=1)
     use = valid & finite
     if not use.any():

@@ -523,15 +523,12 @@ def _vertical_integrals(trial: Trial, mass: float, kind: np.ndarray, per
     n = trial.n_frames
     if per is not None:
         ratio, f, _ = per
-        dta = 1.0 / (trial.rate * ratio)
-        fz = f[..., 2].T / mass  # (m, P)
-        v = cumtrapz(fz, dta)
-        return v[::ratio][:n], cumtrapz(v, dta)[::ratio][:n], (f[:, ::ratio, 2].T > 0)[:n]
+        return (*_integrals_at_frames(f[..., 2].T / mass, trial, ratio),
+                (f[:, ::ratio, 2].T > 0)[:n])
     fz = np.stack([np.nan_to_num(p.force_pt[:n, 2]) * p.loaded()[:n]
                    for p in trial.force_plates], axis=1)
     fz[kind == "flight"] = 0.0
-    v = cumtrapz(fz / mass, 1.0 / trial.rate)
-    return v, cumtrapz(v, 1.0 / trial.rate), fz > 0
+    return (*_integrals_at_frames(fz / mass, trial, 1), fz > 0)
 
 
 def _bias_groups(loaded: np.ndarray) -> list[list[int]]:
@@ -575,18 +572,21 @@ def _plate_integrals(trial: Trial, mass: float, kind: np.ndarray, g: np.ndarray,
     times; at the point rate where the analog samples do not cover the trial."""
     if wrench is not None:
         ratio, f, _ = wrench
-        acc = f / mass + g
-        dta = 1.0 / (trial.rate * ratio)
-        v = cumtrapz(acc, dta)
-        pos = cumtrapz(v, dta)
-        n = trial.n_frames
-        return v[::ratio][:n], pos[::ratio][:n]
+        return _integrals_at_frames(f / mass + g, trial, ratio)
     totals = plate_totals(trial)
     acc = np.nan_to_num(totals[0]) / mass + g
     acc[kind == "flight"] = g
-    dt = 1.0 / trial.rate
+    return _integrals_at_frames(acc, trial, 1)
+
+
+def _integrals_at_frames(acc: np.ndarray, trial: Trial, ratio: int
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """∫ and ∬ acc dt (trapezoid) of samples ``ratio`` per frame (m, ...), taken at the
+    trial's frames (F, ...)."""
+    dt = 1.0 / (trial.rate * ratio)
     v = cumtrapz(acc, dt)
-    return v, cumtrapz(v, dt)
+    n = trial.n_frames
+    return v[::ratio][:n], cumtrapz(v, dt)[::ratio][:n]
 
 
 #: a force bias (module docstring) is allowed for, with a warning, beyond this many standard
