@@ -23,6 +23,7 @@ from mocap_fit.errors import InputError, MocapFitError
 from mocap_fit.options import CALIBRATION, FitOptions, OutputOptions
 
 DYNAMICS_FIELDS = ["omega_integration_max_deg", "dL_dt_max_body_weights"]
+CONTINUITY_FIELDS = ["max_step_deg", "steps_over_20_deg", "still_steps_over_5_deg"]
 #: the marker samples dropped and swapped back before the fit (summary.json marker_cleaning)
 CLEANING_FIELDS = ["markers_dropped", "markers_swapped"]
 SUMMARY_FIELDS = ["joint_gap_max_m", "joint_gap_rms_m", "joint_gap_velocity_max_m_s", "P_max_m",
@@ -114,6 +115,8 @@ def _run_job(job: Job) -> dict:
                 row[f"{block}_{k}"] = s[block][k]
         for k in DYNAMICS_FIELDS:  # ω against the orientations, the largest |dL/dt|
             row[k] = s["dynamic_consistency"][k]
+        for k in CONTINUITY_FIELDS:  # the largest step, the flips where the markers are still
+            row[k] = s["continuity"][k]
         mc = s["marker_cleaning"]  # the marker samples dropped before the fit
         for k, key in zip(CLEANING_FIELDS, ("dropped_samples", "swapped_samples"), strict=True):
             row[k] = mc.get(key, 0)
@@ -194,9 +197,9 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
     summary_path = (out_path or Path.cwd()) / "batch_summary.csv"
     cols = ["trial", "status", "error", "frames", "runtime_s", "warnings", "out", "note"] + [
         f"{b}_{k}" for b in ("before", "after") for k in SUMMARY_FIELDS] + DYNAMICS_FIELDS \
-        + CLEANING_FIELDS
+        + CONTINUITY_FIELDS + CLEANING_FIELDS
     frame = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
-    for c in ("frames", "warnings", *CLEANING_FIELDS):
+    for c in ("frames", "warnings", *CONTINUITY_FIELDS[1:], *CLEANING_FIELDS):
         frame[c] = frame[c].astype("Int64")
     atomic_write_text(summary_path, frame.to_csv(index=False))
     return rows

@@ -342,6 +342,15 @@ def format_summary(s: dict, out) -> str:
                      f"({dc['omega_integration_segment']}); max |dL/dt| "
                      f"{dc['dL_dt_max_body_weights']:.2f} body weights at "
                      f"{dc['dL_dt_at_s']:.2f} s")
+    co = s.get("continuity") or {}
+    if co.get("max_step_deg") is not None:
+        line = (f"  continuity: largest step {co['max_step_deg']:.1f}° a frame "
+                f"({co['max_step_segment']} at {co['max_step_at_s']:.2f} s), "
+                f"{co['steps_over_20_deg']} over {co['step_deg']:g}°")
+        if co["still_max_step_deg"] is not None:
+            line += (f"; where the markers are still {co['still_max_step_deg']:.1f}° at most, "
+                     f"{co['still_steps_over_5_deg']} over {co['still_step_deg']:g}°")
+        lines.append(line)
     mc = s.get("marker_cleaning") or {}
     if mc:
         lines.append("  markers: " + markers_sentence(mc))

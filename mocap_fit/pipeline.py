@@ -263,6 +263,7 @@ class FitResult:
             **self.kinetics_summary(),
             "consistency_cost": self.consistency_cost(),
             "dynamic_consistency": self.dynamic_consistency(),
+            "continuity": self.continuity(),
             "reference_estimates": {**self.reference_estimates()[0],
                                     **(self.corrections or {})},
             "marker_cleaning": self.cleaning_summary(),
@@ -370,6 +371,18 @@ class FitResult:
         return consistency_summary(a.q, a.w, linear_momentum(self.problem, a.v),
                                    self.trial.rate, self.problem.total_mass, self.gravity,
                                    self.problem.names, self.time)
+
+    def continuity(self) -> dict:
+        """summary.json ``continuity`` of the fitted orientations: the largest frame-to-frame
+        steps, and the steps where a segment's markers are still
+        (:func:`mocap_fit.fit.consistency.continuity_summary`), computed once."""
+        if "continuity" not in self._cache:
+            from mocap_fit.fit.consistency import continuity_summary
+
+            prob = self.problem
+            self._cache["continuity"] = continuity_summary(
+                self.after.q, prob.meas, prob.weight > 0, prob.names, self.time)
+        return self._cache["continuity"]
 
     def consistency_cost(self) -> dict | None:
         """What the physical consistency cost (summary.json ``consistency_cost``): the marker RMS
@@ -931,6 +944,9 @@ def _result(run: _FitRun, model) -> FitResult:
     res.kinetics()  # bad plate data is bad input: found here, before any output is written
     run.first, run.notes = res.reference_estimates()
     res.warnings.extend(run.notes)
+    from mocap_fit.fit.consistency import continuity_warnings
+
+    res.warnings.extend(continuity_warnings(res.continuity()))
     res.step_s["kinetics"] = _time.perf_counter() - t_kin
     run.runtime = runtime
     return res

@@ -114,3 +114,51 @@ def test_what_consistency_costs_on_the_walks(name):
     cost = _fit(name).summary()["consistency_cost"]
     extra = cost["marker_rms_m"] - cost["marker_rms_unconstrained_m"]
     assert 0.0 <= extra <= 0.001, cost
+
+
+def test_continuity_summary_against_scipy():
+    """rotation_steps is scipy's rotation magnitude between frames; a segment whose markers are
+    all still counts its steps over 5°, one with a marker moving or missing does not; the
+    summary names the largest steps."""
+    from scipy.spatial.transform import Rotation
+
+    from mocap_fit.fit.consistency import continuity_summary, rotation_steps, still_markers
+
+    rng = np.random.default_rng(7)
+    n_f = 12
+    rot = Rotation.from_rotvec(rng.normal(scale=0.3, size=(n_f * 2, 3)))
+    q = rot.as_quat().reshape(n_f, 2, 4)
+    steps = rotation_steps(q)
+    ref = (Rotation.from_quat(q[1:].reshape(-1, 4))
+           * Rotation.from_quat(q[:-1].reshape(-1, 4)).inv()).magnitude()
+    assert np.allclose(steps, np.degrees(ref).reshape(n_f - 1, 2), atol=1e-9)
+    # segment 0: three markers still; segment 1: two markers, one moving 1 cm a frame
+    meas = np.zeros((n_f, 2, 3, 3))
+    meas[:, 0] = [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]]
+    meas[:, 1, 0] = 0.0
+    meas[:, 1, 1, 0] = 0.01 * np.arange(n_f)
+    meas[:, 1, 2] = np.nan  # not in the trial
+    present = np.isfinite(meas).all(axis=-1)
+    present[5, 0, 1] = False  # a gap: frames 4-5 and 5-6 are not still
+    meas[5, 0, 1] = np.nan
+    still = still_markers(meas, present)
+    assert still[:, 1].sum() == 0
+    assert np.flatnonzero(~still[:, 0]).tolist() == [4, 5]
+    t = np.arange(n_f) / 100.0
+    s = continuity_summary(q, meas, present, ["a", "b"], t)
+    over = (steps[:, 0] > 5.0) & still[:, 0]
+    assert s["still_steps_over_5_deg"] == int(over.sum()) > 0
+    assert s["segments"]["b"]["still_frames"] == 0
+    k = int(np.nanargmax(np.where(still[:, 0], steps[:, 0], np.nan)))
+    assert s["still_max_segment"] == "a" and s["still_max_at_s"] == t[k]
+    assert s["max_step_deg"] == pytest.approx(np.nanmax(steps))
+    assert s["steps_over_20_deg"] == int(np.sum(steps > 20.0))
+
+
+@pytest.mark.parametrize("name", ["btk", "jump sample"])
+def test_no_flip_where_the_markers_are_still(name):
+    """The btk walk and the sample jump: no segment turns by more than 5° in a frame where its
+    markers are still (measured: 3.0° and 1.3° at most), and no step over 20°."""
+    co = _fit(name).summary()["continuity"]
+    assert co["still_steps_over_5_deg"] == 0 and co["steps_over_20_deg"] == 0, co
+    assert not [w for w in _fit(name).warnings if "markers are still" in w]

@@ -283,23 +283,57 @@ def test_cli_writes_marker_events_and_summary(tmp_path):
     assert set(ev2.kind) <= {"gap_filled"}
 
 
-def test_cmu_fit_converges_with_only_credible_flights_held():
-    """85_12 (no plates, 49 flights found from the markers, a breakdance with hands on the
-    floor): the flights whose jointed fit departs from a constant H are left free (a warning
-    each), and the smoother converges (measured: 13 iterations with the outliers kept, 15 with
-    them dropped, the default; it stopped unconverged at its 90-iteration cap when every
-    flight's H was held, 87 s)."""
+@pytest.fixture(scope="module")
+def cmu_fit():
     require_corpus()
     from mocap_fit.pipeline import fit_trial
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = fit_trial(C3D_DIR / "cmu/85_12.c3d", config="cmu41", mass=70.0)
+        return fit_trial(C3D_DIR / "cmu/85_12.c3d", config="cmu41", mass=70.0)
+
+
+def test_cmu_fit_converges_with_only_credible_flights_held(cmu_fit):
+    """85_12 (no plates, 49 flights found from the markers, a breakdance with hands on the
+    floor): the flights whose jointed fit departs from a constant H are left free (a warning
+    each), and the smoother converges (measured: 13 iterations with the outliers kept, 15 with
+    them dropped, the default; it stopped unconverged at its 90-iteration cap when every
+    flight's H was held, 87 s)."""
+    res = cmu_fit
     free = [w for w in res.warnings if "angular momentum is not held" in w]
     assert 10 <= len(free) <= 30, len(free)
     assert res.smoothing["converged"] and res.smoothing["iterations"] <= int(1.25 * 15)
     mc = res.summary()["marker_cleaning"]
     assert mc["mode"] == "drop" and 0 < mc["dropped_samples"] < mc["outlier_samples"]
+
+
+#: 85_12's continuity as measured (summary.json continuity, the default fit): the largest step
+#: 46.7° (foot_l at 26.24 s, its markers moving 5-9 cm a frame), 23 steps over 20°; where a
+#: segment's markers are all present and still (under 5 mm a frame) 17.4° at most (foot_l at
+#: 22.33 s), 53 steps over 5° (31 of them foot_l's)
+CMU_CONTINUITY = {"max_step_deg": 46.7, "steps_over_20_deg": 23, "still_max_step_deg": 17.4,
+                  "still_steps_over_5_deg": 53}
+
+
+def test_cmu_continuity_is_reported_and_does_not_regress(cmu_fit):
+    """summary.json's continuity finds the fit's own flips on 85_12 (a warning names each
+    segment that turns with its markers still) and stays within its measured figures."""
+    co = cmu_fit.summary()["continuity"]
+    for k, v in CMU_CONTINUITY.items():
+        assert co[k] <= v * 1.05 + 1, (k, co[k])
+    assert co["segments"]["foot_l"]["still_steps_over_5_deg"] > 0
+    assert any(w.startswith("foot_l turns by up to") for w in cmu_fit.warnings)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 29's continuity acceptance is not met: 85_12's "
+                   "left foot steps by 46.7° where its markers move 5-9 cm a frame and by "
+                   "17.4° where they are still (the left knee marker sits off the knee's axis: "
+                   "LKNE-LANK shrinks from 475 to 413 mm as the knee flexes, so the chain puts "
+                   "the ankle 3-4 cm off and the foot pivots about it)")
+def test_cmu_continuity_acceptance(cmu_fit):
+    co = cmu_fit.summary()["continuity"]
+    assert co["max_step_deg"] <= 30.0
+    assert co["still_max_step_deg"] <= 5.0
 
 
 def test_credible_flights_on_a_true_and_a_false_flight():

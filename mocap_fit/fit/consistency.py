@@ -8,6 +8,12 @@ reported in ``summary.json`` (``dynamic_consistency``).
   R(t + n) R(t)ᵀ: the angle between the two rotations, degrees. Every window start is taken.
 - **|dL/dt|.** The first difference of the whole-body linear momentum L = Σ m_i v_i, per frame
   interval, in body weights (M g): the net external force the motion implies.
+- **Continuity** (issue 29). Each segment's rotation between consecutive frames, degrees: the
+  largest, and the steps over :data:`STEP_DEG`. And the flips a fit makes on its own: steps over
+  :data:`QUIET_STEP_DEG` in a frame interval where every marker the trial has of the segment is
+  present at both frames and moves less than :data:`QUIET_MARKER_M` (a segment whose markers are
+  still does not turn by more than a few degrees; with fewer than three markers a turn about
+  them is possible, and is counted all the same, as the issue's rule reads).
 
 Conventions: arrays are (frames, segments, ...); quaternions scalar-last, R body -> lab; NaN where
 missing (a window with a missing sample gives NaN).
@@ -19,6 +25,13 @@ import numpy as np
 
 from mocap_fit.fit.exact1 import rotvec_quat
 from mocap_fit.geometry.quaternion import quat_conj, quat_mul
+
+#: continuity (module docstring): a step counted as a flip, deg
+STEP_DEG = 20.0
+#: a marker moving less than this between two frames is still, m
+QUIET_MARKER_M = 0.005
+#: the largest step of a segment whose markers are all still, deg
+QUIET_STEP_DEG = 5.0
 
 
 def integration_error(q: np.ndarray, w: np.ndarray, rate: float, window_s: float = 0.1
@@ -77,3 +90,78 @@ def consistency_summary(q, w, L, rate: float, mass: float, gravity: float, names
         out.update(dL_dt_max_n=float(dl[i]), dL_dt_max_body_weights=float(dl[i] / (mass * gravity)),
                    dL_dt_at_s=float(time[i]))
     return out
+
+
+def rotation_steps(q: np.ndarray) -> np.ndarray:
+    """(F − 1, S) each segment's rotation between consecutive frames, degrees; NaN where either
+    orientation is missing. ``q``: (F, S, 4) scalar-last."""
+    d = quat_mul(q[1:], quat_conj(q[:-1]))
+    return np.degrees(2.0 * np.arctan2(np.linalg.norm(d[..., :3], axis=-1), np.abs(d[..., 3])))
+
+
+def still_markers(meas: np.ndarray, present: np.ndarray,
+                  threshold_m: float = QUIET_MARKER_M) -> np.ndarray:
+    """(F − 1, S) True where every marker the trial has of a segment (``present`` anywhere) is
+    present at both frames and moves less than ``threshold_m`` between them.
+
+    Parameters
+    ----------
+    meas : (F, S, K, 3) marker positions per segment, m (NaN where missing)
+    present : (F, S, K) the samples the fit used (weight > 0)
+    """
+    has = present.any(axis=0)  # (S, K) the segment's markers in this trial
+    with np.errstate(invalid="ignore"):
+        move = np.linalg.norm(np.diff(meas, axis=0), axis=-1)  # (F − 1, S, K)
+        still = present[1:] & present[:-1] & (move < threshold_m)
+    return has.any(axis=-1)[None] & np.all(still | ~has[None], axis=-1)
+
+
+def continuity_summary(q: np.ndarray, meas: np.ndarray, present: np.ndarray,
+                       names: list[str], time: np.ndarray) -> dict:
+    """summary.json's ``continuity`` (module docstring): the largest step (deg) with its segment
+    and time (s, the interval's first frame), the steps over :data:`STEP_DEG`, the steps over
+    :data:`QUIET_STEP_DEG` where the markers are still with the largest of them, and per segment
+    {max_step_deg, steps_over_20_deg, still_frames, still_steps_over_5_deg,
+    still_max_step_deg}."""
+    step = rotation_steps(q)
+    still = still_markers(meas, present)
+    quiet = np.where(still, step, np.nan)
+    out: dict = {"step_deg": STEP_DEG, "still_marker_m": QUIET_MARKER_M,
+                 "still_step_deg": QUIET_STEP_DEG, "max_step_deg": None,
+                 "max_step_segment": None, "max_step_at_s": None,
+                 "steps_over_20_deg": int(np.sum(step > STEP_DEG)),
+                 "still_steps_over_5_deg": int(np.sum(quiet > QUIET_STEP_DEG)),
+                 "still_max_step_deg": None, "still_max_segment": None, "still_max_at_s": None,
+                 "segments": {}}
+    if np.isfinite(step).any():
+        t, s = np.unravel_index(np.nanargmax(step), step.shape)
+        out.update(max_step_deg=float(step[t, s]), max_step_segment=names[s],
+                   max_step_at_s=float(time[t]))
+    if np.isfinite(quiet).any():
+        t, s = np.unravel_index(np.nanargmax(quiet), quiet.shape)
+        out.update(still_max_step_deg=float(quiet[t, s]), still_max_segment=names[s],
+                   still_max_at_s=float(time[t]))
+    for s, name in enumerate(names):
+        col = step[:, s]
+        out["segments"][name] = {
+            "max_step_deg": float(np.nanmax(col)) if np.isfinite(col).any() else None,
+            "steps_over_20_deg": int(np.sum(col > STEP_DEG)),
+            "still_frames": int(still[:, s].sum()),
+            "still_steps_over_5_deg": int(np.sum(quiet[:, s] > QUIET_STEP_DEG)),
+            "still_max_step_deg": float(np.nanmax(quiet[:, s]))
+            if np.isfinite(quiet[:, s]).any() else None}
+    return out
+
+
+def continuity_warnings(summary: dict) -> list[str]:
+    """One warning per segment that turns by more than :data:`QUIET_STEP_DEG` in a frame where
+    its markers are still (a flip of the fit's own), naming how often and the largest."""
+    notes = []
+    for name, seg in summary["segments"].items():
+        if seg["still_steps_over_5_deg"]:
+            notes.append(f"{name} turns by up to {seg['still_max_step_deg']:.1f}° in a frame "
+                         f"where its markers are still (each under {QUIET_MARKER_M * 1000:g} mm "
+                         f"a frame), over {QUIET_STEP_DEG:g}° in "
+                         f"{seg['still_steps_over_5_deg']} frames: a flip of the fit's own "
+                         "(summary.json continuity)")
+    return notes
