@@ -143,15 +143,15 @@ def functional() -> None:
         print(f"synthetic star arcs, leg length {legs:.3f} m: " + "; ".join(errs))
     from mocap_fit.io import load_trial
 
-    for walk in (PYCGM[0], BTK[0]):
+    for walk, config, kw in ((PYCGM[0], "pig_fullbody15", {}), (BTK[0], "pig_fullbody15", {}),
+                             ("cmu/85_12.c3d", "cmu41", {"mass": 70.0})):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            m = calibrate(load_trial(C3D / walk), "pig_fullbody15", sex="male",
-                          functional="self")
+            m = calibrate(load_trial(C3D / walk), config, sex="male", functional="self", **kw)
         print(f"{walk} --functional self: kept {sorted(m.functional)}")
         for note in m.notes:
-            if note.startswith("functional"):
-                print("   ", note)
+            if note.kind == "functional":
+                print("   ", note.text)
 
 
 def proportions() -> None:

@@ -164,7 +164,13 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
     opts, output = batch_options(options, output)
     deps = [Path(p) for p in (static, model) if p]
     shared_model, shared_static = None, None
-    if static and str(opts.functional) == "self":
+    functional = opts.functional
+    if static and functional is None:  # the configuration's default (cmu41: "self")
+        from mocap_fit.model.config import Config, load_config
+
+        cfg = opts.config if isinstance(opts.config, Config) else load_config(opts.config)
+        functional = cfg.functional
+    if static and str(functional) == "self":
         # as for a fit, "self" is each fitted trial: every job calibrates from the static with
         # its own trial as the range of motion
         shared_static = str(static)

@@ -162,3 +162,95 @@ def test_a_walk_does_not_determine_functional_hips(walk):
     assert not {"hip_l", "hip_r"} & set(model.functional)
     notes = [n.text for n in model.notes if n.kind == "functional" and ": hip_" in n.text]
     assert len(notes) == 2 and all("not determined by this range of motion" in n for n in notes)
+
+
+def test_a_knee_marker_off_the_axis_is_corrected_by_the_sphere_fit():
+    """Plug-in Gait's two-marker thigh and shank (THI, KNE; TIB, ANK): with each KNE marker
+    placed 3 cm above the knee, the chord rule's knee is 3 cm proximal (thigh 0.383 m, true
+    0.413). The thigh's cluster with the hip as a third point and the sphere fit to the shank's
+    markers (the knee flexing 0-110° with a little ab- and axial rotation) find it exactly
+    without noise, and with 1.5 mm noise 11-13 mm proximal (measured: thighs 0.402 and 0.400 m,
+    shanks within 0.3 mm): the thigh's roll rests on THI, a few centimetres off the line from
+    the hip to KNE, and its noise reaches the shank's markers 0.2-0.4 m away. The issue-29 case
+    of CMU 85_12's left knee (a 4 cm error would be refused: over 40 mm from the rule's)."""
+    from mocap_fit.model import calibrate
+    from mocap_fit.simulate import body14
+
+    body = body14.make_body(medial=False)
+    model = body.model
+    for seg in model.segments:
+        for lab in list(seg.markers):
+            if lab in ("LKNE", "RKNE"):  # 3 cm proximal along the thigh's long axis
+                j = next(j for j in model.joints if j.parent == seg.name)
+                up = -j.in_parent / np.linalg.norm(j.in_parent)
+                seg.markers[lab] = seg.markers[lab] + 0.03 * up
+    n = 800
+    t = np.arange(n) / 100.0
+    k = model.names.index(model.root)
+
+    def poses(moving: bool):
+        m = n if moving else 1
+        rots = {}
+        for j in model.joints:
+            v = np.zeros((m, 3))
+            if moving and j.name.startswith("knee"):
+                v = np.stack([0.05 * np.sin(2 * np.pi * 0.3 * t), 0.95 + 0.95 * np.sin(
+                    2 * np.pi * 0.25 * t), 0.12 * np.sin(2 * np.pi * 0.41 * t)], axis=1)
+            if moving and j.name.startswith("hip"):
+                v = 0.5 * _star(t)
+            rots[j.name] = body14.rotvec_to_matrix(v)
+        R, r = body14.forward_kinematics(body, np.broadcast_to(body.rest_R[k], (m, 3, 3)).copy(),
+                                         np.broadcast_to(body.rest_r[k], (m, 3)).copy(), rots)
+        return body14.markers_from_poses(model, R, r)
+
+    labels, x = poses(True)
+    x = x + np.random.default_rng(2).normal(scale=NOISE, size=x.shape)
+    rom = body14.trial_from_markers(dict(zip(labels, np.swapaxes(x, 0, 1), strict=True)), 100.0,
+                                    body.subject)
+    labels, xs = poses(False)
+    stand = body14.trial_from_markers(dict(zip(labels, xs[0], strict=True)), 100.0,
+                                      body.subject)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rule = calibrate(stand, None, mass=model.mass, height=model.height, sex="male")
+        func = calibrate(stand, None, mass=model.mass, height=model.height, sex="male",
+                         functional=rom)
+    assert {"knee_l", "knee_r"} <= set(func.functional)
+    length = {s.name: s.length for s in model.segments}
+    by_rule = {s.name: s.length for s in rule.segments}
+    for s in func.segments:
+        if s.name.startswith("thigh"):  # the knee's place along the thigh
+            assert length[s.name] - by_rule[s.name] > 0.025
+            assert abs(s.length - length[s.name]) < 0.015, (s.name, s.length, length[s.name])
+        if s.name.startswith("shank"):
+            assert abs(s.length - length[s.name]) < 0.005, (s.name, s.length, length[s.name])
+
+
+def test_cmu_left_knee_is_found_functionally():
+    """85_12 calibrated from itself (there is no static): its LKNE-LANK distance shrinks from 475
+    to 413 mm as the knee flexes, so the chord rule's left knee is off the axis (the shank's
+    markers keep their distances to it within 22.7 mm, to the sphere fit's within 10.5 mm, 37
+    mm away) and the left thigh comes out 4 cm shorter than the right; found functionally, the
+    two thighs are 0.430 and 0.433 m. The right knee's sphere fit lies 56 mm from the rule's
+    (over 40 mm) and is refused. cmu41 asks for this by default (``functional = "self"``)."""
+    from dataclasses import replace
+
+    from conftest import C3D_DIR, require_corpus
+
+    from mocap_fit.io import load_trial
+    from mocap_fit.model import calibrate
+    from mocap_fit.model.config import load_config
+
+    require_corpus()
+    tr = load_trial(C3D_DIR / "cmu/85_12.c3d")
+    cfg = load_config("cmu41")
+    assert cfg.functional == "self"  # the configuration's default: its trial is its own ROM
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rule = calibrate(tr, replace(cfg, functional=None), mass=70.0)
+        func = calibrate(tr, "cmu41", mass=70.0)
+    assert "knee_l" in func.functional and "knee_r" not in func.functional
+    lr = {s.name: s.length for s in rule.segments}
+    lf = {s.name: s.length for s in func.segments}
+    assert lr["thigh_r"] - lr["thigh_l"] > 0.03
+    assert abs(lf["thigh_r"] - lf["thigh_l"]) < 0.005

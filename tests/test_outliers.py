@@ -307,29 +307,33 @@ def test_cmu_fit_converges_with_only_credible_flights_held(cmu_fit):
     assert mc["mode"] == "drop" and 0 < mc["dropped_samples"] < mc["outlier_samples"]
 
 
-#: 85_12's continuity as measured (summary.json continuity, the default fit): the largest step
-#: 46.7° (foot_l at 26.24 s, its markers moving 5-9 cm a frame), 23 steps over 20°; where a
-#: segment's markers are all present and still (under 5 mm a frame) 17.4° at most (foot_l at
-#: 22.33 s), 53 steps over 5° (31 of them foot_l's)
-CMU_CONTINUITY = {"max_step_deg": 46.7, "steps_over_20_deg": 23, "still_max_step_deg": 17.4,
-                  "still_steps_over_5_deg": 53}
+#: 85_12's continuity as measured (summary.json continuity, the default fit, its left knee
+#: placed functionally by cmu41's ``functional = "self"``): the largest step 39.4° (foot_r at
+#: 20.37 s, where its markers are garbage and dropped), 18 steps over 20°; where a segment's
+#: markers are all present and still (under 5 mm a frame) 8.8° at most (thigh_l), 17 steps over
+#: 5°. With the chord-rule knee: 46.7°, 23; 17.4°, 53 (31 of them the left foot's)
+CMU_CONTINUITY = {"max_step_deg": 39.4, "steps_over_20_deg": 18, "still_max_step_deg": 8.8,
+                  "still_steps_over_5_deg": 17}
 
 
 def test_cmu_continuity_is_reported_and_does_not_regress(cmu_fit):
     """summary.json's continuity finds the fit's own flips on 85_12 (a warning names each
-    segment that turns with its markers still) and stays within its measured figures."""
+    segment that turns with its markers still) and stays within its measured figures; the left
+    foot, which pivoted about an ankle 3-4 cm off with the chord-rule knee, no longer turns
+    while its markers are still."""
     co = cmu_fit.summary()["continuity"]
     for k, v in CMU_CONTINUITY.items():
         assert co[k] <= v * 1.05 + 1, (k, co[k])
-    assert co["segments"]["foot_l"]["still_steps_over_5_deg"] > 0
-    assert any(w.startswith("foot_l turns by up to") for w in cmu_fit.warnings)
+    assert co["segments"]["foot_l"]["still_steps_over_5_deg"] == 0
+    flips = [n for n, seg in co["segments"].items() if seg["still_steps_over_5_deg"]]
+    assert flips and all(any(w.startswith(f"{n} turns by up to") for w in cmu_fit.warnings)
+                         for n in flips)
 
 
 @pytest.mark.xfail(strict=True, reason="issue 29's continuity acceptance is not met: 85_12's "
-                   "left foot steps by 46.7° where its markers move 5-9 cm a frame and by "
-                   "17.4° where they are still (the left knee marker sits off the knee's axis: "
-                   "LKNE-LANK shrinks from 475 to 413 mm as the knee flexes, so the chain puts "
-                   "the ankle 3-4 cm off and the foot pivots about it)")
+                   "right foot steps by 39.4° where its markers are garbage and dropped, the "
+                   "left by 37.2° where they move 5-9 cm a frame, and the left thigh and the "
+                   "hands turn by up to 8.8° where their one or two markers are still")
 def test_cmu_continuity_acceptance(cmu_fit):
     co = cmu_fit.summary()["continuity"]
     assert co["max_step_deg"] <= 30.0

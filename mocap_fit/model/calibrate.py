@@ -115,7 +115,8 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         hips and shoulders (SCoRE, or a sphere fit for a child with fewer than three markers) and
         the knees (SARA, with marker clusters) are located functionally
         (:mod:`mocap_fit.model.functional`); their rules are tried before the configuration's and
-        are kept in the model (``model.functional``) for the fits that use it
+        are kept in the model (``model.functional``) for the fits that use it. None: the
+        configuration's top-level ``functional`` ("self"), else none
 
     Returns
     -------
@@ -162,6 +163,9 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         height = _checked(height, "--height", "height", "height_m", notes)
 
     functional_rules: dict = {}
+    by_default = functional is None and cfg.functional == "self"
+    if by_default:
+        functional = "self"  # the configuration's default (e.g. cmu41: no static, no widths)
     if functional is not None:
         from mocap_fit.model.config import joint_centres, with_joint_rules
         from mocap_fit.model.functional import functional_joints
@@ -176,9 +180,15 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
             rom = load_trial(functional)
         rom_markers, _ = resolve_markers(rom, cfg)
         rom_sub = {**cfg.defaults, **subject_measurements(rom, subject)}
-        functional_rules, fnotes = functional_joints(
-            rom, cfg, rom_markers,
-            rule_centre=lambda j: joint_centres(rom, cfg, [j], rom_sub, sex)[:, 0])
+        try:
+            functional_rules, fnotes = functional_joints(
+                rom, cfg, rom_markers,
+                rule_centre=lambda j: joint_centres(rom, cfg, [j], rom_sub, sex)[:, 0])
+        except InputError as exc:
+            if not by_default:
+                raise
+            # a static (or a short trial) is no range of motion: the configuration's rules
+            functional_rules, fnotes = {}, [f"not used, the configuration's rules are ({exc})"]
         notes += [Note("functional", f"functional ({rom.source or 'trial'}): {n}")
                   for n in fnotes]
         cfg = with_joint_rules(cfg, functional_rules)

@@ -97,6 +97,10 @@ class Config:
     gravity: float | None = None  # local g, m/s² (top-level ``gravity``), else the default
     # the marker-outlier thresholds (``[outliers]``; checked by mocap_fit.fit.outliers)
     outliers: dict = field(default_factory=dict)
+    # top-level ``functional = "self"``: without --functional, the trial a model is calibrated
+    # from (the fitted one, for a fit) is its own range of motion (a marker set recorded
+    # without a static and without the subject's widths, as the CMU database's)
+    functional: str | None = None
 
 
 #: rule -> its required keys (a missing one is an error naming the rule's place and the key)
@@ -237,7 +241,8 @@ def load_config(name_or_path: str | Path | None = None) -> Config:
                   joints=joints, segments=segs, topology=topology,
                   defaults=_defaults(data.get("defaults", {}), path),
                   root=roots[0], ident=ident, gravity=_gravity_value(data, path),
-                  outliers=_table(data, "outliers", path))
+                  outliers=_table(data, "outliers", path),
+                  functional=_functional_value(data, path))
 
 
 def with_joint_rules(config: Config, rules: dict[str, dict]) -> Config:
@@ -302,6 +307,16 @@ def _table(data: dict, key: str, path) -> dict:
     if not isinstance(value, dict):
         raise InputError(path, f"[{key}] must be a table of key = value lines")
     return dict(value)
+
+
+def _functional_value(data: dict, path) -> str | None:
+    value = data.get("functional")
+    if value is None:
+        return None
+    if value != "self":
+        raise InputError(path, f"functional: must be \"self\" (the calibration trial is its own "
+                               f"range of motion), not {value!r}")
+    return value
 
 
 def _gravity_value(data: dict, path) -> float | None:

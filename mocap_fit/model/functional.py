@@ -10,7 +10,13 @@
 - SARA (Ehrig et al. 2007): for a hinge, the same system has a one-dimensional null space: its
   direction is the joint axis (in each segment), its minimum-norm solution a point on it. The
   knee centre is then the point of the axis nearest the configuration's rule-based centre. It
-  needs three points on each segment (the thigh gets its functional hip centre as a third).
+  needs three markers on each segment.
+- A knee whose thigh or shank carries fewer (Plug-in Gait's and CMU's THI, KNE; TIB or SHN,
+  ANK): the thigh's cluster takes the hip centre as a third point, and the knee is the point
+  of the thigh that keeps a constant distance to each shank marker (the sphere fit above; for
+  a hinge, the point of its axis nearest the rule's centre). It replaces the rule only where the
+  shank's markers keep their distances to it clearly better than to the rule's centre: a knee
+  marker placed off the knee's axis moves the chord rule's centre by centimetres.
 
 The result is one ``functional`` rule per joint (its parent markers' template and the centre in
 that template's frame), tried before the configuration's own rules: a joint centre moves with the
@@ -182,24 +188,138 @@ def functional_joints(trial, config, seg_markers: dict[str, list[str]],
             continue
         p, c = config.topology[j]
         pl, cl = seg_markers.get(p, []), seg_markers.get(c, [])
-        if len(pl) < 3 or len(cl) < 3:
-            notes.append(f"{j}: fewer than three markers on {p} or {c}: no functional axis "
-                         "(SARA needs a cluster on both)")
+        if len(pl) >= 3 and len(cl) >= 3:
+            try:
+                Rp, tp, tmpl = segment_poses(_cluster(trial, pl))
+                Rc, tc, _ = segment_poses(_cluster(trial, cl))
+                point, axis, ratio = sara(Rp, tp, Rc, tc)
+            except ValueError as exc:
+                raise InputError(src, f"functional {j}: {exc}") from None
+            if rule_centre is not None:  # the point of the axis nearest the rule-based centre
+                local = np.einsum("fji,fj->fi", Rp, rule_centre(j) - tp)
+                target = np.nanmedian(local, axis=0)
+                if np.isfinite(target).all():
+                    point = point + np.dot(target - point, axis) * axis
+            rules[j] = functional_rule(pl, tmpl, point, "SARA", ratio)
+            notes.append(f"{j}: functional axis by SARA (singular value ratio {ratio:.3f})")
             continue
-        try:
-            Rp, tp, tmpl = segment_poses(_cluster(trial, pl))
-            Rc, tc, _ = segment_poses(_cluster(trial, cl))
-            point, axis, ratio = sara(Rp, tp, Rc, tc)
-        except ValueError as exc:
-            raise InputError(src, f"functional {j}: {exc}") from None
-        if rule_centre is not None:  # the point of the axis nearest the rule-based centre
-            local = np.einsum("fji,fj->fi", Rp, rule_centre(j) - tp)
-            target = np.nanmedian(local, axis=0)
-            if np.isfinite(target).all():
-                point = point + np.dot(target - point, axis) * axis
-        rules[j] = functional_rule(pl, tmpl, point, "SARA", ratio)
-        notes.append(f"{j}: functional axis by SARA (singular value ratio {ratio:.3f})")
+        rule, note = _two_marker_knee(trial, config, j, pl, cl, rules, rule_centre)
+        if rule is not None:
+            rules[j] = rule
+        notes.append(note)
     return rules, notes
+
+
+def _proximal_joint(config, segment: str) -> str | None:
+    """The joint whose child is ``segment`` (the hip, for a thigh), None for the root."""
+    return next((j for j, (_, c) in config.topology.items() if c == segment), None)
+
+
+def distance_spread(Rp: np.ndarray, tp: np.ndarray, centre: np.ndarray,
+                    points: np.ndarray) -> float:
+    """The RMS over markers of the standard deviation (m) of each child marker's distance to
+    ``centre``, a point fixed in the parent (local frame (3,)); points (F, K, 3), lab."""
+    lab = tp + np.einsum("fij,j->fi", Rp, centre)
+    dist = np.linalg.norm(points - lab[:, None], axis=-1)
+    return float(np.sqrt(np.nanmean(np.nanvar(dist, axis=0))))
+
+
+def sphere_refined(Rp, tp, points, centre: np.ndarray, iterations: int = 20
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The geometric sphere fit: the point fixed in the parent (local frame (3,)) minimising
+    Σ_t Σ_k (|y_k(t) − c| − ρ_k)² over c and the radii ρ_k, y_k the child markers in the parent's
+    frame; Gauss-Newton from ``centre`` (the algebraic fit of :func:`sphere_centre`, whose
+    squared residuals weigh the far markers more). Returns the centre and the direction along
+    which it is least determined (the smallest eigenvector of the centre's normal matrix with
+    the radii eliminated): a hinge's axis, along which every point keeps the distances."""
+    ok = np.isfinite(Rp).all(axis=(1, 2))
+    local = np.einsum("fji,fkj->fki", Rp, points - tp[:, None])
+    ys = [local[ok & np.isfinite(local[:, k]).all(axis=1), k] for k in range(points.shape[1])]
+    ys = [y for y in ys if len(y) >= MIN_FRAMES]
+    c = np.asarray(centre, dtype=float).copy()
+    rho = np.array([np.mean(np.linalg.norm(y - c, axis=1)) for y in ys])
+    for _ in range(iterations):
+        rows, res = [], []
+        for k, y in enumerate(ys):
+            d = y - c
+            dist = np.linalg.norm(d, axis=1)
+            e = np.zeros((len(y), len(ys)))
+            e[:, k] = -1.0
+            rows.append(np.concatenate([-d / dist[:, None], e], axis=1))
+            res.append(dist - rho[k])
+        A, b = np.concatenate(rows), np.concatenate(res)
+        step = np.linalg.lstsq(A, -b, rcond=None)[0]
+        c += step[:3]
+        rho += step[3:]
+        if np.linalg.norm(step[:3]) < 1e-9:
+            break
+    N = A.T @ A
+    schur = N[:3, :3] - N[:3, 3:] @ np.linalg.solve(N[3:, 3:], N[3:, :3])
+    return c, np.linalg.eigh(schur)[1][:, 0]
+
+
+#: a knee found by the sphere fit replaces the rule's where the shank's markers keep their
+#: distances to it at least this much better (the spread of :func:`distance_spread` about the
+#: rule's centre over that about the functional one): a knee marker placed off the knee's axis
+#: moves the chord rule's centre by centimetres (85_12's left knee: 21-25 mm about the rule's
+#: centre, 7-8 mm about the sphere fit's, 58 mm apart)
+KNEE_SPREAD_GAIN = 2.0
+
+
+def _two_marker_knee(trial, config, j: str, pl: list[str], cl: list[str], rules: dict,
+                     rule_centre) -> tuple[dict | None, str]:
+    """A knee whose thigh or shank has fewer than three markers (Plug-in Gait's and CMU's THI,
+    KNE; TIB or SHN, ANK): the thigh's cluster takes its proximal joint centre (the hip: the
+    functional one where it was found, else the configuration's) as a third point, and the
+    knee is the point of the thigh that keeps a constant distance to each shank marker (the
+    geometric sphere fit), moved along its least determined direction (the knee's axis) to the
+    rule's centre. It replaces the rule's where it lies within :data:`MAX_RULE_DISTANCE_M` of
+    it and the shank's markers keep their distances to it :data:`KNEE_SPREAD_GAIN` times better.
+    Returns (the rule or None, a note)."""
+    prox = _proximal_joint(config, config.topology[j][0])
+    if rule_centre is None or not cl or len(pl) + (prox is not None) < 3:
+        return None, (f"{j}: fewer than three points on {config.topology[j][0]}: no functional "
+                      "centre")
+    names = list(pl)
+    pts = _cluster(trial, pl)
+    if len(pl) < 3:
+        hip = (rule_points(_cluster(trial, rules[prox]["markers"]), rules[prox])
+               if prox in rules else rule_centre(prox))
+        names.append(prox)
+        pts = np.concatenate([pts, hip[:, None]], axis=1)
+    child = _cluster(trial, cl)
+    try:
+        Rp, tp, tmpl = segment_poses(pts)
+    except ValueError as exc:
+        raise InputError(trial.source, f"functional {j}: {exc}") from None
+    target = np.nanmedian(np.einsum("fji,fj->fi", Rp, rule_centre(j) - tp), axis=0)
+    if not np.isfinite(target).all():
+        return None, f"{j}: the configuration's centre is never known: no functional centre"
+    try:
+        centre, axis = sphere_refined(Rp, tp, child, sphere_centre(Rp, tp, child)[0])
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise InputError(trial.source, f"functional {j}: {exc}") from None
+    # along the knee's axis every point keeps the distances (a walk's near-hinge, or a range of
+    # motion whose soft tissue decides it): there the rule's centre (KNE and the knee width)
+    # is kept, and the sphere fit corrects the other two directions
+    centre = centre + np.dot(target - centre, axis) * axis
+    method = "sphere fit"
+    spread, spread_rule = (distance_spread(Rp, tp, x, child) for x in (centre, target))
+    shift = float(np.linalg.norm(centre - target))
+    if not shift <= MAX_RULE_DISTANCE_M:
+        return None, (f"{j}: the {method} centre lies {shift * 1000:.0f} mm from the "
+                      f"configuration's (over {MAX_RULE_DISTANCE_M * 1000:.0f} mm): implausible, "
+                      "the rule is kept")
+    if not spread * KNEE_SPREAD_GAIN <= spread_rule:
+        return None, (f"{j}: the shank's markers keep their distances to the {method} centre "
+                      f"within {spread * 1000:.1f} mm, to the configuration's within "
+                      f"{spread_rule * 1000:.1f} mm (not {KNEE_SPREAD_GAIN:g} times better): "
+                      "the rule is kept")
+    return (functional_rule(names, tmpl, centre, method, spread),
+            f"{j}: functional centre by {method} in the frame of {', '.join(names)} (the "
+            f"shank's markers keep their distances within {spread * 1000:.1f} mm, "
+            f"{spread_rule * 1000:.1f} mm about the configuration's centre, "
+            f"{shift * 1000:.0f} mm away)")
 
 
 def rule_points(pts: np.ndarray, rule: dict) -> np.ndarray:
