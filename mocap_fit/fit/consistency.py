@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from mocap_fit.fit.exact1 import rotvec_quat
-from mocap_fit.geometry.quaternion import quat_conj, quat_mul
+from mocap_fit.geometry.quaternion import quat_conj, quat_mul, rotation_between
 
 #: continuity (module docstring): a step counted as a flip, deg
 STEP_DEG = 20.0
@@ -95,8 +95,7 @@ def consistency_summary(q, w, L, rate: float, mass: float, gravity: float, names
 def rotation_steps(q: np.ndarray) -> np.ndarray:
     """(F − 1, S) each segment's rotation between consecutive frames, degrees; NaN where either
     orientation is missing. ``q``: (F, S, 4) scalar-last."""
-    d = quat_mul(q[1:], quat_conj(q[:-1]))
-    return np.degrees(2.0 * np.arctan2(np.linalg.norm(d[..., :3], axis=-1), np.abs(d[..., 3])))
+    return np.degrees(rotation_between(q[1:], q[:-1]))
 
 
 def still_markers(meas: np.ndarray, present: np.ndarray,
