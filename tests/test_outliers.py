@@ -308,12 +308,13 @@ def test_cmu_fit_converges_with_only_credible_flights_held(cmu_fit):
 
 
 #: 85_12's continuity as measured (summary.json continuity, the default fit, its left knee
-#: placed functionally by cmu41's ``functional = "self"``): the largest step 39.4° (foot_r at
-#: 20.37 s, where its markers are garbage and dropped), 18 steps over 20°; where a segment's
-#: markers are all present and still (under 5 mm a frame) 8.8° at most (thigh_l), 17 steps over
-#: 5°. With the chord-rule knee: 46.7°, 23; 17.4°, 53 (31 of them the left foot's)
-CMU_CONTINUITY = {"max_step_deg": 39.4, "steps_over_20_deg": 18, "still_max_step_deg": 8.8,
-                  "still_steps_over_5_deg": 17}
+#: placed functionally by cmu41's ``functional = "self"``, its outliers bridged): the largest
+#: step 38.9° (foot_l at 26.24 s, its markers moving 5-9 cm a frame), 16 steps over 20°; where
+#: a segment's markers are all present and still (under 5 mm a frame) 8.8° at most (thigh_l),
+#: 18 steps over 5°. With the chord-rule knee and no bridge: 46.7°, 23; 17.4°, 53 (31 of them
+#: the left foot's)
+CMU_CONTINUITY = {"max_step_deg": 38.9, "steps_over_20_deg": 16, "still_max_step_deg": 8.8,
+                  "still_steps_over_5_deg": 18}
 
 
 def test_cmu_continuity_is_reported_and_does_not_regress(cmu_fit):
@@ -331,9 +332,9 @@ def test_cmu_continuity_is_reported_and_does_not_regress(cmu_fit):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 29's continuity acceptance is not met: 85_12's "
-                   "right foot steps by 39.4° where its markers are garbage and dropped, the "
-                   "left by 37.2° where they move 5-9 cm a frame, and the left thigh and the "
-                   "hands turn by up to 8.8° where their one or two markers are still")
+                   "left foot steps by 38.9° where its markers move 5-9 cm a frame, and the "
+                   "left thigh and the hands turn by up to 8.8° where their one or two markers "
+                   "are still")
 def test_cmu_continuity_acceptance(cmu_fit):
     co = cmu_fit.summary()["continuity"]
     assert co["max_step_deg"] <= 30.0
@@ -380,3 +381,23 @@ def test_noisy_markers_raise_no_ghost():
     cl = clean_markers(tr.markers, tr.labels, _segments(model), tr.index(), tr.rate,
                        no_noise_scale)
     assert cl.events  # a false ghost (L2D at 0.87 s) without the marker's own threshold
+
+
+def test_bridge_gaps_and_its_option():
+    """A marker's outliers on both sides of at most ``bridge_frames`` frames are joined (a
+    glitch that passes the test for a frame or two), longer gaps are not; 0 joins nothing, and
+    the option takes a whole number of frames, 0 or more."""
+    from mocap_fit.fit.outliers import bridge_gaps
+
+    mask = np.zeros((30, 2), dtype=bool)
+    mask[[10, 11, 13, 20, 24], 0] = True  # gaps of 1 (frame 12) and 3 (21-23) frames
+    mask[[5, 7], 1] = True
+    out = bridge_gaps(mask, 2)
+    assert np.flatnonzero(out[:, 0]).tolist() == [12]
+    assert np.flatnonzero(out[:, 1]).tolist() == [6]
+    assert np.flatnonzero(bridge_gaps(mask, 3)[:, 0]).tolist() == [12, 21, 22, 23]
+    assert not bridge_gaps(mask, 0).any()
+    assert OutlierOptions.from_mapping({"bridge_frames": 0}).bridge_frames == 0
+    for bad in (-1, 1.5, True):
+        with pytest.raises(InputError, match="bridge_frames"):
+            OutlierOptions.from_mapping({"bridge_frames": bad})

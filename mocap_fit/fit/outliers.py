@@ -29,6 +29,10 @@ The tests, applied in this order:
 - **swap, from the distances**: two markers dropped by the rigid test in the same frame whose
   exchange makes every pair of both hold (each in at least one pair) were exchanged: they are
   swapped back there (a swap that began before the trial, or whose jumps were lost in a gap).
+- **bridge**: a marker whose culprit samples (the rigid test's, named) lie on both sides of at
+  most ``bridge_frames`` frames is dropped in between as well: a glitch seldom passes the test
+  for a frame or two (85_12's right heel and fifth metatarsal at 20.3 s, dropped every other
+  frame, made the foot's orientation alternate by 25-40° a frame between two marker subsets).
 
 With the defaults the walks and jumps of the test corpus keep every sample, the tennis serve's
 outliers are real glitches, and the faults injected into simulated trials are found
@@ -60,6 +64,7 @@ class OutlierOptions:
     jump_sds: float = 6.0
     jump_acceleration: float = 600.0
     max_ghost_frames: int = 10
+    bridge_frames: int = 2
 
     @classmethod
     def from_mapping(cls, values: dict, where="[outliers]") -> OutlierOptions:
@@ -77,10 +82,14 @@ class OutlierOptions:
                     raise InputError(where, f"{key} must be true or false, not {value!r}")
                 out[key] = value
                 continue
-            if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-                raise InputError(where, f"{key} must be a positive number, not {value!r}")
-            out[key] = int(value) if key == "max_ghost_frames" else float(value)
-            if key == "max_ghost_frames" and out[key] != value:
+            whole = key in ("max_ghost_frames", "bridge_frames")
+            low_ok = value >= 0 if key == "bridge_frames" else value > 0
+            if isinstance(value, bool) or not isinstance(value, int | float) or not low_ok:
+                what = "a number of frames, 0 or more" if key == "bridge_frames" else \
+                    "a positive number"
+                raise InputError(where, f"{key} must be {what}, not {value!r}")
+            out[key] = int(value) if whole else float(value)
+            if whole and out[key] != value:
                 raise InputError(where, f"{key} must be a whole number of frames, not {value!r}")
         return cls(**out)
 
@@ -327,6 +336,20 @@ def rigid_samples(x: np.ndarray, cols: list[list[int]], pairs,
     return out, unknown
 
 
+def bridge_gaps(mask: np.ndarray, frames: int) -> np.ndarray:
+    """(F, M) True in the runs of at most ``frames`` False frames that have True on both sides,
+    per column of ``mask`` (F, M)."""
+    out = np.zeros_like(mask)
+    if frames <= 0:
+        return out
+    for k in range(mask.shape[1]):
+        idx = np.flatnonzero(mask[:, k])
+        for a, b in zip(idx[:-1], idx[1:], strict=True):
+            if 1 < b - a <= frames + 1:
+                out[a + 1:b, k] = True
+    return out
+
+
 def _segment_of(cols: list[list[int]], n_m: int) -> np.ndarray:
     seg = np.full(n_m, -1)
     for s, c in enumerate(cols):
@@ -429,9 +452,11 @@ def clean_markers(markers: np.ndarray, labels: list[str], segment_markers: list[
         rigid, unknown = rigid_samples(x, cols, pairs, motion)
     sw = partner >= 0
     known = rigid & ~unknown  # the culprits named: dropped with drop=True
+    bridged = bridge_gaps(known, opt.bridge_frames) & ~rigid & np.isfinite(x[..., 0])
+    known |= bridged
     x[known] = np.nan
     x[unknown] = kept[unknown]
-    flagged = ghost | rigid
+    flagged = ghost | rigid | bridged
     dropped = (ghost | known) if drop else np.zeros_like(flagged)
     if not drop:
         x = kept
@@ -440,7 +465,10 @@ def clean_markers(markers: np.ndarray, labels: list[str], segment_markers: list[
         lab = labels[k]
         for kind, mask, what, sure in (
                 ("outlier", ghost[:, k], "left its trajectory and came back", True),
-                ("outlier", known[:, k], "broke its segment's rigid distances", True),
+                ("outlier", (known & ~bridged)[:, k], "broke its segment's rigid distances",
+                 True),
+                ("outlier", bridged[:, k], "lies between two runs of its outliers at most "
+                 f"{opt.bridge_frames} frames apart", True),
                 ("outlier", unknown[:, k], "broke its segment's rigid distances, no pair of "
                  "the segment holding", False),
                 ("swap", sw[:, k], None, True)):
