@@ -173,7 +173,7 @@ def test_smoother_converges_on_real_trials(name):
     the smoother (issue 26): that term's Gauss-Newton steps converge linearly, Anderson-
     accelerated, and it took 26; 15 since two of its five flights, whose jointed fit departs
     from a constant H by 3.2 and 2.6 kg m²/s RMS, are no longer held (issue 29,
-    ``credible_flights``), 16 with its 13 glitched wrist and forearm samples dropped (the
+    ``credible_flights``), 16 with its 14 glitched wrist and forearm samples dropped (the
     walks, without flights, still guard the Hessian blocks)."""
     require_corpus()
     with warnings.catch_warnings():
