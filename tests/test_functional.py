@@ -164,15 +164,18 @@ def test_a_walk_does_not_determine_functional_hips(walk):
     assert len(notes) == 2 and all("not determined by this range of motion" in n for n in notes)
 
 
-def test_a_knee_marker_off_the_axis_is_corrected_by_the_sphere_fit():
+@pytest.mark.parametrize("offset", [0.03, 0.0])
+def test_a_knee_marker_off_the_axis_is_corrected_by_the_sphere_fit(offset):
     """Plug-in Gait's two-marker thigh and shank (THI, KNE; TIB, ANK): with each KNE marker
     placed 3 cm above the knee, the chord rule's knee is 3 cm proximal (thigh 0.383 m, true
     0.413). The thigh's cluster with the hip as a third point and the sphere fit to the shank's
-    markers (the knee flexing 0-110° with a little ab- and axial rotation) find it exactly
-    without noise, and with 1.5 mm noise 11-13 mm proximal (measured: thighs 0.402 and 0.400 m,
-    shanks within 0.3 mm): the thigh's roll rests on THI, a few centimetres off the line from
-    the hip to KNE, and its noise reaches the shank's markers 0.2-0.4 m away. The issue-29 case
-    of CMU 85_12's left knee (a 4 cm error would be refused: over 40 mm from the rule's)."""
+    markers (the knee flexing 0-110° with a little ab- and axial rotation, the hips through star
+    arcs) find it exactly without noise, and with 1.5 mm noise the thighs come out 0.4122 and
+    0.4113 m (measured; the functional hips' own error is in them: with half the hips' range of
+    motion they are 11-13 mm short), the shanks within 0.3 mm. With KNE where it belongs, the
+    knees keep their rules (the shank's markers keep their distances within 3.1-3.3 mm about
+    either centre). The issue-29 case of CMU 85_12's left knee (a 4 cm error would be refused:
+    over 40 mm from the rule's)."""
     from mocap_fit.model import calibrate
     from mocap_fit.simulate import body14
 
@@ -183,7 +186,7 @@ def test_a_knee_marker_off_the_axis_is_corrected_by_the_sphere_fit():
             if lab in ("LKNE", "RKNE"):  # 3 cm proximal along the thigh's long axis
                 j = next(j for j in model.joints if j.parent == seg.name)
                 up = -j.in_parent / np.linalg.norm(j.in_parent)
-                seg.markers[lab] = seg.markers[lab] + 0.03 * up
+                seg.markers[lab] = seg.markers[lab] + offset * up
     n = 800
     t = np.arange(n) / 100.0
     k = model.names.index(model.root)
@@ -197,7 +200,7 @@ def test_a_knee_marker_off_the_axis_is_corrected_by_the_sphere_fit():
                 v = np.stack([0.05 * np.sin(2 * np.pi * 0.3 * t), 0.95 + 0.95 * np.sin(
                     2 * np.pi * 0.25 * t), 0.12 * np.sin(2 * np.pi * 0.41 * t)], axis=1)
             if moving and j.name.startswith("hip"):
-                v = 0.5 * _star(t)
+                v = _star(t)
             rots[j.name] = body14.rotvec_to_matrix(v)
         R, r = body14.forward_kinematics(body, np.broadcast_to(body.rest_R[k], (m, 3, 3)).copy(),
                                          np.broadcast_to(body.rest_r[k], (m, 3)).copy(), rots)
@@ -215,15 +218,18 @@ def test_a_knee_marker_off_the_axis_is_corrected_by_the_sphere_fit():
         rule = calibrate(stand, None, mass=model.mass, height=model.height, sex="male")
         func = calibrate(stand, None, mass=model.mass, height=model.height, sex="male",
                          functional=rom)
+    if offset == 0.0:  # the rule is right: the sphere fit does not do twice as well
+        assert not {"knee_l", "knee_r"} & set(func.functional)
+        return
     assert {"knee_l", "knee_r"} <= set(func.functional)
     length = {s.name: s.length for s in model.segments}
     by_rule = {s.name: s.length for s in rule.segments}
     for s in func.segments:
         if s.name.startswith("thigh"):  # the knee's place along the thigh
             assert length[s.name] - by_rule[s.name] > 0.025
-            assert abs(s.length - length[s.name]) < 0.015, (s.name, s.length, length[s.name])
+            assert abs(s.length - length[s.name]) < 0.003, (s.name, s.length, length[s.name])
         if s.name.startswith("shank"):
-            assert abs(s.length - length[s.name]) < 0.005, (s.name, s.length, length[s.name])
+            assert abs(s.length - length[s.name]) < 0.001, (s.name, s.length, length[s.name])
 
 
 def test_cmu_left_knee_is_found_functionally():
