@@ -463,12 +463,11 @@ def _resolve_model(trial: Trial, model, static, config, mass, height, sex, subje
             return model
         return BodyModel.from_json(Path(model))
     st = trial if static is None else static if isinstance(static, Trial) else load_trial(static)
-    if functional is None and getattr(config, "functional", None) == "self":
-        functional = "self"  # the configuration's default: the fitted trial, also with a static
     if functional is not None and str(functional) == "self":
         functional = trial  # for a fit, "self" is the fitted trial (not the static)
+    # the configuration's functional = "self" (cmu41) also stands for the fitted trial
     return calibrate(st, config, mass=mass, height=height, sex=sex, subject=subject,
-                     functional=functional)
+                     functional=functional, self_trial=trial)
 
 
 def model_config(config, model: BodyModel, warns: list[str]):

@@ -260,3 +260,30 @@ def test_cmu_left_knee_is_found_functionally():
     lf = {s.name: s.length for s in func.segments}
     assert lr["thigh_r"] - lr["thigh_l"] > 0.03
     assert abs(lf["thigh_r"] - lf["thigh_l"]) < 0.005
+
+
+def test_cmu41_default_falls_back_on_a_short_trial():
+    """cmu41's ``functional = "self"`` on a trial too short to be a range of motion (15 frames
+    of 85_12): the rules are kept, with a note, and the fit runs (an explicit --functional on it
+    is an error)."""
+    from dataclasses import replace
+
+    from conftest import C3D_DIR, require_corpus
+
+    from mocap_fit.errors import InputError
+    from mocap_fit.io import load_trial
+    from mocap_fit.model import calibrate
+
+    require_corpus()
+    tr = load_trial(C3D_DIR / "cmu/85_12.c3d")
+    short = replace(tr, markers=tr.markers[:15])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = calibrate(short, "cmu41", mass=70.0)
+        assert not model.functional
+        assert any(n.kind == "functional" and "not used" in n.text for n in model.notes)
+        with pytest.raises(InputError, match="too few frames"):
+            calibrate(short, "cmu41", mass=70.0, functional="self")
+        # a fit's own trial stands for "self" also when it calibrates from another trial
+        fitted = calibrate(short, "cmu41", mass=70.0, self_trial=tr)
+    assert "knee_l" in fitted.functional

@@ -97,7 +97,7 @@ def subject_measurements(trial: Trial, overrides: dict | None) -> dict:
 def calibrate(trial: Trial, config: Config | str | None = None, mass: float | None = None,
               height: float | None = None, sex: str | None = None,
               subject: dict | None = None, return_poses: bool = False,
-              functional: Trial | str | Path | None = None):
+              functional: Trial | str | Path | None = None, self_trial: Trial | None = None):
     """Build the subject's body model from a trial (static preferred; a dynamic one works).
 
     Parameters
@@ -116,7 +116,10 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
         the knees (SARA, with marker clusters) are located functionally
         (:mod:`mocap_fit.model.functional`); their rules are tried before the configuration's and
         are kept in the model (``model.functional``) for the fits that use it. None: the
-        configuration's top-level ``functional`` ("self"), else none
+        configuration's top-level ``functional`` ("self"), else none; where that default
+        finds no range of motion (a static, a short trial), the rules are kept, with a note
+    self_trial : the trial the configuration's ``functional = "self"`` stands for (a fit's
+        own trial, when the model is calibrated from a static); default ``trial``
 
     Returns
     -------
@@ -164,8 +167,8 @@ def calibrate(trial: Trial, config: Config | str | None = None, mass: float | No
 
     functional_rules: dict = {}
     by_default = functional is None and cfg.functional == "self"
-    if by_default:
-        functional = "self"  # the configuration's default (e.g. cmu41: no static, no widths)
+    if by_default:  # the configuration's default (e.g. cmu41: no static, no widths)
+        functional = trial if self_trial is None else self_trial
     if functional is not None:
         from mocap_fit.model.config import joint_centres, with_joint_rules
         from mocap_fit.model.functional import functional_joints

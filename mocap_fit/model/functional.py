@@ -13,10 +13,11 @@
   needs three markers on each segment.
 - A knee whose thigh or shank carries fewer (Plug-in Gait's and CMU's THI, KNE; TIB or SHN,
   ANK): the thigh's cluster takes the hip centre as a third point, and the knee is the point
-  of the thigh that keeps a constant distance to each shank marker (the sphere fit above; for
-  a hinge, the point of its axis nearest the rule's centre). It replaces the rule only where the
-  shank's markers keep their distances to it clearly better than to the rule's centre: a knee
-  marker placed off the knee's axis moves the chord rule's centre by centimetres.
+  of the thigh that keeps a constant distance to each shank marker (the geometric sphere fit),
+  moved along its least determined direction (the knee's axis) to the rule's centre. It
+  replaces the rule only within 40 mm of it and where the shank's markers keep their distances
+  to it clearly better than to the rule's centre: a knee marker placed off the knee's axis
+  moves the chord rule's centre by centimetres.
 
 The result is one ``functional`` rule per joint (its parent markers' template and the centre in
 that template's frame), tried before the configuration's own rules: a joint centre moves with the
@@ -196,8 +197,7 @@ def functional_joints(trial, config, seg_markers: dict[str, list[str]],
             except ValueError as exc:
                 raise InputError(src, f"functional {j}: {exc}") from None
             if rule_centre is not None:  # the point of the axis nearest the rule-based centre
-                local = np.einsum("fji,fj->fi", Rp, rule_centre(j) - tp)
-                target = np.nanmedian(local, axis=0)
+                target = _in_parent(Rp, tp, rule_centre(j))
                 if np.isfinite(target).all():
                     point = point + np.dot(target - point, axis) * axis
             rules[j] = functional_rule(pl, tmpl, point, "SARA", ratio)
@@ -208,6 +208,11 @@ def functional_joints(trial, config, seg_markers: dict[str, list[str]],
             rules[j] = rule
         notes.append(note)
     return rules, notes
+
+
+def _in_parent(Rp: np.ndarray, tp: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(3,) the median over frames of a lab point (F, 3) in the parent's local frame."""
+    return np.nanmedian(np.einsum("fji,fj->fi", Rp, centre - tp), axis=0)
 
 
 def _proximal_joint(config, segment: str) -> str | None:
@@ -261,8 +266,8 @@ def sphere_refined(Rp, tp, points, centre: np.ndarray, iterations: int = 20
 #: a knee found by the sphere fit replaces the rule's where the shank's markers keep their
 #: distances to it at least this much better (the spread of :func:`distance_spread` about the
 #: rule's centre over that about the functional one): a knee marker placed off the knee's axis
-#: moves the chord rule's centre by centimetres (85_12's left knee: 21-25 mm about the rule's
-#: centre, 7-8 mm about the sphere fit's, 58 mm apart)
+#: moves the chord rule's centre by centimetres (85_12's left knee: 22.7 mm about the rule's
+#: centre, 10.5 mm about the sphere fit's, 37 mm apart)
 KNEE_SPREAD_GAIN = 2.0
 
 
@@ -292,7 +297,7 @@ def _two_marker_knee(trial, config, j: str, pl: list[str], cl: list[str], rules:
         Rp, tp, tmpl = segment_poses(pts)
     except ValueError as exc:
         raise InputError(trial.source, f"functional {j}: {exc}") from None
-    target = np.nanmedian(np.einsum("fji,fj->fi", Rp, rule_centre(j) - tp), axis=0)
+    target = _in_parent(Rp, tp, rule_centre(j))
     if not np.isfinite(target).all():
         return None, f"{j}: the configuration's centre is never known: no functional centre"
     try:
@@ -303,20 +308,19 @@ def _two_marker_knee(trial, config, j: str, pl: list[str], cl: list[str], rules:
     # motion whose soft tissue decides it): there the rule's centre (KNE and the knee width)
     # is kept, and the sphere fit corrects the other two directions
     centre = centre + np.dot(target - centre, axis) * axis
-    method = "sphere fit"
     spread, spread_rule = (distance_spread(Rp, tp, x, child) for x in (centre, target))
     shift = float(np.linalg.norm(centre - target))
     if not shift <= MAX_RULE_DISTANCE_M:
-        return None, (f"{j}: the {method} centre lies {shift * 1000:.0f} mm from the "
+        return None, (f"{j}: the sphere fit centre lies {shift * 1000:.0f} mm from the "
                       f"configuration's (over {MAX_RULE_DISTANCE_M * 1000:.0f} mm): implausible, "
                       "the rule is kept")
     if not spread * KNEE_SPREAD_GAIN <= spread_rule:
-        return None, (f"{j}: the shank's markers keep their distances to the {method} centre "
+        return None, (f"{j}: the shank's markers keep their distances to the sphere fit centre "
                       f"within {spread * 1000:.1f} mm, to the configuration's within "
                       f"{spread_rule * 1000:.1f} mm (not {KNEE_SPREAD_GAIN:g} times better): "
                       "the rule is kept")
-    return (functional_rule(names, tmpl, centre, method, spread),
-            f"{j}: functional centre by {method} in the frame of {', '.join(names)} (the "
+    return (functional_rule(names, tmpl, centre, "sphere fit", spread),
+            f"{j}: functional centre by sphere fit in the frame of {', '.join(names)} (the "
             f"shank's markers keep their distances within {spread * 1000:.1f} mm, "
             f"{spread_rule * 1000:.1f} mm about the configuration's centre, "
             f"{shift * 1000:.0f} mm away)")
