@@ -95,6 +95,16 @@ def test_chain_accelerations_keep_the_joints_connected(jump):
     assert np.abs(lhs - rhs).max() < 1e-9
     ac = savgol_runs(com(prob, st.v), sg_window(rate), 1.0 / rate, 1)
     assert np.abs(com(prob, a) - ac).max() < 1e-9
+    # and the whole-body dH/dt is the differentiator applied to the state's own H
+    from mocap_fit.fit.kinematics import angular_momentum, world_inertia
+
+    rho = st.r - com(prob, st.r)[:, None]
+    inertia = world_inertia(prob, R)
+    hdot = (np.einsum("fsab,fsb->fsa", inertia, al)
+            + np.cross(w, np.einsum("fsab,fsb->fsa", inertia, w))
+            + prob.masses[None, :, None] * np.cross(rho, a)).sum(axis=1)
+    dh = savgol_runs(angular_momentum(prob, R, st.r, w, st.v), sg_window(rate), 1.0 / rate, 1)
+    assert np.abs(hdot - dh).max() < 1e-9 * np.abs(dh).max()
 
 
 def test_residual_force_after_the_fit_is_rounding_inside_the_reference(jump):
@@ -154,6 +164,24 @@ def test_residual_moment_follows_the_plates_where_the_contacts_are_credible(jump
     assert s["dynamic_consistency"]["omega_integration_max_deg"] <= 1.0
 
 
+def test_flight_residual_moment_is_rounding():
+    """The flight sample conserves its H to 1e-13: its residual moment after the fit is rounding
+    (2.5e-9 N m measured; 13.6 N m when the whole-body dH/dt was the sum of the segments'
+    differentiated terms, which a filter does not give as the derivative of their product), and
+    its residual force too (1.4e-8 N); before the fit, 52 N m and 243 N."""
+    from mocap_fit.pipeline import fit_trial
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = fit_trial(SAMPLES / "flight.c3d", model=SAMPLES / "flight_model.json",
+                        flight=[(0.0, 0.8)])
+    s = res.summary()["residuals"]
+    assert s["after"]["overall"]["frames"] == res.trial.n_frames
+    assert s["after"]["overall"]["peak_moment_n_m"] < 1e-6
+    assert s["after"]["overall"]["peak_force_n"] < 1e-6
+    assert s["before"]["overall"]["peak_moment_n_m"] > 40.0
+
+
 @pytest.fixture(scope="module")
 def sample_jump2():
     from mocap_fit.pipeline import fit_trial
@@ -166,22 +194,140 @@ def sample_jump2():
 
 def test_sample_jump2_residual_moment_with_its_contacts_followed(sample_jump2):
     """Sample_Jump2's two contacts are credible (the pre-fit departs from the plates' angular
-    impulse by 1.1 and 1.4 kg m²/s RMS, under 1.66): its residual moment after the fit is 16.0
-    N m peak and 5.1 N m RMS (59.6 and 14.3 with H free on the plates), for 0.26 mm more marker
-    RMS (15.8 mm against the jointed fit's 14.2) and ω still within 1° of the orientations."""
+    impulse by 1.1 and 1.4 kg m²/s RMS, under 1.66): its residual moment after the fit is 12.5
+    N m peak and 4.5 N m RMS (16.0 and 5.1 before the whole-body dH/dt was the differentiated
+    H, 59.6 and 14.3 with H free on the plates), for 0.26 mm more marker RMS (15.8 mm against
+    the jointed fit's 14.2) and ω still within 1° of the orientations."""
     s = sample_jump2.summary()
     assert len(s["smoothing"]["angular_impulse_followed_s"]) == 2
     after = s["residuals"]["after"]["overall"]
-    assert after["peak_moment_n_m"] <= 17.0
-    assert after["rms_moment_n_m"] <= 5.5
+    assert after["peak_moment_n_m"] <= 13.0
+    assert after["rms_moment_n_m"] <= 4.7
     assert s["consistency_cost"]["marker_rms_m"] <= 0.0160
     assert s["dynamic_consistency"]["omega_integration_max_deg"] <= 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="Sample_Jump2's peak residual moment is 16 N m, at the "
-                   "take-off and the landing: the issue's 5 N m is not met there")
+@pytest.mark.xfail(strict=True, reason="Sample_Jump2's peak residual moment is 12.5 N m, in its "
+                   "landing (1.27-1.39 s), where the fit's H departs from the plates' angular "
+                   "impulse: the issue's 5 N m is not met there")
 def test_sample_jump2_residual_moment_under_5_n_m(sample_jump2):
     assert sample_jump2.summary()["residuals"]["after"]["overall"]["peak_moment_n_m"] <= 5.0
+
+
+def test_simulated_truth_obeys_its_own_physics():
+    """The simulator's exact accelerations (a fourth-order stencil on its continuous solution,
+    mocap_fit.simulate.physics) satisfy the whole-body laws its motion was built from: Σ mᵢ aᵢ is
+    M times the CM path's analytic second derivative, and Σ [Iᵢ αᵢ + ωᵢ × Iᵢ ωᵢ + mᵢ ρᵢ × aᵢ] is
+    the plates' moment about the CM in the jump and zero in flight (measured: 6e-10 m/s² and
+    3e-6 N m on the jump, 1e-11 m/s² and 1e-8 N m in flight); and its joint loads at the root's
+    joints balance the root segment's own demand."""
+    from mocap_fit.model.body import BodyModel
+    from mocap_fit.simulate.physics import G, Truth14
+
+    for kind in ("jump", "flight"):
+        truth = Truth14.load(SAMPLES / f"{kind}_truth.npz")
+        model = BodyModel.from_json(SAMPLES / f"{kind}_model.json")
+        m = model.masses
+        ac = np.einsum("s,fsa->fa", m, truth.acc) / m.sum()
+        assert np.abs(ac - truth.com_acc).max() < 1e-8, kind
+        R = quat_to_matrix(truth.q)
+        inertia = np.einsum("fsab,sbc,fsdc->fsad", R, model.inertias, R)
+        spin = (np.einsum("fsab,fsb->fsa", inertia, truth.alpha)
+                + np.cross(truth.w, np.einsum("fsab,fsb->fsa", inertia, truth.w)))
+        rho = truth.r - truth.com[:, None]
+        hdot = (spin + m[None, :, None] * np.cross(rho, truth.acc)).sum(axis=1)
+        ext = np.cross(np.nan_to_num(truth.cop) - truth.com[:, None], truth.grf).sum(axis=1)
+        ext[:, 2] += truth.free.sum(axis=1)
+        assert np.abs(hdot - ext).max() < 1e-5, kind
+        # the root: its own demand equals what its joints and the plates on it supply
+        root = model.names.index(model.root)
+        on_root = [j for j, jt in enumerate(model.joints) if jt.parent == model.root]
+        f_root = m[root] * (truth.acc[:, root] - G)
+        assert np.abs(f_root - truth.joint_force[:, on_root].sum(axis=1) * -1.0).max() < 1e-6
+
+
+def test_newton_euler_reproduces_the_simulators_joint_loads(jump):
+    """Fed the simulator's exact state, accelerations and plate loads, our Newton-Euler (on the
+    problem made from the true model) gives the simulator's true joint loads, which it computes
+    by subtree sums of its own, to 1e-9 of their peak."""
+    from mocap_fit.model.body import BodyModel
+    from mocap_fit.simulate.physics import Truth14
+
+    truth = Truth14.load(SAMPLES / "jump_truth.npz")
+    model = BodyModel.from_json(SAMPLES / "jump_model.json")
+    prob = jump.problem
+    assert list(prob.names) == list(model.names)
+    fe = np.zeros(truth.r.shape)
+    me = np.zeros(truth.r.shape)
+    for k, s in enumerate(truth.plate_segment):
+        fe[:, s] += truth.grf[:, k]
+        me[:, s] += np.cross(np.nan_to_num(truth.cop[:, k]), truth.grf[:, k])
+        me[:, s, 2] += truth.free[:, k]
+    force, moment, *_ = newton_euler(prob, quat_to_matrix(truth.q), truth.r, truth.w, truth.acc,
+                                     truth.alpha, fe, me, gravity_vector())
+    order = [list(prob.joint_names).index(jt.name) for jt in model.joints]
+    for ours, true in ((force[:, order], truth.joint_force), (moment[:, order],
+                                                               truth.joint_moment)):
+        assert np.abs(ours - true).max() < 1e-9 * np.abs(true).max()
+
+
+@pytest.fixture(scope="module")
+def noise_free_jump():
+    """The sample jump with its markers where the truth has them (no noise, drift or gaps),
+    fitted with its true model, and its truth."""
+    from mocap_fit.io import load_trial
+    from mocap_fit.model.body import BodyModel
+    from mocap_fit.pipeline import fit_trial
+    from mocap_fit.simulate.body14 import markers_from_poses
+    from mocap_fit.simulate.physics import Truth14
+
+    truth = Truth14.load(SAMPLES / "jump_truth.npz")
+    model = BodyModel.from_json(SAMPLES / "jump_model.json")
+    trial = load_trial(SAMPLES / "jump.c3d")
+    labels, x = markers_from_poses(model, quat_to_matrix(truth.q), truth.r)
+    trial.markers = x[:, [labels.index(lab) for lab in trial.labels]]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return fit_trial(trial, model=model), truth
+
+
+def _moment_errors(res, truth):
+    """Per joint (model.joints order): RMS and largest |M − M_true| over the trial, and the
+    peak |M_true|, N m."""
+    kin = res.kinetics()
+    order = [kin.joint_names.index(jt.name) for jt in res.model.joints]
+    e = np.linalg.norm(kin.moment[:, order] - truth.joint_moment, axis=-1)
+    peak = np.linalg.norm(truth.joint_moment, axis=-1).max(axis=0)
+    return np.sqrt(np.mean(e**2, axis=0)), e.max(axis=0), peak
+
+
+def test_noise_free_jump_moments_against_the_truth(noise_free_jump):
+    """The whole pipeline (fit, differentiator, matched GRF filter, Newton-Euler) on the
+    noise-free jump against the simulator's true joint moments. Measured: the legs' RMS error
+    0.7 % (ankles), 0.8 % (knees) and 1.1 % (hips) of their peaks (715, 435 and 145 N m), their
+    largest 7.4-9.9 %, at the countermovement's bottom (0.95 s) and the take-off (1.30 s), where
+    the true joint accelerations change abruptly and the 0.1 s differentiator spreads them; the
+    arms' and neck's RMS up to 4.9 % of peaks of 0.8-25 N m. With the state exact and only the
+    differentiator between it and the loads, the figures are the same: the fit itself adds
+    nothing (orientations within 0.03° of the truth except the one-marker hands' roll)."""
+    res, truth = noise_free_jump
+    rms, worst, peak = _moment_errors(res, truth)
+    names = [jt.name for jt in res.model.joints]
+    legs = [j for j, n in enumerate(names) if n.split("_")[0] in ("hip", "knee", "ankle")]
+    assert (rms[legs] / peak[legs]).max() < 0.0125
+    assert (worst[legs] / peak[legs]).max() < 0.11
+    assert (rms / peak).max() < 0.06
+    err = np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(res.after.q * truth.q, -1)), 0, 1)))
+    hands = [res.problem.names.index(h) for h in ("hand_l", "hand_r")]
+    assert np.delete(err, hands, axis=1).max() < 0.03
+
+
+@pytest.mark.xfail(strict=True, reason="the 0.1 s Savitzky-Golay differentiator spreads the "
+                   "jump's abrupt joint accelerations: its moments are within 0.7-1.1 % RMS and "
+                   "7.4-9.9 % at worst of the legs' true peaks, not the issue's 1e-6")
+def test_noise_free_jump_moments_to_1e_6_of_their_peak(noise_free_jump):
+    rms, worst, peak = _moment_errors(*noise_free_jump)
+    assert (worst / peak).max() < 1e-6
 
 
 def test_walk_contacts_are_not_credible_and_stay_free():

@@ -10,7 +10,9 @@ Conventions (stated once, here, for every kinetic output)
   its own): α = dω/dt for every segment, and for the fitted (jointed) state the whole-body CM's
   a_c = dv_c/dt, each segment's CM acceleration following from its parent's through the joint,
   so that the accelerations keep the joints connected (the constraint differentiated twice:
-  :func:`mocap_fit.kinetics.dynamics.chain_accelerations`). The "before" state, whose joints are
+  :func:`mocap_fit.kinetics.dynamics.chain_accelerations`), and one angular acceleration common
+  to all segments added so that the whole-body dH/dt is the differentiator applied to the
+  state's own H. The "before" state, whose joints are
   apart, has each segment's a = dv/dt on its own, as a conventional pipeline has.
 - **External loads.** The plates' wrenches on the subject, at the analog rate, each plate's
   offset (what it reads while nobody is on it: in flight, or with no foot marker near it)

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocap_fit.fit.angles import isb_frames, joint_specs
-from mocap_fit.fit.kinematics import State, com, world_inertia
+from mocap_fit.fit.kinematics import State, angular_momentum, com, world_inertia
 from mocap_fit.fit.problem import Problem
 from mocap_fit.fit.reference import gravity_vector
 from mocap_fit.fit.stage2 import savgol_pieces, savgol_runs, segment_cuts, sg_window
@@ -90,10 +90,16 @@ def chain_accelerations(prob: Problem, state: State, rate: float, R: np.ndarray 
         a_D = a_P + α_P × ℓ_P + ω_P × (ω_P × ℓ_P) − α_D × ℓ_D − ω_D × (ω_D × ℓ_D),
 
     ℓ_P = R_P L_PD and ℓ_D = R_D L_DP the joint centre seen from each CM (lab frame), with the
-    root's chosen so that Σ mᵢ aᵢ = M a_c. ``R``: the state's rotation matrices, if the
-    caller has them; ``cuts``: frames where a_c is differentiated on either side on its own
-    (:func:`mocap_fit.fit.stage2.segment_cuts`: the referenced intervals' edges). Returns
-    a, α (F, S, 3)."""
+    root's chosen so that Σ mᵢ aᵢ = M a_c; then one angular acceleration common to all
+    segments, δα = Ĩ⁻¹ (dH/dt − Σ [Iᵢ αᵢ + ωᵢ × Iᵢ ωᵢ + mᵢ (rᵢ − r_c) × aᵢ]) with
+    aᵢ += δα × (rᵢ − r_c), makes the whole-body rate of angular momentum the differentiator
+    applied to the state's own H, as a_c is the differentiator applied to v_c. (A filter does
+    not commute with the products Iᵢ ωᵢ and ρᵢ × mᵢ vᵢ: uncorrected, the sum differs from
+    d/dt H by up to 16 N m on Sample_Jump2 and 10 N m on btk's walk, an artefact that the
+    residual moment, the plates' matched filter against d/dt H, would carry.) ``R``: the
+    state's rotation matrices, if the caller has them; ``cuts``: frames where a_c and H are
+    differentiated on either side on their own (:func:`mocap_fit.fit.stage2.segment_cuts`:
+    the referenced intervals' edges). Returns a, α (F, S, 3)."""
     window = sg_window(rate)
     dt = 1.0 / rate
     R = state.R if R is None else R
@@ -113,7 +119,27 @@ def chain_accelerations(prob: Problem, state: State, rate: float, R: np.ndarray 
         d[:, c] = (d[:, p] + centripetal(w[:, p], alpha[:, p], lp[:, j])
                    - centripetal(w[:, c], alpha[:, c], lc[:, j]))
     a_root = ac - np.einsum("s,fsi->fi", prob.masses, d) / prob.total_mass
-    return a_root[:, None] + d, alpha
+    a = a_root[:, None] + d
+    # the angular analogue of the root's choice: one angular acceleration δα common to every
+    # segment, a rigid rotation's (δaᵢ = δα × (rᵢ − r_c), which keeps the joints connected and
+    # Σ mᵢ aᵢ unchanged), so that the whole-body dH/dt is the differentiator applied to the
+    # state's own H, as a_c is to v_c: δα = Ĩ⁻¹ (d/dt H − Σ [Iᵢ αᵢ + ωᵢ × Iᵢ ωᵢ + mᵢ ρᵢ × aᵢ])
+    rc = com(prob, state.r)
+    rho = state.r - rc[:, None]
+    m = prob.masses[None, :, None]
+    inertia = world_inertia(prob, R)
+    spin = (np.einsum("fsab,fsb->fsa", inertia, alpha)
+            + np.cross(w, np.einsum("fsab,fsb->fsa", inertia, w)))
+    hdot = (spin + m * np.cross(rho, a)).sum(axis=1)
+    target = savgol_pieces(angular_momentum(prob, R, state.r, w, state.v), cuts or [], window,
+                           dt, 1)
+    whole = (inertia + m[..., None] * (np.einsum("fsi,fsi->fs", rho, rho)[..., None, None]
+                                      * np.eye(3) - np.einsum("fsi,fsj->fsij", rho, rho))
+             ).sum(axis=1)  # Ĩ, the whole body's inertia about its CM
+    ok = np.isfinite(target).all(axis=-1) & np.isfinite(hdot).all(axis=-1)
+    dal = np.zeros_like(target)
+    dal[ok] = np.linalg.solve(whole[ok], (target - hdot)[ok][..., None])[..., 0]
+    return a + np.cross(dal[:, None], rho), alpha + dal[:, None]
 
 
 def leaf_first(prob: Problem) -> list[int]:

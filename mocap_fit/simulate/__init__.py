@@ -15,9 +15,10 @@ Measurement model of the 14-segment kinds (seeded): marker noise 1.5 mm per coor
 soft-tissue drift (a slow random sinusoid per marker, up to 3 mm, zero on the head and trunk
 markers of rigid clusters), occlusion gaps (a few 5-20 frame gaps per trial on limb markers, never
 on the whole of a segment), Plug-in Gait marker names with medial markers, subject parameters in
-PROCESSING. Beside ``FILE.c3d`` go ``FILE_truth.npz`` (the exact state: q, r, w, v, com, H,
-plates) and ``FILE_model.json`` (the true body model, for fits that compare estimators rather
-than calibrations).
+PROCESSING. Beside ``FILE.c3d`` go ``FILE_truth.npz`` (the exact state: q, r, w, v, com, H, plates;
+the exact accelerations and the true joint loads, :mod:`mocap_fit.simulate.physics`) and
+``FILE_model.json`` (the true body model, for fits that compare estimators rather than
+calibrations).
 """
 
 from __future__ import annotations

@@ -12,8 +12,14 @@ the physics where it must:
   requires: total GRF F = M (a_c − g), split between the two feet's plates, and centres of
   pressure and free moments such that dH/dt = Σ (COP_k − r_c) × F_k + T_k e_z.
 
-Quantities are exact up to the integration tolerance; derivatives come from analytic rates (joint
+Quantities are exact up to the integration tolerance; velocities come from analytic rates (joint
 rotation vectors are sums of sinusoids), never from finite differences of sampled positions.
+Accelerations (a = dv/dt, α = dω/dt) are the derivatives of those exact velocities, taken by a
+fourth-order stencil of ±0.1 ms on the continuous solution (the ODE's dense output), one-sided
+where a knot of the motion (a phase boundary or the edge of a joint profile, where the joint
+accelerations jump) is within its reach: the value there is the limit from the side the frame
+belongs to (pieces are [start, end)). The true joint loads follow from them by the subtree sums
+(:func:`true_joint_loads`), a formula of their own, not mocap-fit's Newton-Euler recursion.
 """
 
 from __future__ import annotations
@@ -145,6 +151,12 @@ class Truth14(NpzRecord):
     grf: np.ndarray  # (F, P, 3) per plate, N
     cop: np.ndarray  # (F, P, 3), m (NaN when unloaded)
     free: np.ndarray  # (F, P) free moment about the vertical, N m
+    # exact accelerations and the true joint loads (None in files written before they were)
+    acc: np.ndarray | None = None  # (F, S, 3) CM accelerations, m/s²
+    alpha: np.ndarray | None = None  # (F, S, 3) angular accelerations, rad/s²
+    plate_segment: np.ndarray | None = None  # (P,) the segment each plate's load acts on
+    joint_force: np.ndarray | None = None  # (F, J, 3) on the distal segment, N (model.joints)
+    joint_moment: np.ndarray | None = None  # (F, J, 3) about the joint centre, N m
 
 
 
@@ -169,9 +181,104 @@ def _assemble(body: Body, motion, t, R0, omega_b, rc, vc, phase, ac=None):
                    free=np.zeros((n, 0)))
 
 
+#: half-width of the stencil that differentiates the exact velocities, s
+STENCIL_STEP = 1e-4
+
+
+def derivative_stencil(t: np.ndarray, knots, step: float = STENCIL_STEP
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Sample times (T, 5) and weights (T, 5) of a fourth-order first derivative at each ``t``,
+    d f/dt ≈ Σ wₖ f(tₖ), that reaches across no knot: central (±2 ``step``) where none is within
+    4 ``step``; forward from a knot at or just before t (t belongs to the piece that starts
+    there); backward where a knot or the end of ``t`` is just ahead."""
+    t = np.asarray(t, dtype=float)
+    knots = np.asarray(sorted(knots), dtype=float)
+    reach = 4.0 * step
+    central = (np.array([-2, -1, 0, 1, 2.0]), np.array([1, -8, 0, 8, -1.0]) / 12.0)
+    forward = (np.arange(5.0), np.array([-25, 48, -36, 16, -3.0]) / 12.0)
+    backward = (-forward[0], -forward[1])
+    times = np.empty((len(t), 5))
+    weights = np.empty((len(t), 5))
+    for i, ti in enumerate(t):
+        ahead = bool(np.any((knots > ti) & (knots <= ti + reach))) or ti + reach > t[-1]
+        behind = bool(np.any((knots > ti - reach) & (knots <= ti))) or ti - reach < t[0]
+        off, wk = backward if ahead else forward if behind else central
+        times[i] = ti + step * off
+        weights[i] = wk / step
+    return times, weights
+
+
+def exact_accelerations(state_at, t: np.ndarray, knots) -> tuple[np.ndarray, np.ndarray]:
+    """a = dv/dt and α = dω/dt (T, S, 3) of the exact velocities ``state_at(times)`` -> (v, w),
+    each (N, S, 3), by :func:`derivative_stencil`."""
+    times, weights = derivative_stencil(t, knots)
+    v, w = state_at(times.ravel())
+    shape = times.shape + v.shape[1:]
+    a = np.einsum("tk,tksa->tsa", weights, v.reshape(shape))
+    al = np.einsum("tk,tksa->tsa", weights, w.reshape(shape))
+    return a, al
+
+
+def true_joint_loads(model, R, r, w, acc, alpha, grf, cop, free, plate_segment,
+                     g: np.ndarray = G) -> tuple[np.ndarray, np.ndarray]:
+    """The true joint loads (F, J, 3), ``model.joints`` order: the force and moment about the
+    joint centre c that the proximal segment exerts on the distal one, from what the whole distal
+    subtree D needs (lab frame, N and N m),
+
+        F = Σ_D mᵢ (aᵢ − g) − Σ_D Fₖ,
+        M = Σ_D [Iᵢ αᵢ + ωᵢ × Iᵢ ωᵢ + (rᵢ − c) × mᵢ (aᵢ − g)] − Σ_D [(pₖ − c) × Fₖ + τₖ e_z],
+
+    with Iᵢ = Rᵢ Jᵢ Rᵢᵀ, and plate k's force Fₖ, centre of pressure pₖ and free moment τₖ acting
+    on segment ``plate_segment[k]``."""
+    idx = {n: i for i, n in enumerate(model.names)}
+    m = model.masses[None, :, None]
+    inertia = np.einsum("fsab,sbc,fsdc->fsad", R, model.inertias, R)
+    iw = np.einsum("fsab,fsb->fsa", inertia, w)
+    spin = np.einsum("fsab,fsb->fsa", inertia, alpha) + np.cross(w, iw)
+    inertial = m * (acc - g)
+    n_f, n_s = r.shape[:2]
+    fe = np.zeros((n_f, n_s, 3))
+    me = np.zeros((n_f, n_s, 3))  # about the lab origin
+    for k, s in enumerate(np.asarray(plate_segment, dtype=int)):
+        fe[:, s] += grf[:, k]
+        me[:, s] += np.cross(np.nan_to_num(cop[:, k]), grf[:, k])
+        me[:, s, 2] += free[:, k]
+    children: dict[str, list[str]] = {}
+    for jt in model.joints:
+        children.setdefault(jt.parent, []).append(jt.child)
+
+    def subtree(name):
+        out = [idx[name]]
+        for c in children.get(name, []):
+            out += subtree(c)
+        return out
+
+    force = np.zeros((n_f, len(model.joints), 3))
+    moment = np.zeros_like(force)
+    for j, jt in enumerate(model.joints):
+        d = subtree(jt.child)
+        ci = idx[jt.child]
+        c = r[:, ci] + np.einsum("fab,b->fa", R[:, ci], jt.in_child)
+        force[:, j] = inertial[:, d].sum(axis=1) - fe[:, d].sum(axis=1)
+        moment[:, j] = ((spin[:, d] + np.cross(r[:, d] - c[:, None], inertial[:, d])).sum(axis=1)
+                        - (me[:, d] - np.cross(c[:, None], fe[:, d])).sum(axis=1))
+    return force, moment
+
+
+def _add_loads(truth: Truth14, body: Body, state_at, knots, plate_segment) -> Truth14:
+    """Fill ``truth``'s exact accelerations and true joint loads."""
+    truth.acc, truth.alpha = exact_accelerations(state_at, truth.time, knots)
+    truth.plate_segment = np.asarray(plate_segment, dtype=int)
+    truth.joint_force, truth.joint_moment = true_joint_loads(
+        body.model, quat_to_matrix(truth.q), truth.r, truth.w, truth.acc, truth.alpha,
+        truth.grf, truth.cop, truth.free, truth.plate_segment)
+    return truth
+
+
 def integrate_flight(body: Body, motion: JointMotion, t: np.ndarray, q0: np.ndarray,
-                     H0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Root quaternions (T, 4) and body-frame rates (T, 3) with H = H0 constant over ``t``."""
+                     H0: np.ndarray, dense: bool = False):
+    """Root quaternions (T, 4) and body-frame rates (T, 3) with H = H0 constant over ``t``
+    (and, with ``dense``, the solver's continuous solution)."""
 
     def rates(tt, q):
         itot, hrel, *_ = _shape_terms(body, motion, np.array([tt]))
@@ -183,12 +290,19 @@ def integrate_flight(body: Body, motion: JointMotion, t: np.ndarray, q0: np.ndar
         om = rates(tt, q)
         return 0.5 * quat_mul(q, np.concatenate([om, [0.0]]))
 
-    sol = solve_ivp(rhs, (t[0], t[-1]), q0, method="DOP853", t_eval=t, rtol=1e-12, atol=1e-13)
+    sol = solve_ivp(rhs, (t[0], t[-1]), q0, method="DOP853", t_eval=t, rtol=1e-12, atol=1e-13,
+                    dense_output=dense)
     qs = sol.y.T / np.linalg.norm(sol.y.T, axis=1, keepdims=True)
-    itot, hrel, *_ = _shape_terms(body, motion, t)  # the same rates, batched over the samples
-    rhs_b = np.einsum("tba,b->ta", quat_to_matrix(qs), H0) - hrel
-    om = np.linalg.solve(itot, rhs_b[..., None])[..., 0]
-    return qs, om
+    om = _root_rates(body, motion, t, qs, H0)
+    return (qs, om, sol.sol) if dense else (qs, om)
+
+
+def _root_rates(body: Body, motion, t, qs, H) -> np.ndarray:
+    """The root's body-frame rate Ω_b = Ĩ⁻¹ (R0ᵀ H − h_rel) (T, 3), batched over ``t``."""
+    itot, hrel, *_ = _shape_terms(body, motion, t)
+    H = np.broadcast_to(H, hrel.shape)
+    rhs_b = np.einsum("tba,tb->ta", quat_to_matrix(qs), H) - hrel
+    return np.linalg.solve(itot, rhs_b[..., None])[..., 0]
 
 
 def flight(body: Body, duration: float = 0.8, rate: float = 200.0, seed: int = 0,
@@ -202,12 +316,24 @@ def flight(body: Body, duration: float = 0.8, rate: float = 200.0, seed: int = 0
     itot, hrel, *_ = _shape_terms(body, motion, t[:1])
     H0 = R0_init @ (itot[0] @ np.asarray(spin, dtype=float) + hrel[0])
     q0 = matrix_to_quat(R0_init)
-    qs, om = integrate_flight(body, motion, t, q0, H0)
+    qs, om, sol = integrate_flight(body, motion, t, q0, H0, dense=True)
     g = G if gravity is None else np.array([0.0, 0.0, -float(gravity)])
-    rc = np.asarray(com0) + np.outer(t, vel0) + 0.5 * np.outer(t**2, g)
-    vc = np.asarray(vel0) + np.outer(t, g)
-    return _assemble(body, motion, t, quat_to_matrix(qs), om, rc, vc, np.ones(len(t)),
-                     ac=np.broadcast_to(g, rc.shape).copy())
+
+    def cm(tt):
+        return (np.asarray(com0) + np.outer(tt, vel0) + 0.5 * np.outer(tt**2, g),
+                np.asarray(vel0) + np.outer(tt, g))
+
+    def state_at(tt):
+        q = sol(tt).T
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
+        st = _assemble(body, motion, tt, quat_to_matrix(q), _root_rates(body, motion, tt, q, H0),
+                       *cm(tt), np.ones(len(tt)))
+        return st.v, st.w
+
+    rc, vc = cm(t)
+    truth = _assemble(body, motion, t, quat_to_matrix(qs), om, rc, vc, np.ones(len(t)),
+                      ac=np.broadcast_to(g, rc.shape).copy())
+    return _add_loads(truth, body, state_at, [t[0], t[-1]], [])
 
 
 def _tuck_motion(body: Body, seed: int, duration: float, tuck: float) -> JointMotion:
@@ -440,7 +566,7 @@ def jump(body: Body, plan: JumpPlan | None = None, seed: int = 0):
     y0 = np.concatenate([[0.0, 0.0, 0.0, 1.0], np.zeros(3)])
     # integrate piecewise so the solver never steps across a phase boundary
     knots = [0.0, plan.stance, plan.bottom, t_to, t_land, t_rest, t[-1]]
-    qs, hs = [], []
+    qs, hs, sols = [], [], []
     y = y0
     ts_all = []
     for a, b in zip(knots[:-1], knots[1:], strict=True):
@@ -451,17 +577,32 @@ def jump(body: Body, plan: JumpPlan | None = None, seed: int = 0):
         qs.append(sol.y[:4].T)
         hs.append(sol.y[4:].T)
         ts_all.append(te)
+        sols.append(sol.sol)
         y = sol.sol(b)
     qs = np.concatenate(qs)
     qs /= np.linalg.norm(qs, axis=1, keepdims=True)
     hs = np.concatenate(hs)
-    itot, hrel, *_ = _shape_terms(body, motion, t)
     R0 = quat_to_matrix(qs)
-    om = np.linalg.solve(itot, (np.einsum("tba,tb->ta", R0, hs) - hrel)[..., None])[..., 0]
-    rc = np.stack([xf(t), np.zeros_like(t), zf(t)], axis=-1)
-    vc = np.stack([xf(t, 1), np.zeros_like(t), zf(t, 1)], axis=-1)
-    ac = np.stack([xf(t, 2), np.zeros_like(t), zf(t, 2)], axis=-1)
-    truth = _assemble(body, motion, t, R0, om, rc, vc, (~in_contact(t)).astype(float), ac)
+    om = _root_rates(body, motion, t, qs, hs)
+
+    def cm(tt, deriv):
+        return np.stack([xf(tt, deriv), np.zeros_like(tt), zf(tt, deriv)], axis=-1)
+
+    def state_at(tt):
+        piece = np.clip(np.searchsorted(knots, tt, side="right") - 1, 0, len(sols) - 1)
+        y = np.empty((len(tt), 7))
+        for k, sol in enumerate(sols):
+            sel = piece == k
+            if sel.any():
+                y[sel] = sol(tt[sel]).T
+        q = y[:, :4] / np.linalg.norm(y[:, :4], axis=1, keepdims=True)
+        st = _assemble(body, motion, tt, quat_to_matrix(q),
+                       _root_rates(body, motion, tt, q, y[:, 4:]), cm(tt, 0), cm(tt, 1),
+                       np.zeros(len(tt)))
+        return st.v, st.w
+
+    truth = _assemble(body, motion, t, R0, om, cm(t, 0), cm(t, 1),
+                      (~in_contact(t)).astype(float), cm(t, 2))
     # plate data at the analog rate
     ta = np.arange((n) * plan.analog_ratio) / (plan.rate * plan.analog_ratio)
     fa = grf_total(ta)
@@ -477,4 +618,8 @@ def jump(body: Body, plan: JumpPlan | None = None, seed: int = 0):
                                 axis=-1) for p in plates], axis=1)
     truth.cop = np.where(in_contact(t)[:, None, None], cop_pt, np.nan)
     truth.free = np.zeros((n, 2))
-    return truth, out_plates
+    # where the joint, CM and COP profiles change piece: their accelerations may jump there
+    edges = knots + [plan.stance * 0.5, t_to + 0.03, t_land - 0.03, t_end, plan.bottom - 0.1]
+    segs = body.model.names
+    feet = [segs.index("foot_l" if p["foot_y"] > 0 else "foot_r") for p in plates]
+    return _add_loads(truth, body, state_at, edges, feet), out_plates
