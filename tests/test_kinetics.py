@@ -322,6 +322,55 @@ def test_noise_free_jump_moments_against_the_truth(noise_free_jump):
     assert np.delete(err, hands, axis=1).max() < 0.03
 
 
+@pytest.fixture(scope="module")
+def noise_free_squat(tmp_path_factory):
+    """`mocap-fit simulate squat` (both feet flat on their plates, arms moving) with its markers
+    where the truth has them, fitted with its true model, and its truth."""
+    from mocap_fit.io import load_trial
+    from mocap_fit.model.body import BodyModel
+    from mocap_fit.pipeline import fit_trial
+    from mocap_fit.simulate import simulate
+    from mocap_fit.simulate.body14 import markers_from_poses
+    from mocap_fit.simulate.physics import Truth14
+
+    out = tmp_path_factory.mktemp("squat") / "squat.c3d"
+    simulate("squat", out, seed=3)
+    truth = Truth14.load(out.with_name("squat_truth.npz"))
+    model = BodyModel.from_json(out.with_name("squat_model.json"))
+    trial = load_trial(out)
+    labels, x = markers_from_poses(model, quat_to_matrix(truth.q), truth.r)
+    trial.markers = x[:, [labels.index(lab) for lab in trial.labels]]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return fit_trial(trial, model=model), truth
+
+
+def test_noise_free_squat_loads_against_the_truth(noise_free_squat):
+    """A stance the simulator makes exactly (feet flat and still, each COP under its foot, a
+    20 cm squat with the arms moving): the whole pipeline on its noise-free markers with the
+    true model gives the hips' and knees' true moments (peaks 47 and 69 N m) to 6e-5 of their
+    peaks at worst, the ankles' (22-24 N m) to 3e-4, the arms' and neck's (0.2-10 N m) to 2e-3,
+    the joint forces to 3e-5 of their peak; its residual force is 1e-7 N and its residual
+    moment 5e-3 N m (measured). What is left is the 0.1 s differentiator's and the matched GRF
+    filter's error on a motion of 0.3-1.5 Hz (with `grf_filter="none"` the legs' is 1.5-9e-5)."""
+    res, truth = noise_free_squat
+    rms, worst, peak = _moment_errors(res, truth)
+    names = [jt.name for jt in res.model.joints]
+    kind = np.array([n.split("_")[0] for n in names])
+    prox = np.isin(kind, ["hip", "knee"])
+    assert (worst[prox] / peak[prox]).max() < 1e-4
+    assert (worst[kind == "ankle"] / peak[kind == "ankle"]).max() < 5e-4
+    assert (worst / peak).max() < 3e-3
+    kin = res.kinetics()
+    order = [kin.joint_names.index(n) for n in names]
+    ef = np.linalg.norm(kin.force[:, order] - truth.joint_force, axis=-1).max()
+    assert ef < 1e-4 * np.linalg.norm(truth.joint_force, axis=-1).max()
+    after = res.summary()["residuals"]["after"]["overall"]
+    assert after["frames"] == res.trial.n_frames
+    assert after["peak_force_n"] < 1e-6
+    assert after["peak_moment_n_m"] < 0.02
+
+
 @pytest.mark.xfail(strict=True, reason="the 0.1 s Savitzky-Golay differentiator spreads the "
                    "jump's abrupt joint accelerations: its moments are within 0.7-1.1 % RMS and "
                    "7.4-9.9 % at worst of the legs' true peaks, not the issue's 1e-6")

@@ -81,3 +81,59 @@ def test_simulate_cli(tmp_path):
     assert (tmp_path / "p_model.json").exists()
     res = CliRunner().invoke(main, ["simulate", "planar3", "--out", str(out)])
     assert res.exit_code == 2 and "already exists" in res.output
+
+
+def test_simulated_squat_is_a_stance(tmp_path):
+    """`mocap-fit simulate squat`: both feet stay where they stand (to rounding) through a 20 cm
+    squat, each plate's centre of pressure stays under its foot (between the heel and toe
+    markers, within 5 cm of the foot's line), the plates in the file carry the truth's loads,
+    and the truth's rates agree with central differences of its samples (to their O(h²)
+    error): v, a, ω and α, and the plates' force and moment about the CM with M dv_c/dt + M g
+    and dH/dt."""
+    from mocap_fit.geometry.quaternion import quat_to_matrix
+    from mocap_fit.model.body import BodyModel
+    from mocap_fit.simulate.body14 import markers_from_poses
+
+    out = tmp_path / "squat.c3d"
+    res = CliRunner().invoke(main, ["simulate", "squat", "--out", str(out), "--seed", "3"])
+    assert res.exit_code == 0, res.output
+    truth = Truth14.load(tmp_path / "squat_truth.npz")
+    model = BodyModel.from_json(tmp_path / "squat_model.json")
+    R = quat_to_matrix(truth.q)
+    for k, foot in enumerate(("foot_l", "foot_r")):
+        i = model.names.index(foot)
+        assert np.abs(truth.r[:, i] - truth.r[0, i]).max() < 1e-12
+        assert np.abs(R[:, i] - R[0, i]).max() < 1e-12
+        assert list(truth.plate_segment)[k] == i
+    assert truth.com[:, 2].max() - truth.com[:, 2].min() > 0.15
+    labels, x = markers_from_poses(model, R, truth.r)
+    for k, side in enumerate("LR"):
+        heel, toe = x[0, labels.index(f"{side}HEE")], x[0, labels.index(f"{side}TOE")]
+        cop = truth.cop[:, k]
+        assert (cop[:, 0] > heel[0]).all() and (cop[:, 0] < toe[0]).all()
+        assert np.abs(cop[:, 1] - 0.5 * (heel[1] + toe[1])).max() < 0.05
+    trial = load_trial(out)
+    ratio = int(round(trial.force_plates[0].analog_rate / trial.rate))
+    for k, p in enumerate(trial.force_plates):
+        f = p.force[::ratio][: trial.n_frames]
+        assert np.abs(f - truth.grf[:, k]).max() < 1e-5 * np.abs(truth.grf).max()
+        assert np.abs(p.cop[::ratio][: trial.n_frames] - truth.cop[:, k]).max() < 1e-4
+    # the rates (stencils on the exact poses) against central differences of the samples, to
+    # the differences' own O(h²) error; the plates' moment about the CM is dH/dt
+    t = truth.time
+
+    def close(rate, sampled):
+        d = np.gradient(sampled, t, axis=0)[2:-2]
+        assert np.abs(d - rate[2:-2]).max() < 1e-3 * np.abs(rate).max()
+
+    close(truth.v, truth.r)
+    close(truth.acc, truth.v)
+    close(truth.alpha, truth.w)
+    wx = np.gradient(R, t, axis=0) @ np.swapaxes(R, -1, -2)  # [ω]× = Ṙ Rᵀ
+    w_fd = 0.5 * np.stack([wx[..., 2, 1] - wx[..., 1, 2], wx[..., 0, 2] - wx[..., 2, 0],
+                           wx[..., 1, 0] - wx[..., 0, 1]], axis=-1)
+    assert np.abs(w_fd - truth.w)[2:-2].max() < 1e-3 * np.abs(truth.w).max()
+    ext = np.cross(truth.cop - truth.com[:, None], truth.grf).sum(axis=1)
+    ext[:, 2] += truth.free.sum(axis=1)
+    close(ext, truth.H)
+    close(truth.grf.sum(axis=1) / model.masses.sum() + G, truth.com_vel)

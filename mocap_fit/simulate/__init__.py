@@ -9,6 +9,9 @@ Kinds
 - ``jump``: the 14-segment body on two force plates: quiet stance, countermovement, take-off, a
   tucked flight of 0.53 s, landing (:func:`mocap_fit.simulate.physics.jump`); the plates carry
   exactly the GRF, COP and free moment the motion requires, written as type-2 analog channels.
+- ``squat``: the 14-segment body in a slow squat (3 s at 200 Hz) with both feet flat on two force
+  plates, the arms and head moving (:func:`mocap_fit.simulate.physics.squat`): a stance whose
+  feet never move and whose centres of pressure stay under them, with the true joint loads.
 - ``static``: the 14-segment body standing still for 1 s (a static calibration trial).
 
 Measurement model of the 14-segment kinds (seeded): marker noise 1.5 mm per coordinate (normal),
@@ -30,7 +33,7 @@ import numpy as np
 from mocap_fit.errors import InputError
 from mocap_fit.trial import Trial
 
-KINDS = ("planar3", "flight", "jump", "static")
+KINDS = ("planar3", "flight", "jump", "squat", "static")
 RIGID = {"LFHD", "RFHD", "LBHD", "RBHD"}
 
 
@@ -128,6 +131,8 @@ def simulate(kind: str, out: str | Path, seed: int = 0, force: bool = False) -> 
         else:
             if kind == "flight":
                 truth = physics.flight(body, seed=seed)
+            elif kind == "squat":
+                truth, plates = physics.squat(body, seed=seed)
             else:
                 truth, plates = physics.jump(body, seed=seed)
             from mocap_fit.geometry.quaternion import quat_to_matrix
@@ -138,7 +143,7 @@ def simulate(kind: str, out: str | Path, seed: int = 0, force: bool = False) -> 
         trial = Trial(labels=labels, rate=rate, markers=xm, units_stored="mm",
                       subject={"Bodymass": model.mass, "Height": model.height, **body.subject})
         if plates:
-            ratio = physics.JumpPlan().analog_ratio
+            ratio = (physics.SquatPlan() if kind == "squat" else physics.JumpPlan()).analog_ratio
             analog, alabels, aunits, specs = _plates_to_analog(plates, trial.n_frames, ratio)
             trial.analog, trial.analog_labels, trial.analog_units = analog, alabels, aunits
             trial.analog_rate = rate * ratio

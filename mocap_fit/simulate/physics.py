@@ -208,10 +208,11 @@ def derivative_stencil(t: np.ndarray, knots, step: float = STENCIL_STEP
     return times, weights
 
 
-def exact_accelerations(state_at, t: np.ndarray, knots) -> tuple[np.ndarray, np.ndarray]:
+def exact_accelerations(state_at, t: np.ndarray, knots, step: float = STENCIL_STEP
+                        ) -> tuple[np.ndarray, np.ndarray]:
     """a = dv/dt and α = dω/dt (T, S, 3) of the exact velocities ``state_at(times)`` -> (v, w),
     each (N, S, 3), by :func:`derivative_stencil`."""
-    times, weights = derivative_stencil(t, knots)
+    times, weights = derivative_stencil(t, knots, step)
     v, w = state_at(times.ravel())
     shape = times.shape + v.shape[1:]
     a = np.einsum("tk,tksa->tsa", weights, v.reshape(shape))
@@ -623,3 +624,182 @@ def jump(body: Body, plan: JumpPlan | None = None, seed: int = 0):
     segs = body.model.names
     feet = [segs.index("foot_l" if p["foot_y"] > 0 else "foot_r") for p in plates]
     return _add_loads(truth, body, state_at, edges, feet), out_plates
+
+
+# ---------------------------------------------------------------------------------------------
+# The squat: both feet planted on their plates throughout, the whole motion from the joints
+
+
+@dataclass
+class SquatPlan:
+    rate: float = 200.0
+    analog_ratio: int = 5
+    duration: float = 3.0
+    depth: float = 1.0  # scale of the legs' flexion at the bottom
+    arms: float = 1.0  # scale of the arms' and the neck's movement
+    plate_half: float = 0.3
+
+
+#: the legs' flexion at the squat's bottom (rad, about the lab's lateral axis, joint rotation of
+#: the child in the parent's frame): hips flexed, knees flexed, ankles dorsiflexed
+SQUAT_LEGS = {"hip": -1.45, "knee": 1.45, "ankle": -0.5}
+
+
+def _squat_profile(t: np.ndarray, duration: float) -> np.ndarray:
+    """sin⁴(π t / duration): 0 with its first three derivatives at 0 and at ``duration``, 1 at
+    the middle; analytic everywhere (the stencils may reach past the ends)."""
+    return np.sin(np.pi * t / duration) ** 4
+
+
+def squat_rotvecs(body: Body, plan: SquatPlan, seed: int, t: np.ndarray) -> np.ndarray:
+    """Joint rotation vectors (T, J, 3) of the squat, in each joint's parent frame
+    (:func:`mocap_fit.simulate.body14.forward_kinematics`): the legs flex about the lab's
+    lateral axis, the same on both sides (so that both feet stay where they stand), the arms and
+    the neck move on their own (seeded sinusoids, left and right different)."""
+    model = body.model
+    idx = {n: i for i, n in enumerate(model.names)}
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    s = _squat_profile(t, plan.duration)
+    env = s  # the upper body's movement fades in and out with the squat
+    rng = np.random.default_rng(seed)
+    out = np.zeros((len(t), len(model.joints), 3))
+    lateral = np.array([0.0, 1.0, 0.0])
+    for j, jt in enumerate(model.joints):
+        kind = jt.name.split("_")[0]
+        if kind in SQUAT_LEGS:
+            # the lab's lateral axis in the parent's body frame (mirror frames: the same axis)
+            axis = body.rest_R[idx[jt.parent]].T @ lateral
+            out[:, j] = (plan.depth * SQUAT_LEGS[kind] * s)[:, None] * axis
+        else:
+            amp = np.array({"shoulder": (0.3, 0.6, 0.2), "elbow": (0.0, 0.6, 0.1),
+                            "wrist": (0.1, 0.2, 0.0), "neck": (0.1, 0.15, 0.1)}[kind])
+            f = rng.uniform(0.5, 1.2, size=3)
+            ph = rng.uniform(0, 2 * np.pi, size=3)
+            out[:, j] = plan.arms * amp * env[:, None] * np.sin(2 * np.pi * f * t[:, None] + ph)
+    return out
+
+
+def squat_poses(body: Body, plan: SquatPlan, seed: int, t: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Segment poses R (T, S, 3, 3), r (T, S, 3) of the squat at times ``t``: the left leg's
+    chain from its foot, which stays at its standing pose, gives the root's pose; forward
+    kinematics from the root gives the rest (the right foot stays too, by symmetry)."""
+    from mocap_fit.simulate.body14 import forward_kinematics
+
+    model = body.model
+    idx = {n: i for i, n in enumerate(model.names)}
+    joints = {jt.name: j for j, jt in enumerate(model.joints)}
+    v = squat_rotvecs(body, plan, seed, t)
+    D = rotvec_to_matrix(v)
+    n_t = len(np.atleast_1d(t))
+    seg = "foot_l"
+    R = np.broadcast_to(body.rest_R[idx[seg]], (n_t, 3, 3))
+    r = np.broadcast_to(body.rest_r[idx[seg]], (n_t, 3))
+    while seg != model.root:
+        jt = next(j for j in model.joints if j.child == seg)
+        p, c = idx[jt.parent], idx[seg]
+        rel = body.rest_R[p].T @ body.rest_R[c]
+        Rp = R @ rel.T @ np.swapaxes(D[:, joints[jt.name]], -1, -2)
+        r = (r + np.einsum("tab,b->ta", R, jt.in_child)
+             - np.einsum("tab,b->ta", Rp, jt.in_parent))
+        R, seg = Rp, jt.parent
+    return forward_kinematics(body, R, r, {jt.name: D[:, j] for j, jt in
+                                           enumerate(model.joints)})
+
+
+def _pose_rates(poses, t: np.ndarray, step: float = STENCIL_STEP):
+    """(v, ω) (T, S, 3) of ``poses(times) -> (R, r)`` by the central fourth-order stencil:
+    v = dr/dt, [ω]× = (dR/dt) Rᵀ."""
+    off = np.array([-2, -1, 1, 2.0])
+    wk = np.array([1, -8, 8, -1.0]) / (12.0 * step)
+    times = (np.asarray(t, dtype=float)[:, None] + step * off).ravel()
+    R, r = poses(times)
+    R0, _ = poses(np.asarray(t, dtype=float))
+    n_t = len(t)
+    R = R.reshape((n_t, 4) + R.shape[1:])
+    r = r.reshape((n_t, 4) + r.shape[1:])
+    v = np.einsum("k,tksa->tsa", wk, r)
+    rdot = np.einsum("k,tksab->tsab", wk, R)
+    wx = rdot @ np.swapaxes(R0, -1, -2)
+    w = 0.5 * np.stack([wx[..., 2, 1] - wx[..., 1, 2], wx[..., 0, 2] - wx[..., 2, 0],
+                        wx[..., 1, 0] - wx[..., 0, 1]], axis=-1)
+    return v, w
+
+
+def squat(body: Body, plan: SquatPlan | None = None, seed: int = 0):
+    """A slow squat with both feet flat on two force plates (left, right), arms and head moving:
+    the whole motion follows from the joints, the feet never move, and the plates carry exactly
+    what it requires: each half the total force M (a_c − g), with centres of pressure (each under
+    its foot, the same offset from the midline) and free moments such that
+    dH/dt = Σ (COP_k − r_c) × F_k + T_k e_z. Velocities are the fourth-order stencil's on the
+    exact poses (±0.1 ms), accelerations the same stencil on those (±0.5 ms).
+
+    Returns (truth, plates) as :func:`jump` does."""
+    plan = plan or SquatPlan()
+    model = body.model
+    m = model.masses
+    mass = m.sum()
+    names = model.names
+    feet = [names.index("foot_l"), names.index("foot_r")]
+    foot_y = float(abs(body.rest_r[feet[0], 1]))
+
+    def poses(tt):
+        return squat_poses(body, plan, seed, tt)
+
+    def rates(tt):
+        return _pose_rates(poses, tt)
+
+    def wrench(tt):
+        """Poses, rates, accelerations, and the total force, COP offset and free moment."""
+        R, r = poses(tt)
+        v, w = rates(tt)
+        a, al = exact_accelerations(rates, tt, [tt[0], tt[-1]], step=5e-4)
+        rc = np.einsum("s,tsa->ta", m, r) / mass
+        ac = np.einsum("s,tsa->ta", m, a) / mass
+        f = mass * (ac - G)
+        inertia = np.einsum("tsab,sbc,tsdc->tsad", R, model.inertias, R)
+        spin = (np.einsum("tsab,tsb->tsa", inertia, al)
+                + np.cross(w, np.einsum("tsab,tsb->tsa", inertia, w)))
+        hdot = (spin + m[None, :, None] * np.cross(r - rc[:, None], a)).sum(axis=1)
+        # (p̄ − r_c) × F + T e_z = dH/dt with p̄ on the floor (z = 0)
+        py = rc[:, 1] + (hdot[:, 0] - rc[:, 2] * f[:, 1]) / f[:, 2]
+        px = rc[:, 0] - (hdot[:, 1] + rc[:, 2] * f[:, 0]) / f[:, 2]
+        dx, dy = px - rc[:, 0], py - rc[:, 1]
+        tz = hdot[:, 2] - dx * f[:, 1] + dy * f[:, 0]
+        return (R, r, v, w, a, al, rc, ac, f, np.stack([px, py, np.zeros_like(px)], axis=-1),
+                tz)
+
+    n = int(round(plan.duration * plan.rate)) + 1
+    t = np.arange(n) / plan.rate
+    R, r, v, w, a, al, rc, ac, f, pbar, tz = wrench(t)
+    side = np.array([[0.0, foot_y, 0.0], [0.0, -foot_y, 0.0]])
+    vc = np.einsum("s,tsa->ta", m, v) / mass
+    jw = np.einsum("tsab,sbc,tsdc->tsad", R, model.inertias, R)
+    H = (np.einsum("s,tsa->ta", m, np.cross(r - rc[:, None], v - vc[:, None]))
+         + np.einsum("tsab,tsb->ta", jw, w))
+    truth = Truth14(time=t, q=matrix_to_quat(R), r=r, w=w, v=v, com=rc, com_vel=vc, com_acc=ac,
+                    H=H, phase=np.zeros(n), grf=np.stack([0.5 * f] * 2, axis=1),
+                    cop=pbar[:, None] + side[None], free=np.stack([0.5 * tz] * 2, axis=1),
+                    acc=a, alpha=al, plate_segment=np.array(feet))
+    truth.joint_force, truth.joint_moment = true_joint_loads(
+        model, R, r, w, a, al, truth.grf, truth.cop, truth.free, truth.plate_segment)
+    # plate data at the analog rate, computed the same way at the analog samples
+    ta = np.arange(n * plan.analog_ratio) / (plan.rate * plan.analog_ratio)
+    fa, pa, ta_free = [], [], []
+    for chunk in np.array_split(ta, max(1, len(ta) // 500)):
+        *_, fc, pc, tc = wrench(chunk)
+        fa.append(fc)
+        pa.append(pc)
+        ta_free.append(tc)
+    fa, pa, ta_free = np.concatenate(fa), np.concatenate(pa), np.concatenate(ta_free)
+    h = plan.plate_half
+    x_mid = float(body.rest_r[feet[0], 0])
+    out_plates = []
+    for k, sgn in enumerate((1.0, -1.0)):
+        centre = np.array([x_mid, sgn * h, 0.0])
+        hx = h * 4.0 / 3.0
+        corners = np.array([centre + [hx, h, 0], centre + [-hx, h, 0], centre + [-hx, -h, 0],
+                            centre + [hx, -h, 0]])
+        out_plates.append({"corners": corners, "origin": np.zeros(3), "force": 0.5 * fa,
+                           "cop": pa + side[k], "free": 0.5 * ta_free})
+    return truth, out_plates
