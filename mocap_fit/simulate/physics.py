@@ -11,6 +11,11 @@ the physics where it must:
   path and the root a prescribed rotation; the force plates then carry exactly what the motion
   requires: total GRF F = M (a_c − g), split between the two feet's plates, and centres of
   pressure and free moments such that dH/dt = Σ (COP_k − r_c) × F_k + T_k e_z.
+- The squat (:func:`squat`): no integration at all. Both feet stay at their standing poses, the
+  legs flex the same on both sides about the lab's lateral axis, and the root's pose follows
+  from the left leg's chain up from its foot; the arms and head move freely. Velocities and
+  accelerations are stencils on the exact poses, and the plates carry what the motion requires,
+  each foot's centre of pressure under it.
 
 Quantities are exact up to the integration tolerance; velocities come from analytic rates (joint
 rotation vectors are sums of sinusoids), never from finite differences of sampled positions.
