@@ -1,4 +1,4 @@
-"""Print every figure of the README's real-trial, angle and functional tables (`make tables`).
+"""Print every figure of the README's and docs/validation.md's tables (`make tables`).
 
 Each table of the README names this script beside it; the tests' regression bounds quote the
 same figures. Reads the test corpus (``tests/data/c3d``).
@@ -343,6 +343,65 @@ def kinetics() -> None:
               f"{c['joint_angle_rms_change_deg']:.1f} RMS")
 
 
+def truth() -> None:
+    """docs/validation.md's "Kinetics against a simulated truth": the whole pipeline's joint
+    moments against the simulator's true ones, on the noise-free jump and squat with their true
+    models (the largest and RMS error per joint, % of its peak), and the measured squat with a
+    calibrated model (sagittal RMS, N m/kg)."""
+    import tempfile
+
+    from mocap_fit.geometry.quaternion import quat_to_matrix
+    from mocap_fit.io import load_trial
+    from mocap_fit.kinetics.dynamics import pig_moments
+    from mocap_fit.model.body import BodyModel
+    from mocap_fit.pipeline import fit_trial
+    from mocap_fit.simulate import simulate
+    from mocap_fit.simulate.body14 import markers_from_poses
+    from mocap_fit.simulate.physics import Truth14
+
+    samples = ROOT / "sample_trials"
+    with tempfile.TemporaryDirectory() as tmp:
+        squat = Path(tmp) / "squat.c3d"
+        simulate("squat", squat, seed=3)
+        cases = {"jump": (samples / "jump.c3d", samples / "jump_model.json",
+                          samples / "jump_truth.npz"),
+                 "squat": (squat, squat.with_name("squat_model.json"),
+                           squat.with_name("squat_truth.npz"))}
+        print("| trial | joint | peak N m | largest error % | RMS error % |")
+        for name, (c3d, model_path, truth_path) in cases.items():
+            model = BodyModel.from_json(model_path)
+            tru = Truth14.load(truth_path)
+            trial = load_trial(c3d)
+            labels, x = markers_from_poses(model, quat_to_matrix(tru.q), tru.r)
+            trial.markers = x[:, [labels.index(lab) for lab in trial.labels]]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = fit_trial(trial, model=model)
+            kin = res.kinetics()
+            for j, jt in enumerate(model.joints):
+                e = np.linalg.norm(kin.moment[:, kin.joint_names.index(jt.name)]
+                                   - tru.joint_moment[:, j], axis=-1)
+                peak = np.linalg.norm(tru.joint_moment[:, j], axis=-1).max()
+                print(f"| {name}, noise-free | {jt.name} | {peak:.1f} | "
+                      f"{100 * e.max() / peak:.2g} | {100 * np.sqrt(np.mean(e**2)) / peak:.2g} |")
+            o = res.summary()["residuals"]["after"]["overall"]
+            print(f"    residual after: {o['peak_force_n']:.2g} N, {o['peak_moment_n_m']:.2g} N m")
+        tru = Truth14.load(cases["squat"][2])
+        model = BodyModel.from_json(cases["squat"][1])
+        true_n = pig_moments(model, quat_to_matrix(tru.q), tru.joint_moment) / model.mass
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = fit_trial(squat, static=samples / "static.c3d", sex="male")
+        kin = res.kinetics()
+        cells = []
+        for j, jt in enumerate(model.joints):
+            if jt.name.split("_")[0] in ("hip", "knee", "ankle"):
+                d = kin.normalised[:, kin.joint_names.index(jt.name), 0] - true_n[:, j, 0]
+                cells.append(f"{jt.name} {np.sqrt(np.mean(d**2)):.4f} (peak "
+                             f"{np.abs(true_n[:, j, 0]).max():.2f})")
+        print("measured squat, static calibration, sagittal RMS N m/kg: " + "; ".join(cells))
+
+
 def snapshot() -> None:
     """Rewrite tests/data/calibration_snapshot.json (only for a change meant to move it)."""
     from snapshots import SNAPSHOT, write_snapshot
@@ -353,7 +412,7 @@ def snapshot() -> None:
 
 TABLES = {"real": real_trials, "angles": angles, "functional": functional,
           "proportions": proportions, "powers": powers, "gait": gait,
-          "kinetics": kinetics}
+          "kinetics": kinetics, "truth": truth}
 COMMANDS = {**TABLES, "snapshot": snapshot}
 
 if __name__ == "__main__":
