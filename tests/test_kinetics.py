@@ -357,34 +357,35 @@ def noise_free_squat(squat_c3d):
 def test_noise_free_squat_loads_against_the_truth(noise_free_squat):
     """A stance the simulator makes exactly (feet flat and still, each COP under its foot, a
     20 cm squat with the arms moving): the whole pipeline on its noise-free markers with the
-    true model gives the hips' and knees' true moments (peaks 47 and 69 N m) to 6e-5 of their
-    peaks at worst, the ankles' (22-24 N m) to 3e-4, the arms' and neck's (0.2-10 N m) to 2e-3,
-    the joint forces to 3e-5 of their peak; its residual force is 1e-7 N and its residual
-    moment 5e-3 N m (measured). What is left is the 0.1 s differentiator's and the matched GRF
-    filter's error on a motion of 0.3-1.5 Hz (with `grf_filter="none"` the legs' is 1.5-9e-5)."""
+    true model gives the hips' and knees' true moments (peaks 49 and 66 N m) to 1.8e-5 of their
+    peaks at worst, the ankles' (18-20 N m) to 1.1e-4, the arms' and neck's (0.2-7 N m) to
+    1.5e-3, the joint forces to 8e-6 of their peak; its residual force is 1e-7 N and its
+    residual moment 1.5e-3 N m (measured). What is left is the 0.1 s differentiator's and the
+    matched GRF filter's error on a motion of 0.3-1 Hz (with `grf_filter="none"` the legs' is
+    5e-6 to 4.5e-5)."""
     res, truth = noise_free_squat
     rms, worst, peak = _moment_errors(res, truth)
     names = [jt.name for jt in res.model.joints]
     kind = np.array([n.split("_")[0] for n in names])
     prox = np.isin(kind, ["hip", "knee"])
-    assert (worst[prox] / peak[prox]).max() < 1e-4
-    assert (worst[kind == "ankle"] / peak[kind == "ankle"]).max() < 5e-4
+    assert (worst[prox] / peak[prox]).max() < 5e-5
+    assert (worst[kind == "ankle"] / peak[kind == "ankle"]).max() < 3e-4
     assert (worst / peak).max() < 3e-3
     kin = res.kinetics()
     order = [kin.joint_names.index(n) for n in names]
     ef = np.linalg.norm(kin.force[:, order] - truth.joint_force, axis=-1).max()
-    assert ef < 1e-4 * np.linalg.norm(truth.joint_force, axis=-1).max()
+    assert ef < 3e-5 * np.linalg.norm(truth.joint_force, axis=-1).max()
     after = res.summary()["residuals"]["after"]["overall"]
     assert after["frames"] == res.trial.n_frames
     assert after["peak_force_n"] < 1e-6
-    assert after["peak_moment_n_m"] < 0.02
+    assert after["peak_moment_n_m"] < 0.005
 
 
 def test_measured_squat_moments_against_the_truth(squat_c3d):
     """The simulated squat as measured (1.5 mm marker noise, soft-tissue drift up to 3 mm,
     occlusion gaps), its model calibrated from the sample static as a lab would: the hips',
-    knees' and ankles' sagittal moments (Plug-in Gait's axes, N m/kg) are within 0.004-0.007
-    N m/kg RMS of the true ones (peaks 0.63, 0.91 and 0.28; measured), against the issue's
+    knees' and ankles' sagittal moments (Plug-in Gait's axes, N m/kg) are within 0.0045-0.0070
+    N m/kg RMS of the true ones (peaks 0.65, 0.87 and 0.24; measured), against the issue's
     0.15 N m/kg for Vicon's; the residual force stays 1e-7 N."""
     from mocap_fit.model.body import BodyModel
     from mocap_fit.pipeline import fit_trial

@@ -676,9 +676,9 @@ def squat_rotvecs(body: Body, plan: SquatPlan, seed: int, t: np.ndarray) -> np.n
             axis = body.rest_R[idx[jt.parent]].T @ lateral
             out[:, j] = (plan.depth * SQUAT_LEGS[kind] * s)[:, None] * axis
         else:
-            amp = np.array({"shoulder": (0.3, 0.6, 0.2), "elbow": (0.0, 0.6, 0.1),
+            amp = np.array({"shoulder": (0.3, 0.35, 0.2), "elbow": (0.0, 0.4, 0.1),
                             "wrist": (0.1, 0.2, 0.0), "neck": (0.1, 0.15, 0.1)}[kind])
-            f = rng.uniform(0.5, 1.2, size=3)
+            f = rng.uniform(0.4, 0.9, size=3)
             ph = rng.uniform(0, 2 * np.pi, size=3)
             out[:, j] = plan.arms * amp * env[:, None] * np.sin(2 * np.pi * f * t[:, None] + ph)
     return out
@@ -736,8 +736,10 @@ def squat(body: Body, plan: SquatPlan | None = None, seed: int = 0):
     the whole motion follows from the joints, the feet never move, and the plates carry exactly
     what it requires: each half the total force M (a_c − g), with centres of pressure (each under
     its foot, the same offset from the midline) and free moments such that
-    dH/dt = Σ (COP_k − r_c) × F_k + T_k e_z. Velocities are the fourth-order stencil's on the
-    exact poses (±0.1 ms), accelerations the same stencil on those (±0.5 ms).
+    dH/dt = Σ (COP_k − r_c) × F_k + T_k e_z (with seeds 0-11 the centres of pressure stay at
+    least 2.7 cm inside the heel and 7 cm inside the toe markers, the free moments under 2.1
+    N m). Velocities are the fourth-order stencil's on the exact poses (±0.1 ms),
+    accelerations the same stencil on those (±0.5 ms).
 
     Returns (truth, plates) as :func:`jump` does."""
     plan = plan or SquatPlan()
