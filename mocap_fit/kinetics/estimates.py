@@ -144,7 +144,9 @@ def reference_estimates(prob, trial, model, free_fit, after_q: np.ndarray, kin,
         if big.any():
             warns.append(f"the residual moment says the model's CM is off by "
                          f"({', '.join(f'{v * 100:.1f}' for v in x)}) cm in the {model.root}'s "
-                         f"frame (± {', '.join(f'{v * 100:.1f}' for v in se)} cm): the "
+                         f"frame (± {', '.join(f'{v * 100:.1f}' for v in se)} cm), or the "
+                         "plates' centres of pressure are off by as much the other way (a "
+                         "plate's origin: the residual moment cannot tell the two apart): the "
                          "plates' angular-momentum reference is not met on the plates")
     return out, warns
 
