@@ -350,6 +350,8 @@ def truth() -> None:
     calibrated model (sagittal RMS, N m/kg)."""
     import tempfile
 
+    from test_kinetics import _moment_errors
+
     from mocap_fit.geometry.quaternion import quat_to_matrix
     from mocap_fit.io import load_trial
     from mocap_fit.kinetics.dynamics import pig_moments
@@ -377,13 +379,10 @@ def truth() -> None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 res = fit_trial(trial, model=model)
-            kin = res.kinetics()
+            rms, worst, peak = _moment_errors(res, tru)  # over the frames with known loads
             for j, jt in enumerate(model.joints):
-                e = np.linalg.norm(kin.moment[:, kin.joint_names.index(jt.name)]
-                                   - tru.joint_moment[:, j], axis=-1)
-                peak = np.linalg.norm(tru.joint_moment[:, j], axis=-1).max()
-                print(f"| {name}, noise-free | {jt.name} | {peak:.1f} | "
-                      f"{100 * e.max() / peak:.2g} | {100 * np.sqrt(np.mean(e**2)) / peak:.2g} |")
+                print(f"| {name}, noise-free | {jt.name} | {peak[j]:.1f} | "
+                      f"{100 * worst[j] / peak[j]:.2g} | {100 * rms[j] / peak[j]:.2g} |")
             o = res.summary()["residuals"]["after"]["overall"]
             print(f"    residual after: {o['peak_force_n']:.2g} N, {o['peak_moment_n_m']:.2g} N m")
         tru = Truth14.load(cases["squat"][2])

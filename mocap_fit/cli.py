@@ -335,6 +335,8 @@ def format_summary(s: dict, out) -> str:
             ("RMS residual M", "rms_moment_n_m", "N m"))]
         if not ra["frames"]:
             lines.append("  residuals: no frame in which every contact is measured")
+    for note in (s.get("kinetics") or {}).get("notes", []):
+        lines.append(f"  kinetics: {note}")
     dc = s.get("dynamic_consistency") or {}
     if dc.get("omega_integration_max_deg") is not None and dc.get("dL_dt_max_n") is not None:
         lines.append(f"  dynamics: ω integrates to the orientations within "

@@ -293,31 +293,36 @@ def noise_free_jump():
 
 
 def _moment_errors(res, truth):
-    """Per joint (model.joints order): RMS and largest |M − M_true| over the trial, and the
-    peak |M_true|, N m."""
+    """Per joint (model.joints order): RMS and largest |M − M_true| over the frames whose joint
+    loads are known, and the peak |M_true| there, N m."""
     kin = res.kinetics()
     order = [kin.joint_names.index(jt.name) for jt in res.model.joints]
-    e = np.linalg.norm(kin.moment[:, order] - truth.joint_moment, axis=-1)
-    peak = np.linalg.norm(truth.joint_moment, axis=-1).max(axis=0)
+    ok = np.isfinite(kin.moment).all(axis=(1, 2))
+    assert ok.sum() > 0.5 * len(ok)
+    e = np.linalg.norm(kin.moment[ok][:, order] - truth.joint_moment[ok], axis=-1)
+    peak = np.linalg.norm(truth.joint_moment[ok], axis=-1).max(axis=0)
     return np.sqrt(np.mean(e**2, axis=0)), e.max(axis=0), peak
 
 
 def test_noise_free_jump_moments_against_the_truth(noise_free_jump):
     """The whole pipeline (fit, differentiator, matched GRF filter, Newton-Euler) on the
-    noise-free jump against the simulator's true joint moments. Measured: the legs' RMS error
-    0.7 % (ankles), 0.8 % (knees) and 1.1 % (hips) of their peaks (715, 435 and 145 N m), their
-    largest 7.4-9.9 %, at the countermovement's bottom (0.95 s) and the take-off (1.30 s), where
-    the true joint accelerations change abruptly and the 0.1 s differentiator spreads them; the
-    arms' and neck's RMS up to 4.9 % of peaks of 0.8-25 N m. With the state exact and only the
-    differentiator between it and the loads, the figures are the same: the fit itself adds
-    nothing (orientations within 0.03° of the truth except the one-marker hands' roll)."""
+    noise-free jump against the simulator's true joint moments, over the frames whose loads are
+    known (0-1.78 s: the take-off contact and the flight; in the landing the plates' loads stand
+    on no foot). Measured: the legs' RMS error 0.8 % (ankles), 1.0 % (knees) and 1.2 % (hips) of
+    their peaks (511-555, 336-349 and 115-118 N m), their largest 10-12 %, at the
+    countermovement's bottom (0.95 s) and the take-off (1.30 s), where the true joint
+    accelerations change abruptly and the 0.1 s differentiator spreads them; the arms' and
+    neck's RMS up to 7.2 % of peaks of 0.5-17 N m (the tuck's start, 1.33 s). With the state
+    exact and only the differentiator between it and the loads, the figures are the same: the
+    fit itself adds nothing (orientations within 0.03° of the truth except the one-marker
+    hands' roll)."""
     res, truth = noise_free_jump
     rms, worst, peak = _moment_errors(res, truth)
     names = [jt.name for jt in res.model.joints]
     legs = [j for j, n in enumerate(names) if n.split("_")[0] in ("hip", "knee", "ankle")]
-    assert (rms[legs] / peak[legs]).max() < 0.0125
-    assert (worst[legs] / peak[legs]).max() < 0.11
-    assert (rms / peak).max() < 0.06
+    assert (rms[legs] / peak[legs]).max() < 0.015
+    assert (worst[legs] / peak[legs]).max() < 0.14
+    assert (rms / peak).max() < 0.09
     err = np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(res.after.q * truth.q, -1)), 0, 1)))
     hands = [res.problem.names.index(h) for h in ("hand_l", "hand_r")]
     assert np.delete(err, hands, axis=1).max() < 0.03
@@ -407,8 +412,9 @@ def test_measured_squat_moments_against_the_truth(squat_c3d):
 
 
 @pytest.mark.xfail(strict=True, reason="the 0.1 s Savitzky-Golay differentiator spreads the "
-                   "jump's abrupt joint accelerations: its moments are within 0.7-1.1 % RMS and "
-                   "7.4-9.9 % at worst of the legs' true peaks, not the issue's 1e-6")
+                   "jump's abrupt joint accelerations: its moments are within 0.8-1.2 % RMS and "
+                   "10-12 % at worst of the legs' true peaks (the squat's, a slow stance: "
+                   "1.8e-5 to 1.1e-4), not the issue's 1e-6")
 def test_noise_free_jump_moments_to_1e_6_of_their_peak(noise_free_jump):
     rms, worst, peak = _moment_errors(*noise_free_jump)
     assert (worst / peak).max() < 1e-6
@@ -442,7 +448,10 @@ def test_walk_contacts_are_not_credible_and_stay_free():
 
 def test_plates_go_to_the_foot_standing_on_them(jump):
     """On the jump each plate carries one foot (left plate y > 0 -> foot_l) and no foot's load is
-    unknown; the GRF's total on the feet is the plates' total."""
+    unknown; the GRF's total on the feet is the plates' total. In the landing (1.83 s on) the
+    simulator's feet are 0.5-0.7 m off the plates and above them while the plates carry the
+    body: no foot stands on them, so every joint load is NaN there with a note per plate,
+    while the residual, which needs only the loads' sum, is still computed."""
     kin = jump.kinetics()
     ext = kin.external
     names = jump.problem.names
@@ -452,6 +461,20 @@ def test_plates_go_to_the_foot_standing_on_them(jump):
         assert feet == {names.index(side)}, (k, feet)
     assert ext.known.all()
     assert np.allclose(ext.seg_force.sum(axis=1), ext.force.sum(axis=1), atol=1e-9)
+    t = jump.trial.time
+    assert ext.placed[t < 1.78].all() and not ext.placed[t > 1.84].any()
+    assert np.isnan(kin.moment[~ext.placed]).all() and np.isfinite(kin.moment[ext.placed]).all()
+    assert np.isfinite(kin.after.force[~ext.placed]).all()
+    notes = [n for n in kin.notes if "with no foot over it" in n]
+    assert [n.split(" carries")[0] for n in notes] == ["force plate 1", "force plate 2"], notes
+
+
+def test_real_plates_are_all_stood_on(vicon_walks, sample_jump2):
+    """Every load of the shared walks' and Sample_Jump2's plates stands on a foot: none is
+    left unplaced (no false alarm of the rule above)."""
+    for res in (*vicon_walks.values(), sample_jump2):
+        kin = res.kinetics()
+        assert kin.external.placed.all(), kin.notes
 
 
 def test_kinetics_tables_summary_and_recompute(tmp_path, jump):
@@ -507,9 +530,12 @@ def test_rrd_has_the_kinetics(tmp_path, jump):
         if not chunk.is_static:
             rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     n = jump.trial.n_frames
-    for entity in ("/world/grf/plate1", "/world/grf/plate2", "/world/joint_moments",
-                   "/plots/moments/knee_l"):
+    for entity in ("/world/grf/plate1", "/world/grf/plate2", "/world/joint_moments"):
         assert rows.get(entity) == n, (entity, rows.get(entity))
+    kin = jump.kinetics()
+    known = int(np.isfinite(kin.moment[:, kin.joint_names.index("knee_l")]).all(axis=1).sum())
+    assert 0.5 * n < known < n  # the landing's loads stand on no foot (its plates' note)
+    assert rows.get("/plots/moments/knee_l") == known
     assert rows.get("/plots/residuals/force/after", 0) > 0.9 * n
 
 

@@ -295,6 +295,8 @@ def compute_kinetics(prob: Problem, trial, model, before: State | None, after: S
         unknown[:, j] = ~ext.known[:, d]
         for k in np.flatnonzero(prob.parent == d):
             unknown[:, j] |= unknown[:, k]
+    if ext.placed is not None:
+        unknown |= ~ext.placed[:, None]  # a load on a segment we cannot name: every joint
     force[unknown] = np.nan
     moment[unknown] = np.nan
     with np.errstate(invalid="ignore"):

@@ -31,6 +31,9 @@ def check_grf_filter(grf_filter: str) -> str:
 COP_OUTSIDE_M = 0.05
 #: a foot marker within this of a plate's outline counts as over it (attribution)
 OVER_MARGIN_M = 0.05
+#: a contact (a run of a plate's loaded frames) goes to no foot where in fewer than this share of
+#: its frames any foot stands over the plate (a hand, another person, a foot off its outline)
+MIN_OVER_SHARE = 0.5
 #: a filtered plate force under this (N) carries nothing (rounding of the filtered impulse)
 CARRY_N = 1e-3
 
@@ -53,6 +56,10 @@ class ExternalLoads:
         The external wrench on each segment (moment about the lab origin).
     known : (F, S) bool
         The segment's external load is known (False for a foot on an unmeasured support).
+    placed : (F,) bool
+        Every plate's load acts on a foot that stands on it (False in a contact in most of whose
+        frames no foot is over the plate: the load is measured, so the residual holds, but the
+        segment it acts on is not known, nor any joint load).
     notes : list of str
         Where and why loads are unknown.
     """
@@ -69,6 +76,7 @@ class ExternalLoads:
     threshold_n: float
     notes: list[str] = field(default_factory=list)
     analog: tuple | None = None  # plate_wrenches' (ratio, F, M) the frame values come from
+    placed: np.ndarray | None = None  # (F,) every load on a foot standing on its plate
 
 
 def _frame_wrench(trial: Trial, kind: np.ndarray, grf_filter: str, cuts: list[int],
@@ -183,6 +191,7 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
                               f"model has no foot segment (a segment named foot*) to apply it "
                               f"to (segments: {', '.join(names)})")
     foot = np.full((n_f, n_p), -1)
+    unplaced = np.zeros(n_f, dtype=bool)  # a loaded plate's contact no foot stands on
     for k in range(n_p):
         lk = np.flatnonzero(loaded[:, k])
         if lk.size == 0:
@@ -197,11 +206,21 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
         # among those (the distance term stays within (-1, 0], a share's steps are 1/K or more)
         score = over - d / (1.0 + d) / meas.shape[2]
         near = np.asarray(feet)[np.argmax(score, axis=1)]
-        # one foot for each contact (a run of loaded frames): the one most frames pick
+        # one foot for each contact (a run of loaded frames): the one most frames pick; none
+        # where in most of its frames no foot stands over the plate (a load we cannot place)
         for a, b in intervals(loaded[:, k]):
             sel = (lk >= a) & (lk < b)
             votes = np.bincount(near[sel], minlength=max(feet) + 1)
             near[sel] = int(np.argmax(votes))
+            if (over[sel].max(axis=1) > 0).mean() < MIN_OVER_SHARE:
+                unplaced[a:b] = True
+                gap = float(np.nanmin(np.where(np.isfinite(d[sel]), d[sel], np.nan)))
+                notes.append(
+                    f"force plate {plates[k].index} carries up to {f[a:b, k, 2].max():.0f} N "
+                    f"at {trial.time[a]:.2f}-{trial.time[b - 1]:.2f} s with no foot over it "
+                    f"(the nearest foot's CM {gap:.2f} m from its centre of pressure): a load "
+                    "that no segment we can name carries, so every joint load is NaN there "
+                    "(the residual, which needs only the loads' sum, is not)")
         # frames the filter spreads a load into, before or after the threshold: the foot of the
         # nearest loaded frame
         ck = np.flatnonzero(carries[:, k])
@@ -211,6 +230,7 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
         pick = np.where(np.abs(ck - left) <= np.abs(right - ck), left, right)
         foot[ck, k] = near[np.searchsorted(lk, pick)]
         foot[lk, k] = near
+        unplaced |= carries[:, k] & _dilate(unplaced, half)
     for k in range(n_p):
         for s in feet:
             mine = foot[:, k] == s
@@ -218,6 +238,7 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
             seg_moment[mine, s] += m[mine, k]
     ext = ExternalLoads(f, m, cop, loaded, foot, seg_force, seg_moment, known, grf_filter,
                         threshold_n, notes, analog)
+    ext.placed = ~unplaced
     _unmeasured_feet(trial, names, meas, feet, ext, kind, on)
     return ext
 
