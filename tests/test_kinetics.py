@@ -307,12 +307,13 @@ def _moment_errors(res, truth):
 def test_noise_free_jump_moments_against_the_truth(noise_free_jump):
     """The whole pipeline (fit, differentiator, matched GRF filter, Newton-Euler) on the
     noise-free jump against the simulator's true joint moments, over the frames whose loads are
-    known (0-1.78 s: the take-off contact and the flight; in the landing the plates' loads stand
-    on no foot). Measured: the legs' RMS error 0.8 % (ankles), 1.0 % (knees) and 1.2 % (hips) of
-    their peaks (511-555, 336-349 and 115-118 N m), their largest 10-12 %, at the
-    countermovement's bottom (0.95 s) and the take-off (1.30 s), where the true joint
-    accelerations change abruptly and the 0.1 s differentiator spreads them; the arms' and
-    neck's RMS up to 7.2 % of peaks of 0.5-17 N m (the tuck's start, 1.33 s). With the state
+    known (0-0.97 s and the flight's 1.35-1.78 s: in the push-off the plates' centres of
+    pressure are 0.39-0.43 m from every marker of the sliding feet, in the landing no foot is
+    over them; the differentiator's half window around both is unknown too).
+    Measured: the legs' RMS error 1.2 % of their peaks (98-118, 235-239 and 41 N m at ankle,
+    knee and hip), their largest 11-15 %, at the countermovement's start (0.5 s) and bottom
+    (0.95 s), where the true joint accelerations change abruptly and the 0.1 s differentiator
+    spreads them; the arms' and neck's RMS up to 5.5 % of peaks of 0.5-16 N m. With the state
     exact and only the differentiator between it and the loads, the figures are the same: the
     fit itself adds nothing (orientations within 0.03° of the truth except the one-marker
     hands' roll)."""
@@ -321,8 +322,8 @@ def test_noise_free_jump_moments_against_the_truth(noise_free_jump):
     names = [jt.name for jt in res.model.joints]
     legs = [j for j, n in enumerate(names) if n.split("_")[0] in ("hip", "knee", "ankle")]
     assert (rms[legs] / peak[legs]).max() < 0.015
-    assert (worst[legs] / peak[legs]).max() < 0.14
-    assert (rms / peak).max() < 0.09
+    assert (worst[legs] / peak[legs]).max() < 0.18
+    assert (rms / peak).max() < 0.07
     err = np.degrees(2 * np.arccos(np.clip(np.abs(np.sum(res.after.q * truth.q, -1)), 0, 1)))
     hands = [res.problem.names.index(h) for h in ("hand_l", "hand_r")]
     assert np.delete(err, hands, axis=1).max() < 0.03
@@ -369,6 +370,7 @@ def test_noise_free_squat_loads_against_the_truth(noise_free_squat):
     matched GRF filter's error on a motion of 0.3-1 Hz (with `grf_filter="none"` the legs' is
     5e-6 to 4.5e-5)."""
     res, truth = noise_free_squat
+    assert res.kinetics().external.placed.all()  # every frame's load stands on its foot
     rms, worst, peak = _moment_errors(res, truth)
     names = [jt.name for jt in res.model.joints]
     kind = np.array([n.split("_")[0] for n in names])
@@ -412,8 +414,8 @@ def test_measured_squat_moments_against_the_truth(squat_c3d):
 
 
 @pytest.mark.xfail(strict=True, reason="the 0.1 s Savitzky-Golay differentiator spreads the "
-                   "jump's abrupt joint accelerations: its moments are within 0.8-1.2 % RMS and "
-                   "10-12 % at worst of the legs' true peaks (the squat's, a slow stance: "
+                   "jump's abrupt joint accelerations: its moments are within 1.2 % RMS and "
+                   "11-15 % at worst of the legs' true peaks (the squat's, a slow stance: "
                    "1.8e-5 to 1.1e-4), not the issue's 1e-6")
 def test_noise_free_jump_moments_to_1e_6_of_their_peak(noise_free_jump):
     rms, worst, peak = _moment_errors(*noise_free_jump)
@@ -448,10 +450,12 @@ def test_walk_contacts_are_not_credible_and_stay_free():
 
 def test_plates_go_to_the_foot_standing_on_them(jump):
     """On the jump each plate carries one foot (left plate y > 0 -> foot_l) and no foot's load is
-    unknown; the GRF's total on the feet is the plates' total. In the landing (1.83 s on) the
-    simulator's feet are 0.5-0.7 m off the plates and above them while the plates carry the
-    body: no foot stands on them, so every joint load is NaN there with a note per plate,
-    while the residual, which needs only the loads' sum, is still computed."""
+    unknown; the GRF's total on the feet is the plates' total. The simulator's feet slide: in
+    the push-off (1.05-1.31 s) the centres of pressure are 0.39-0.43 m from every marker of the
+    feet, and in the landing (1.83 s on) the feet are 0.5-0.7 m off the plates and above them
+    while the plates carry the body. No foot carries those loads, so every joint load is NaN
+    there with a note per plate and cause, while the residual, which needs only the loads' sum,
+    is still computed."""
     kin = jump.kinetics()
     ext = kin.external
     names = jump.problem.names
@@ -462,11 +466,14 @@ def test_plates_go_to_the_foot_standing_on_them(jump):
     assert ext.known.all()
     assert np.allclose(ext.seg_force.sum(axis=1), ext.force.sum(axis=1), atol=1e-9)
     t = jump.trial.time
-    assert ext.placed[t < 1.78].all() and not ext.placed[t > 1.84].any()
+    assert ext.placed[t < 0.95].all() and ext.placed[(t > 1.37) & (t < 1.75)].all()
+    assert not ext.placed[(t > 1.1) & (t < 1.3)].any() and not ext.placed[t > 1.84].any()
     assert np.isnan(kin.moment[~ext.placed]).all() and np.isfinite(kin.moment[ext.placed]).all()
     assert np.isfinite(kin.after.force[~ext.placed]).all()
     notes = [n for n in kin.notes if "with no foot over it" in n]
     assert [n.split(" carries")[0] for n in notes] == ["force plate 1", "force plate 2"], notes
+    far = [n for n in kin.notes if "from every marker of" in n]
+    assert [n.split("'s centre")[0] for n in far] == ["force plate 1", "force plate 2"], far
 
 
 def test_real_plates_are_all_stood_on(vicon_walks, sample_jump2):

@@ -35,8 +35,10 @@ Conventions (stated once, here, for every kinetic output)
   loads: the joints from it to the root are NaN there, and so is the residual; summary.json's
   ``kinetics.notes`` says where. A contact in most of whose frames no foot stands over the plate
   (no foot marker within 5 cm of its outline and near its surface: a hand, another person, a
-  foot off the plate) is a load on no segment we can name: every joint load is NaN there, with
-  a note; the residual, which needs only the sum of the loads, is still computed.
+  foot off the plate) is a load on no segment we can name, and so is a frame whose centre of
+  pressure is further than a foot's length (25 cm) from every marker of the foot it would go
+  to: every joint load is NaN there, with a note; the residual, which needs only the sum of
+  the loads, is still computed.
 - **Joint loads.** ``force`` and ``moment`` of a joint are the net force and moment that the
   proximal segment exerts on the distal one, at the joint centre (the distal segment's
   estimate of it), in the lab frame: the internal joint moment. Computed by Newton-Euler from

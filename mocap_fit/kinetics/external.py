@@ -6,6 +6,7 @@ Shapes: (F, P, 3) per plate, (F, S, 3) per segment; moments about the lab origin
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +35,9 @@ OVER_MARGIN_M = 0.05
 #: a contact (a run of a plate's loaded frames) goes to no foot where in fewer than this share of
 #: its frames any foot stands over the plate (a hand, another person, a foot off its outline)
 MIN_OVER_SHARE = 0.5
+#: ... and a frame's load goes to no foot where its centre of pressure is further than this from
+#: every marker of the foot (m; a foot's length: on the shared trials, 12.5 cm at most)
+COP_FOOT_M = 0.25
 #: a filtered plate force under this (N) carries nothing (rounding of the filtered impulse)
 CARRY_N = 1e-3
 
@@ -191,11 +195,12 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
                               f"model has no foot segment (a segment named foot*) to apply it "
                               f"to (segments: {', '.join(names)})")
     foot = np.full((n_f, n_p), -1)
-    unplaced = np.zeros(n_f, dtype=bool)  # a loaded plate's contact no foot stands on
+    unplaced = np.zeros(n_f, dtype=bool)  # a load no foot we can name carries, any plate
     for k in range(n_p):
         lk = np.flatnonzero(loaded[:, k])
         if lk.size == 0:
             continue
+        lost = np.zeros(n_f, dtype=bool)  # this plate's contacts that no foot stands on
         x = meas[lk][:, feet]  # (n, feet, K, 3)
         with np.errstate(invalid="ignore", divide="ignore"):
             inside = over_plate(x, plates[k], OVER_MARGIN_M)
@@ -213,7 +218,7 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
             votes = np.bincount(near[sel], minlength=max(feet) + 1)
             near[sel] = int(np.argmax(votes))
             if (over[sel].max(axis=1) > 0).mean() < MIN_OVER_SHARE:
-                unplaced[a:b] = True
+                lost[a:b] = True
                 gap = float(np.nanmin(np.where(np.isfinite(d[sel]), d[sel], np.nan)))
                 notes.append(
                     f"force plate {plates[k].index} carries up to {f[a:b, k, 2].max():.0f} N "
@@ -230,6 +235,28 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
         pick = np.where(np.abs(ck - left) <= np.abs(right - ck), left, right)
         foot[ck, k] = near[np.searchsorted(lk, pick)]
         foot[lk, k] = near
+        # frames whose centre of pressure is further than a foot's length from every marker
+        # of the foot that carries it: a load that foot cannot carry
+        placed_k = near >= 0
+        xm = meas[lk[placed_k], near[placed_k]][..., :2]  # (n, K, 2)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            dm = np.nanmin(np.linalg.norm(xm - cop[lk[placed_k], k, None, :2], axis=-1), axis=1)
+        far_sel = (np.nan_to_num(dm) > COP_FOOT_M) & ~lost[lk[placed_k]]
+        far_rows = lk[placed_k][far_sel]
+        if far_rows.size:
+            who = names[int(np.bincount(near[placed_k][far_sel]).argmax())]
+            far = np.zeros(n_f, dtype=bool)
+            far[far_rows] = True
+            unplaced |= far
+            runs = intervals(far)
+            spans = ", ".join(f"{trial.time[a]:.2f}-{trial.time[b - 1]:.2f} s"
+                              for a, b in runs[:4]) + (" ..." if len(runs) > 4 else "")
+            notes.append(f"force plate {plates[k].index}'s centre of pressure is up to "
+                         f"{np.nanmax(dm[far_sel]):.2f} m from every marker of {who} "
+                         f"that it goes to, at {spans} ({far_rows.size} frames): a load that "
+                         "foot does not carry, so every joint load is NaN there")
+        unplaced |= lost
         unplaced |= carries[:, k] & _dilate(unplaced, half)
     for k in range(n_p):
         for s in feet:
