@@ -61,9 +61,12 @@ class ExternalLoads:
     known : (F, S) bool
         The segment's external load is known (False for a foot on an unmeasured support).
     placed : (F,) bool
-        Every plate's load acts on a foot that stands on it (False in a contact in most of whose
-        frames no foot is over the plate: the load is measured, so the residual holds, but the
-        segment it acts on is not known, nor any joint load).
+        Every plate's load acts on a foot that stands on it: False in a contact in most of whose
+        frames no foot is over the plate, and in a frame whose centre of pressure is further than
+        ``COP_FOOT_M`` from every marker of the foot the load goes to (and within the filter's
+        half window of either). The load is measured, so the residual holds, but the segment it
+        acts on is not known, nor any joint load; ``seg_force`` still carries it on the nearest
+        foot, so that the segments' sum is the plates'.
     notes : list of str
         Where and why loads are unknown.
     """
@@ -211,8 +214,8 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
         # among those (the distance term stays within (-1, 0], a share's steps are 1/K or more)
         score = over - d / (1.0 + d) / meas.shape[2]
         near = np.asarray(feet)[np.argmax(score, axis=1)]
-        # one foot for each contact (a run of loaded frames): the one most frames pick; none
-        # where in most of its frames no foot stands over the plate (a load we cannot place)
+        # one foot for each contact (a run of loaded frames): the one most frames pick; where
+        # in most of its frames no foot stands over the plate, the load is not placed
         for a, b in intervals(loaded[:, k]):
             sel = (lk >= a) & (lk < b)
             votes = np.bincount(near[sel], minlength=max(feet) + 1)
@@ -236,16 +239,16 @@ def external_loads(trial: Trial, names: list[str], meas: np.ndarray, r: np.ndarr
         foot[ck, k] = near[np.searchsorted(lk, pick)]
         foot[lk, k] = near
         # frames whose centre of pressure is further than a foot's length from every marker
-        # of the foot that carries it: a load that foot cannot carry
-        placed_k = near >= 0
-        xm = meas[lk[placed_k], near[placed_k]][..., :2]  # (n, K, 2)
+        # of the foot the load goes to: a load that foot cannot carry (a foot without markers
+        # in a frame is not judged there)
+        xm = meas[lk, near][..., :2]  # (n, K, 2)
         with np.errstate(invalid="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            dm = np.nanmin(np.linalg.norm(xm - cop[lk[placed_k], k, None, :2], axis=-1), axis=1)
-        far_sel = (np.nan_to_num(dm) > COP_FOOT_M) & ~lost[lk[placed_k]]
-        far_rows = lk[placed_k][far_sel]
+            dm = np.nanmin(np.linalg.norm(xm - cop[lk, k, None, :2], axis=-1), axis=1)
+        far_sel = (np.nan_to_num(dm) > COP_FOOT_M) & ~lost[lk]
+        far_rows = lk[far_sel]
         if far_rows.size:
-            who = names[int(np.bincount(near[placed_k][far_sel]).argmax())]
+            who = names[int(np.bincount(near[far_sel]).argmax())]
             far = np.zeros(n_f, dtype=bool)
             far[far_rows] = True
             unplaced |= far
