@@ -197,20 +197,19 @@ def derivative_stencil(t: np.ndarray, knots, step: float = STENCIL_STEP
     4 ``step``; forward from a knot at or just before t (t belongs to the piece that starts
     there); backward where a knot or the end of ``t`` is just ahead."""
     t = np.asarray(t, dtype=float)
-    knots = np.asarray(sorted(knots), dtype=float)
+    knots = np.asarray(knots, dtype=float)[None, :]
     reach = 4.0 * step
     central = (np.array([-2, -1, 0, 1, 2.0]), np.array([1, -8, 0, 8, -1.0]) / 12.0)
     forward = (np.arange(5.0), np.array([-25, 48, -36, 16, -3.0]) / 12.0)
-    backward = (-forward[0], -forward[1])
-    times = np.empty((len(t), 5))
-    weights = np.empty((len(t), 5))
-    for i, ti in enumerate(t):
-        ahead = bool(np.any((knots > ti) & (knots <= ti + reach))) or ti + reach > t[-1]
-        behind = bool(np.any((knots > ti - reach) & (knots <= ti))) or ti - reach < t[0]
-        off, wk = backward if ahead else forward if behind else central
-        times[i] = ti + step * off
-        weights[i] = wk / step
-    return times, weights
+    tc = t[:, None]
+    ahead = ((knots > tc) & (knots <= tc + reach)).any(axis=1) | (t + reach > t[-1])
+    behind = ((knots > tc - reach) & (knots <= tc)).any(axis=1) | (t - reach < t[0])
+    # +1 forward, −1 backward (the forward stencil mirrored), 0 central
+    side = np.where(ahead, -1.0, np.where(behind, 1.0, 0.0))[:, None]
+    one_sided = side != 0
+    off = np.where(one_sided, side * forward[0], central[0])
+    wk = np.where(one_sided, side * forward[1], central[1])
+    return tc + step * off, wk / step
 
 
 def exact_accelerations(state_at, t: np.ndarray, knots, step: float = STENCIL_STEP
