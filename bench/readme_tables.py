@@ -350,15 +350,11 @@ def truth() -> None:
     calibrated model (sagittal RMS, N m/kg)."""
     import tempfile
 
-    from test_kinetics import _moment_errors
+    from test_kinetics import _moment_errors, noise_free_fit, sagittal_rms
 
-    from mocap_fit.geometry.quaternion import quat_to_matrix
-    from mocap_fit.io import load_trial
-    from mocap_fit.kinetics.dynamics import pig_moments
     from mocap_fit.model.body import BodyModel
     from mocap_fit.pipeline import fit_trial
     from mocap_fit.simulate import simulate
-    from mocap_fit.simulate.body14 import markers_from_poses
     from mocap_fit.simulate.physics import Truth14
 
     samples = ROOT / "sample_trials"
@@ -370,35 +366,21 @@ def truth() -> None:
                  "squat": (squat, squat.with_name("squat_model.json"),
                            squat.with_name("squat_truth.npz"))}
         print("| trial | joint | peak N m | largest error % | RMS error % |")
-        for name, (c3d, model_path, truth_path) in cases.items():
-            model = BodyModel.from_json(model_path)
-            tru = Truth14.load(truth_path)
-            trial = load_trial(c3d)
-            labels, x = markers_from_poses(model, quat_to_matrix(tru.q), tru.r)
-            trial.markers = x[:, [labels.index(lab) for lab in trial.labels]]
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                res = fit_trial(trial, model=model)
+        for name, paths in cases.items():
+            res, tru = noise_free_fit(*paths)
             rms, worst, peak = _moment_errors(res, tru)  # over the frames with known loads
-            for j, jt in enumerate(model.joints):
+            for j, jt in enumerate(res.model.joints):
                 print(f"| {name}, noise-free | {jt.name} | {peak[j]:.1f} | "
                       f"{100 * worst[j] / peak[j]:.2g} | {100 * rms[j] / peak[j]:.2g} |")
             o = res.summary()["residuals"]["after"]["overall"]
             print(f"    residual after: {o['peak_force_n']:.2g} N, {o['peak_moment_n_m']:.2g} N m")
-        tru = Truth14.load(cases["squat"][2])
-        model = BodyModel.from_json(cases["squat"][1])
-        true_n = pig_moments(model, quat_to_matrix(tru.q), tru.joint_moment) / model.mass
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = fit_trial(squat, static=samples / "static.c3d", sex="male")
-        kin = res.kinetics()
-        cells = []
-        for j, jt in enumerate(model.joints):
-            if jt.name.split("_")[0] in ("hip", "knee", "ankle"):
-                d = kin.normalised[:, kin.joint_names.index(jt.name), 0] - true_n[:, j, 0]
-                cells.append(f"{jt.name} {np.sqrt(np.mean(d**2)):.4f} (peak "
-                             f"{np.abs(true_n[:, j, 0]).max():.2f})")
-        print("measured squat, static calibration, sagittal RMS N m/kg: " + "; ".join(cells))
+        figures = sagittal_rms(res, Truth14.load(cases["squat"][2]),
+                               BodyModel.from_json(cases["squat"][1]))
+        print("measured squat, static calibration, sagittal RMS N m/kg: " + "; ".join(
+            f"{n} {rms:.4f} (peak {pk:.2f})" for n, (rms, pk) in figures.items()))
 
 
 def snapshot() -> None:

@@ -223,7 +223,7 @@ def test_simulated_truth_obeys_its_own_physics():
     3e-6 N m on the jump, 1e-11 m/s² and 1e-8 N m in flight); and its joint loads at the root's
     joints balance the root segment's own demand."""
     from mocap_fit.model.body import BodyModel
-    from mocap_fit.simulate.physics import G, Truth14
+    from mocap_fit.simulate.physics import G, Truth14, spin_rates
 
     for kind in ("jump", "flight"):
         truth = Truth14.load(SAMPLES / f"{kind}_truth.npz")
@@ -231,10 +231,7 @@ def test_simulated_truth_obeys_its_own_physics():
         m = model.masses
         ac = np.einsum("s,fsa->fa", m, truth.acc) / m.sum()
         assert np.abs(ac - truth.com_acc).max() < 1e-8, kind
-        R = quat_to_matrix(truth.q)
-        inertia = np.einsum("fsab,sbc,fsdc->fsad", R, model.inertias, R)
-        spin = (np.einsum("fsab,fsb->fsa", inertia, truth.alpha)
-                + np.cross(truth.w, np.einsum("fsab,fsb->fsa", inertia, truth.w)))
+        spin = spin_rates(model, quat_to_matrix(truth.q), truth.w, truth.alpha)
         rho = truth.r - truth.com[:, None]
         hdot = (spin + m[None, :, None] * np.cross(rho, truth.acc)).sum(axis=1)
         ext = np.cross(np.nan_to_num(truth.cop) - truth.com[:, None], truth.grf).sum(axis=1)
@@ -272,24 +269,30 @@ def test_newton_euler_reproduces_the_simulators_joint_loads(jump):
         assert np.abs(ours - true).max() < 1e-9 * np.abs(true).max()
 
 
-@pytest.fixture(scope="module")
-def noise_free_jump():
-    """The sample jump with its markers where the truth has them (no noise, drift or gaps),
-    fitted with its true model, and its truth."""
+def noise_free_fit(c3d, model_path, truth_path):
+    """A simulated trial with its markers where its truth has them (no noise, drift or gaps),
+    fitted with its true model, and that truth."""
     from mocap_fit.io import load_trial
     from mocap_fit.model.body import BodyModel
     from mocap_fit.pipeline import fit_trial
     from mocap_fit.simulate.body14 import markers_from_poses
     from mocap_fit.simulate.physics import Truth14
 
-    truth = Truth14.load(SAMPLES / "jump_truth.npz")
-    model = BodyModel.from_json(SAMPLES / "jump_model.json")
-    trial = load_trial(SAMPLES / "jump.c3d")
+    truth = Truth14.load(truth_path)
+    model = BodyModel.from_json(model_path)
+    trial = load_trial(c3d)
     labels, x = markers_from_poses(model, quat_to_matrix(truth.q), truth.r)
     trial.markers = x[:, [labels.index(lab) for lab in trial.labels]]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return fit_trial(trial, model=model), truth
+
+
+@pytest.fixture(scope="module")
+def noise_free_jump():
+    """The sample jump without noise, fitted with its true model, and its truth."""
+    return noise_free_fit(SAMPLES / "jump.c3d", SAMPLES / "jump_model.json",
+                          SAMPLES / "jump_truth.npz")
 
 
 def _moment_errors(res, truth):
@@ -341,23 +344,23 @@ def squat_c3d(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def noise_free_squat(squat_c3d):
-    """The simulated squat with its markers where the truth has them, fitted with its true
-    model, and its truth."""
-    from mocap_fit.io import load_trial
-    from mocap_fit.model.body import BodyModel
-    from mocap_fit.pipeline import fit_trial
-    from mocap_fit.simulate.body14 import markers_from_poses
-    from mocap_fit.simulate.physics import Truth14
+    """The simulated squat without noise, fitted with its true model, and its truth."""
+    return noise_free_fit(squat_c3d, squat_c3d.with_name("squat_model.json"),
+                          squat_c3d.with_name("squat_truth.npz"))
 
-    out = squat_c3d
-    truth = Truth14.load(out.with_name("squat_truth.npz"))
-    model = BodyModel.from_json(out.with_name("squat_model.json"))
-    trial = load_trial(out)
-    labels, x = markers_from_poses(model, quat_to_matrix(truth.q), truth.r)
-    trial.markers = x[:, [labels.index(lab) for lab in trial.labels]]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return fit_trial(trial, model=model), truth
+
+def sagittal_rms(res, truth, true_model) -> dict[str, tuple[float, float]]:
+    """Hip, knee and ankle -> RMS difference of the fit's sagittal moment (Plug-in Gait's axes,
+    N m/kg) from the truth's, and the truth's peak."""
+    true_n = pig_moments(true_model, quat_to_matrix(truth.q), truth.joint_moment)
+    true_n /= true_model.mass
+    kin = res.kinetics()
+    out = {}
+    for j, jt in enumerate(true_model.joints):
+        if jt.name.split("_")[0] in ("hip", "knee", "ankle"):
+            d = kin.normalised[:, kin.joint_names.index(jt.name), 0] - true_n[:, j, 0]
+            out[jt.name] = (float(np.sqrt(np.mean(d**2))), float(np.abs(true_n[:, j, 0]).max()))
+    return out
 
 
 def test_noise_free_squat_loads_against_the_truth(noise_free_squat):
@@ -400,16 +403,11 @@ def test_measured_squat_moments_against_the_truth(squat_c3d):
 
     truth = Truth14.load(squat_c3d.with_name("squat_truth.npz"))
     true_model = BodyModel.from_json(squat_c3d.with_name("squat_model.json"))
-    true_n = pig_moments(true_model, quat_to_matrix(truth.q), truth.joint_moment)
-    true_n /= true_model.mass
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = fit_trial(squat_c3d, static=SAMPLES / "static.c3d", sex="male")
-    kin = res.kinetics()
-    for j, jt in enumerate(true_model.joints):
-        if jt.name.split("_")[0] in ("hip", "knee", "ankle"):
-            d = kin.normalised[:, kin.joint_names.index(jt.name), 0] - true_n[:, j, 0]
-            assert np.sqrt(np.mean(d**2)) < 0.015, jt.name
+    for name, (rms, _) in sagittal_rms(res, truth, true_model).items():
+        assert rms < 0.015, name
     assert res.summary()["residuals"]["after"]["overall"]["peak_force_n"] < 1e-6
 
 

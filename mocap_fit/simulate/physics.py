@@ -165,6 +165,22 @@ class Truth14(NpzRecord):
 
 
 
+def momentum_about_cm(model, R, r, w, v, rc, vc) -> np.ndarray:
+    """H (T, 3) about the whole-body CM r_c (velocity v_c): Σ mᵢ (rᵢ − r_c) × (vᵢ − v_c) +
+    Rᵢ Jᵢ Rᵢᵀ ωᵢ."""
+    jw = np.einsum("tnab,nbc,tndc->tnad", R, model.inertias, R)
+    return (np.einsum("n,tna->ta", model.masses, np.cross(r - rc[:, None], v - vc[:, None]))
+            + np.einsum("tnab,tnb->ta", jw, w))
+
+
+def spin_rates(model, R, w, alpha) -> np.ndarray:
+    """Iᵢ αᵢ + ωᵢ × Iᵢ ωᵢ (T, S, 3), each segment's rate of angular momentum about its own CM,
+    with Iᵢ = Rᵢ Jᵢ Rᵢᵀ."""
+    inertia = np.einsum("fsab,sbc,fsdc->fsad", R, model.inertias, R)
+    return (np.einsum("fsab,fsb->fsa", inertia, alpha)
+            + np.cross(w, np.einsum("fsab,fsb->fsa", inertia, w)))
+
+
 def _assemble(body: Body, motion, t, R0, omega_b, rc, vc, phase, ac=None):
     """Lab-frame truth from the root orientation R0 (T, 3, 3), its body-frame rate, and the CM."""
     _, _, S, sig, sigd, w_rel = _shape_terms(body, motion, t)
@@ -174,10 +190,7 @@ def _assemble(body: Body, motion, t, R0, omega_b, rc, vc, phase, ac=None):
     r = rc[:, None] + rho
     v = vc[:, None] + np.cross(Om[:, None], rho) + np.einsum("tab,tnb->tna", R0, sigd)
     w = Om[:, None] + np.einsum("tab,tnb->tna", R0, w_rel)
-    m = body.model.masses
-    jw = np.einsum("tnab,nbc,tndc->tnad", R, body.model.inertias, R)
-    H = (np.einsum("n,tna->ta", m, np.cross(r - rc[:, None], v - vc[:, None]))
-         + np.einsum("tnab,tnb->ta", jw, w))
+    H = momentum_about_cm(body.model, R, r, w, v, rc, vc)
     n = len(t)
     ac = np.broadcast_to(G, rc.shape).copy() if ac is None else ac
     return Truth14(time=t, q=matrix_to_quat(R), r=r, w=w, v=v, com=rc, com_vel=vc, com_acc=ac,
@@ -237,9 +250,7 @@ def true_joint_loads(model, R, r, w, acc, alpha, grf, cop, free, plate_segment,
     on segment ``plate_segment[k]``."""
     idx = {n: i for i, n in enumerate(model.names)}
     m = model.masses[None, :, None]
-    inertia = np.einsum("fsab,sbc,fsdc->fsad", R, model.inertias, R)
-    iw = np.einsum("fsab,fsb->fsa", inertia, w)
-    spin = np.einsum("fsab,fsb->fsa", inertia, alpha) + np.cross(w, iw)
+    spin = spin_rates(model, R, w, alpha)
     inertial = m * (acc - g)
     n_f, n_s = r.shape[:2]
     fe = np.zeros((n_f, n_s, 3))
@@ -763,10 +774,8 @@ def squat(body: Body, plan: SquatPlan | None = None, seed: int = 0):
         rc = np.einsum("s,tsa->ta", m, r) / mass
         ac = np.einsum("s,tsa->ta", m, a) / mass
         f = mass * (ac - G)
-        inertia = np.einsum("tsab,sbc,tsdc->tsad", R, model.inertias, R)
-        spin = (np.einsum("tsab,tsb->tsa", inertia, al)
-                + np.cross(w, np.einsum("tsab,tsb->tsa", inertia, w)))
-        hdot = (spin + m[None, :, None] * np.cross(r - rc[:, None], a)).sum(axis=1)
+        hdot = (spin_rates(model, R, w, al)
+                + m[None, :, None] * np.cross(r - rc[:, None], a)).sum(axis=1)
         # (p̄ − r_c) × F + T e_z = dH/dt with p̄ on the floor (z = 0)
         py = rc[:, 1] + (hdot[:, 0] - rc[:, 2] * f[:, 1]) / f[:, 2]
         px = rc[:, 0] - (hdot[:, 1] + rc[:, 2] * f[:, 0]) / f[:, 2]
@@ -780,9 +789,7 @@ def squat(body: Body, plan: SquatPlan | None = None, seed: int = 0):
     R, r, v, w, a, al, rc, ac, f, pbar, tz = wrench(t)
     side = np.array([[0.0, foot_y, 0.0], [0.0, -foot_y, 0.0]])
     vc = np.einsum("s,tsa->ta", m, v) / mass
-    jw = np.einsum("tsab,sbc,tsdc->tsad", R, model.inertias, R)
-    H = (np.einsum("s,tsa->ta", m, np.cross(r - rc[:, None], v - vc[:, None]))
-         + np.einsum("tsab,tsb->ta", jw, w))
+    H = momentum_about_cm(model, R, r, w, v, rc, vc)
     truth = Truth14(time=t, q=matrix_to_quat(R), r=r, w=w, v=v, com=rc, com_vel=vc, com_acc=ac,
                     H=H, phase=np.zeros(n), grf=np.stack([0.5 * f] * 2, axis=1),
                     cop=pbar[:, None] + side[None], free=np.stack([0.5 * tz] * 2, axis=1),
