@@ -219,12 +219,29 @@ def test_simulated_cmj_stands_on_its_plates(tmp_path):
 
 
 def test_cmj_shape_is_its_least_squares_fit():
-    """The countermovement jump's 16 shape coefficients (`cmj.SHAPE`) are what `cmj.fit_shape`
-    finds (to their 6 printed decimals; about 10 s)."""
-    from mocap_fit.simulate.body14 import make_body
-    from mocap_fit.simulate.cmj import SHAPE, fit_shape
+    """The countermovement jump's 16 shape coefficients (`cmj.SHAPE`) are a least-squares
+    minimum of `cmj.shape_residuals`, and `cmj.fit_shape` reaches its cost (about 10 s).
 
-    assert np.abs(fit_shape(make_body(medial=True)) - SHAPE).max() < 1e-5
+    Not its coefficients: the minimum lies in a flat valley, where the rounding of another CPU
+    leads Levenberg-Marquardt elsewhere along it. On an AMD EPYC with AVX-512 (2026-12-24),
+    `fit_shape` stops 3.8 from `SHAPE` in one coefficient, at a cost of 88.52688 against
+    `SHAPE`'s 88.52473; started from `SHAPE` it lowers the cost by 1e-10 of itself. On the
+    machine that found `SHAPE` the two were equal to their 6 printed decimals."""
+    from scipy.optimize import least_squares
+
+    from mocap_fit.simulate.body14 import make_body
+    from mocap_fit.simulate.cmj import SHAPE, fit_shape, shape_residuals
+
+    body = make_body(medial=True)
+    res = shape_residuals(body)
+
+    def cost(beta):
+        return 0.5 * float(np.sum(res(np.ravel(beta)) ** 2))
+
+    c = cost(SHAPE)
+    assert cost(fit_shape(body)) == pytest.approx(c, rel=1e-4)
+    again = least_squares(res, SHAPE.ravel(), method="lm", max_nfev=3000, diff_step=1e-4)
+    assert again.cost > c * (1 - 1e-8)  # no lower cost near SHAPE: a minimum
 
 
 def test_bundled_cmj_is_its_simulation(tmp_path):
@@ -238,5 +255,11 @@ def test_bundled_cmj_is_its_simulation(tmp_path):
     assert np.array_equal(np.isnan(ours.markers), np.isnan(bundled.markers))
     assert np.nanmax(np.abs(ours.markers - bundled.markers)) < 1e-6
     a, b = Truth14.load(tmp_path / "cmj_truth.npz"), Truth14.load(SAMPLES / "cmj_truth.npz")
+    # to 1e-7 of each one's peak: another CPU's rounding (its BLAS and SIMD paths) through the
+    # take-off's solve and the flight's adaptive integration moves them by 3e-9 (r, q) to 3e-8
+    # (the joint moments) of their peaks (AMD EPYC with AVX-512, 2026-12-24); on the machine
+    # that wrote the bundled files they are equal to 1e-9
     for name in ("r", "q", "grf", "joint_moment"):
-        assert np.allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-9), name
+        x, y = getattr(a, name), getattr(b, name)
+        assert np.nanmax(np.abs(x - y)) < 1e-7 * np.nanmax(np.abs(y)), name
+        assert np.array_equal(np.isnan(x), np.isnan(y)), name

@@ -361,17 +361,14 @@ def cmj(body: Body, plan: CmjPlan | None = None, seed: int = 0):
     return truth, plates
 
 
-def fit_shape(body: Body, plan: CmjPlan | None = None, max_nfev: int = 3000) -> np.ndarray:
-    """The push-off's shape coefficients β (4, 4) by least squares (how :data:`SHAPE` was found,
-    with the defaults; about 10 s): over the frames at 100 Hz between quiet stance and
-    take-off, each plate's centre of pressure near a path from under the standing CM (x = 1.1
-    cm) forward by 7 cm (weighted by F_z / (F_z + 0.15 M g), 2 cm a unit), the vertical force at
-    least 0.35 body weights (and 1.2 after 0.97 s, the push-off), the legs' flexion at most
-    0.85 deeper than needed, the hips within 0.15 × s of the legs' pattern, the arms near a swing
-    back by 0.5 rad and forward to their take-off value, no lean (a third of a radian a unit),
-    and the coefficients small."""
-    from scipy.optimize import least_squares
-
+def shape_residuals(body: Body, plan: CmjPlan | None = None):
+    """The residuals r(β) whose least squares :func:`fit_shape` solves (β flattened, (16,)):
+    over the frames at 100 Hz between quiet stance and take-off, each plate's centre of pressure
+    near a path from under the standing CM (x = 1.1 cm) forward by 7 cm (weighted by
+    F_z / (F_z + 0.15 M g), 2 cm a unit), the vertical force at least 0.35 body weights (and 1.2
+    after 0.97 s, the push-off), the legs' flexion at most 0.85 deeper than needed, the hips
+    within 0.15 × s of the legs' pattern, the arms near a swing back by 0.5 rad and forward to
+    their take-off value, no lean (a third of a radian a unit), and the coefficients small."""
     plan = plan or CmjPlan()
     mass = body.model.masses.sum()
     weight = mass * G0
@@ -399,6 +396,19 @@ def fit_shape(body: Body, plan: CmjPlan | None = None, max_nfev: int = 3000) -> 
             np.maximum(0.0, 1.2 - fz[push] / weight) * 10,
             0.002 * beta])
 
+    return residuals
+
+
+def fit_shape(body: Body, plan: CmjPlan | None = None, max_nfev: int = 3000) -> np.ndarray:
+    """The push-off's shape coefficients β (4, 4) by least squares of :func:`shape_residuals`
+    (how :data:`SHAPE` was found, with the defaults; about 10 s), Levenberg-Marquardt from the
+    Hermite profile's dip."""
+    from scipy.optimize import least_squares
+
+    plan = plan or CmjPlan()
+    takeoff = takeoff_state(body, plan)
+    length = plan.takeoff - plan.stance
+    residuals = shape_residuals(body, plan)
     tau = np.linspace(0.0, 1.0, 200)
     herm = Profile(body, plan, np.zeros_like(SHAPE), takeoff).coords(plan.stance + tau * length)
     dip = np.where(tau < 0.7, 0.85 * np.sin(np.pi * tau / 1.4) ** 2, herm[:, 0])
