@@ -2,6 +2,9 @@
 
 Exit codes: 0 success, 1 warnings under ``--strict`` (or a failed trial in a batch), 2 bad input.
 Bad input prints one line on stderr (file and problem) and no traceback unless ``--debug``.
+
+The program (``mocap-fit``, ``python -m mocap_fit``) is :func:`run`: the click group
+:func:`main`, then an exit that skips the interpreter's teardown (:mod:`mocap_fit.process`).
 """
 
 from __future__ import annotations
@@ -38,6 +41,20 @@ def _guard(func: Callable) -> Callable:
             sys.exit(EXIT_INPUT)
 
     return wrapper
+
+
+def run() -> None:
+    """The ``mocap-fit`` program: the command line :func:`main`, then
+    :func:`mocap_fit.process.exit_now`. (``main`` itself is the click group, which the tests
+    call in-process.)"""
+    from mocap_fit.process import exit_now
+
+    try:
+        main(prog_name="mocap-fit")
+        code: int | str | None = 0
+    except SystemExit as exc:
+        code = exc.code
+    exit_now(code)
 
 
 class _WarningLines(logging.StreamHandler):
@@ -456,7 +473,7 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
     from pathlib import Path
 
     from mocap_fit.options import FitOptions, OutputOptions
-    from mocap_fit.pipeline import fit_trial
+    from mocap_fit.process import gc_paused
 
     opts = FitOptions(config=config, mass=mass, height=height, sex=sex,
                       subject=parse_subject(subject), functional=functional, method=method,
@@ -473,7 +490,11 @@ def fit(trial, config, model_path, static, mass, height, sex, subject, functiona
         raise InputError(out, "already exists (use --force to replace it)")
     progress = Progress(not quiet)
     try:
-        with warnings_on_stderr(not quiet, progress):
+        # the fit's imports and its work with the garbage collector paused: its passes over
+        # numpy's, scipy's and numba's objects are a tenth of a walk's run (mocap_fit.process)
+        with warnings_on_stderr(not quiet, progress), gc_paused():
+            from mocap_fit.pipeline import fit_trial
+
             res = fit_trial(trial, model=model_path, static=static, options=opts,
                             progress=progress)
         progress("writing", str(out))

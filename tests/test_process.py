@@ -1,0 +1,87 @@
+"""The process's own settings (mocap_fit.process): the garbage collector paused over a fit, and
+the quick exit of the `mocap-fit` program, which must keep every exit code, every line of
+output and every file that the ordinary exit would."""
+
+from __future__ import annotations
+
+import gc
+import json
+import subprocess
+import sys
+import textwrap
+
+from conftest import ROOT
+
+from mocap_fit.process import gc_paused
+
+SAMPLES = ROOT / "sample_trials"
+
+
+def test_gc_paused_turns_the_collector_off_inside_and_back_on_after():
+    assert gc.isenabled()
+    try:
+        with gc_paused():
+            assert not gc.isenabled()
+            junk = [[]]
+            junk[0].append(junk)  # a cycle, made while the collector is off
+            del junk
+        assert gc.isenabled()
+        assert gc.get_freeze_count() > 0  # what survived is in the permanent generation
+        gc.disable()
+        with gc_paused(collect=True):
+            pass
+        assert not gc.isenabled()  # as it was before
+    finally:
+        gc.enable()
+        gc.unfreeze()
+
+
+def _program(*args, **kwargs):
+    return subprocess.run([sys.executable, "-m", "mocap_fit", *args], capture_output=True,
+                          text=True, **kwargs)
+
+
+def test_quick_exit_keeps_exit_codes_and_output(tmp_path):
+    version = _program("--version")
+    assert version.returncode == 0 and "version" in version.stdout
+    missing = _program(str(tmp_path / "none.c3d"))
+    assert missing.returncode == 2
+    assert missing.stderr.strip().splitlines() == [
+        f"mocap-fit: {tmp_path / 'none.c3d'}: no such file"]
+    assert _program("fit", "--no-such-option").returncode == 2
+    # a long output through a pipe arrives whole (the streams are flushed before the exit)
+    info = _program("inspect", str(SAMPLES / "jump.c3d"), "--json")
+    assert info.returncode == 0, info.stderr
+    assert json.loads(info.stdout)
+
+
+def test_quick_exit_waits_for_a_thread_that_is_still_running(tmp_path):
+    """Where another thread is alive, exit_now is the ordinary exit, which waits for it."""
+    mark = tmp_path / "written"
+    code = textwrap.dedent(f"""
+        import threading, time
+        from mocap_fit.process import exit_now
+        def late():
+            time.sleep(0.3)
+            open({str(mark)!r}, "w").write("done")
+        threading.Thread(target=late).start()
+        exit_now(3)
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 3, proc.stderr
+    assert mark.read_text() == "done"
+
+
+def test_quick_exit_runs_atexit_functions_and_takes_a_message(tmp_path):
+    mark = tmp_path / "atexit"
+    code = textwrap.dedent(f"""
+        import atexit
+        from mocap_fit.process import exit_now
+        atexit.register(lambda: open({str(mark)!r}, "w").write("ran"))
+        print("before", flush=False)
+        exit_now("a message")
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 1
+    assert proc.stdout == "before\n" and proc.stderr == "a message\n"
+    assert mark.read_text() == "ran"
