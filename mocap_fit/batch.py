@@ -100,12 +100,17 @@ def run_job(job: Job) -> dict:
 
 
 def _run_job(job: Job) -> dict:
-    from mocap_fit.pipeline import fit_trial
+    from mocap_fit.process import gc_paused
 
     t0 = time.perf_counter()
     row = {"trial": str(job.trial), "out": str(job.out), "status": "ok", "error": ""}
     try:
-        res = fit_trial(job.trial, model=job.model, static=job.static, options=job.fit)
+        # the fit with the garbage collector paused, its cycles collected after it
+        # (mocap_fit.process)
+        with gc_paused(collect=True):
+            from mocap_fit.pipeline import fit_trial
+
+            res = fit_trial(job.trial, model=job.model, static=job.static, options=job.fit)
         res.save(job.out, job.output, force=True)
         s = res.summary()
         row["frames"] = s["frames"]
@@ -151,10 +156,6 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
               progress: bool = True) -> list[dict]:
     """Run the batch; returns one row per trial (skipped ones included). ``options``: every
     trial's fit options (:func:`batch_options`), ``output`` what each writes."""
-    import pandas as pd
-
-    from mocap_fit.io.tables import atomic_write_text
-
     trials = expand(inputs)
     if not trials:
         raise InputError(" ".join(inputs), "no trial files found")
@@ -163,6 +164,39 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
         out_path.mkdir(parents=True, exist_ok=True)
     opts, output = batch_options(options, output)
     deps = [Path(p) for p in (static, model) if p]
+    outs = out_dirs(trials, out_path)
+    rows: list[dict] = []
+    todo = []  # (trial, out) to fit
+    for t, o in zip(trials, outs, strict=True):
+        if not force and up_to_date(Job(t, o), deps):
+            rows.append({"trial": str(t), "out": str(o), "status": "skipped",
+                         "error": "up to date (use --force to refit)"})
+        else:
+            todo.append((t, o))
+    n_jobs = min(jobs or os.cpu_count() or 1, len(todo))
+    # the workers start (and import) while this process calibrates the static
+    pool = _start_pool(n_jobs) if todo and not scheduler and n_jobs > 1 else None
+    try:
+        jobs_todo = _jobs(todo, opts, output, static, model)
+        if jobs_todo:
+            if scheduler:
+                rows += _run_dask(jobs_todo, scheduler, progress)
+            else:
+                rows += _run_local(jobs_todo, progress, pool)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+    rows.sort(key=lambda r: r["trial"])  # sorted by trial, always
+    _write_summary((out_path or Path.cwd()) / "batch_summary.csv", rows)
+    return rows
+
+
+def _jobs(todo: list[tuple[Path, Path]], opts: FitOptions, output: OutputOptions,
+          static: str | Path | None, model: str | Path | None) -> list[Job]:
+    """The batch's jobs: the shared model calibrated here once (from ``static``), or the
+    model.json, or the static that each job calibrates from with its own trial."""
+    if not todo:
+        return []
     shared_model, shared_static = None, None
     functional = opts.functional
     if static and functional is None:  # the configuration's default (cmu41: "self")
@@ -184,31 +218,46 @@ def run_batch(inputs: list[str], out: str | Path | None = None, jobs: int | None
         shared_model = str(model)
     if shared_model is not None:  # the model is calibrated: its own configuration holds
         opts = opts.updated(**dict.fromkeys(CALIBRATION))
-    all_jobs = [Job(t, o, opts, output, shared_model, shared_static)
-                for t, o in zip(trials, out_dirs(trials, out_path), strict=True)]
-    rows: list[dict] = []
-    todo = []
-    for job in all_jobs:
-        if not force and up_to_date(job, deps):
-            rows.append({"trial": str(job.trial), "out": str(job.out), "status": "skipped",
-                         "error": "up to date (use --force to refit)"})
-        else:
-            todo.append(job)
-    if todo:
-        if scheduler:
-            rows += _run_dask(todo, scheduler, progress)
-        else:
-            rows += _run_local(todo, jobs or os.cpu_count() or 1, progress)
-    rows.sort(key=lambda r: r["trial"])  # sorted by trial, always
-    summary_path = (out_path or Path.cwd()) / "batch_summary.csv"
-    cols = ["trial", "status", "error", "frames", "runtime_s", "warnings", "out", "note"] + [
-        f"{b}_{k}" for b in ("before", "after") for k in SUMMARY_FIELDS] + DYNAMICS_FIELDS \
-        + CONTINUITY_FIELDS + CLEANING_FIELDS
-    frame = pd.DataFrame([{c: r.get(c) for c in cols} for r in rows], columns=cols)
-    for c in ("frames", "warnings", *CONTINUITY_FIELDS[1:], *CLEANING_FIELDS):
-        frame[c] = frame[c].astype("Int64")
-    atomic_write_text(summary_path, frame.to_csv(index=False))
-    return rows
+    return [Job(t, o, opts, output, shared_model, shared_static) for t, o in todo]
+
+
+#: batch_summary.csv's columns, one row per trial
+SUMMARY_COLUMNS = ["trial", "status", "error", "frames", "runtime_s", "warnings", "out",
+                   "note"] + [f"{b}_{k}" for b in ("before", "after") for k in SUMMARY_FIELDS] \
+    + DYNAMICS_FIELDS + CONTINUITY_FIELDS + CLEANING_FIELDS
+
+
+def _csv_field(v) -> str:
+    """A value of batch_summary.csv: empty where missing (None, NaN), floats in full (repr)."""
+    if v is None or (isinstance(v, float) and v != v):
+        return ""
+    return repr(float(v)) if isinstance(v, float) else str(v)
+
+
+def _write_summary(path: Path, rows: list[dict]) -> None:
+    """batch_summary.csv, written atomically: :data:`SUMMARY_COLUMNS`, a row per trial (with the
+    csv module: pandas' import would cost the batch half a second before its first trial)."""
+    import csv
+    import io
+
+    from mocap_fit.io.tables import atomic_write_text
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(SUMMARY_COLUMNS)
+    for r in rows:
+        w.writerow([_csv_field(r.get(c)) for c in SUMMARY_COLUMNS])
+    atomic_write_text(path, buf.getvalue())
+
+
+class _NoBar:
+    """No progress bar (stderr is not a terminal, or ``--quiet``), without importing tqdm."""
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _bar(total: int, enabled: bool):
@@ -216,43 +265,72 @@ def _bar(total: int, enabled: bool):
     no carriage-return frames)."""
     import sys
 
+    if not (enabled and sys.stderr.isatty()):
+        return _NoBar()
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="trial", disable=not (enabled and sys.stderr.isatty()),
-                desc="mocap-fit batch", leave=False, file=sys.stderr)
+    return tqdm(total=total, unit="trial", desc="mocap-fit batch", leave=False, file=sys.stderr)
 
 
-def _run_local(todo: list[Job], n_jobs: int, progress: bool) -> list[dict]:
-    """Run the jobs in ``n_jobs`` processes. A worker that dies (killed, out of memory, a crash
-    in a compiled library) breaks the pool: every trial it left unfinished is then run again,
-    each in a process of its own, and a trial whose own process dies is that trial's failure;
-    the batch goes on and every trial gets its row."""
+def _start_worker() -> None:
+    """A worker's start: the fit's modules (and numba) imported before its first trial, and an
+    exit without the interpreter's teardown (:func:`mocap_fit.process.start_worker`)."""
+    from mocap_fit.process import start_worker
+
+    start_worker()
+    from mocap_fit import jit, pipeline  # noqa: F401
+
+    jit.backend()  # imports numba where it is the backend
+
+
+def _ready() -> int:
+    return os.getpid()
+
+
+def _start_pool(n_jobs: int):
+    """A pool of ``n_jobs`` spawned workers, started now: each gets a no-op task, so that all
+    of them start (and import, :func:`_start_worker`) while this process goes on."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=mp.get_context("spawn"),
+                               initializer=_start_worker)
+    for _ in range(n_jobs):
+        pool.submit(_ready)
+    return pool
+
+
+def _run_local(todo: list[Job], progress: bool, pool=None) -> list[dict]:
+    """Run the jobs in ``pool`` (:func:`_start_pool`; None: in this process). A worker that dies
+    (killed, out of memory, a crash in a compiled library) breaks the pool: every trial it left
+    unfinished is then run again, each in a process of its own, and a trial whose own process
+    dies is that trial's failure; the batch goes on and every trial gets its row."""
     rows: dict[int, dict] = {}
     bar = _bar(len(todo), progress)
-    if n_jobs <= 1 or len(todo) == 1:
+    if pool is None:
         for i, job in enumerate(todo):
             rows[i] = run_job(job)
             bar.update()
     else:
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures import as_completed
         from concurrent.futures.process import BrokenProcessPool
 
         from mocap_fit import jit
 
         # the compiled kernels are compiled (once, into numba's cache) or checked here, before
-        # the workers start: each worker then only loads them, instead of every worker
-        # compiling them at the same time
+        # any trial reaches a worker: each worker then only loads them, instead of every
+        # worker compiling them at the same time
         jit.warm_up()
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(n_jobs, len(todo)), mp_context=ctx) as pool:
+        try:
             futures = {pool.submit(run_job, job): i for i, job in enumerate(todo)}
-            try:
-                for fut in as_completed(futures):
-                    rows[futures[fut]] = fut.result()
-                    bar.update()
-            except BrokenProcessPool:
-                pass  # the unfinished trials are run again below, one process each
+            for fut in as_completed(futures):
+                rows[futures[fut]] = fut.result()
+                bar.update()
+        except BrokenProcessPool:
+            pass  # the unfinished trials are run again below, one process each
+        pool.shutdown(wait=True, cancel_futures=True)
+        ctx = mp.get_context("spawn")
         for i in [i for i in range(len(todo)) if i not in rows]:
             rows[i] = _run_solo(todo[i], ctx)
             bar.update()

@@ -143,12 +143,22 @@ def test_batch_survives_a_killed_worker(tmp_path):
                              "--model", str(SAMPLES / "jump_model.json"), "-j", "2",
                              "--no-rrd", "--no-plots", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    def command_line(c):  # a child may end between the listing and this (None then)
+        try:
+            return " ".join(c.cmdline()) if c.cpu_percent(0.05) >= 0 else None
+        except psutil.Error:
+            return None
+
     killed = None
     deadline = time.time() + 60
     while killed is None and time.time() < deadline and proc.poll() is None:
-        kids = [c for c in psutil.Process(proc.pid).children(recursive=True)
-                if "multiprocessing" in " ".join(c.cmdline()) and c.cpu_percent(0.05) >= 0]
-        workers = [c for c in kids if "resource_tracker" not in " ".join(c.cmdline())]
+        try:
+            kids = psutil.Process(proc.pid).children(recursive=True)
+        except psutil.Error:
+            break
+        lines = {c: command_line(c) for c in kids}
+        workers = [c for c, line in lines.items() if line and "multiprocessing" in line
+                   and "resource_tracker" not in line]
         if len(workers) >= 2:
             time.sleep(1.0)  # let them start fitting
             workers[0].kill()
