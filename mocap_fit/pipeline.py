@@ -369,13 +369,15 @@ class FitResult:
     def dynamic_consistency(self) -> dict:
         """summary.json ``dynamic_consistency`` of the fitted motion: ω integrated over 0.1 s
         against the orientation change, and the largest |dL/dt|
-        (:func:`mocap_fit.fit.consistency.consistency_summary`)."""
-        from mocap_fit.fit.consistency import consistency_summary
+        (:func:`mocap_fit.fit.consistency.consistency_summary`), computed once."""
+        if "dynamic_consistency" not in self._cache:
+            from mocap_fit.fit.consistency import consistency_summary
 
-        a = self.after
-        return consistency_summary(a.q, a.w, linear_momentum(self.problem, a.v),
-                                   self.trial.rate, self.problem.total_mass, self.gravity,
-                                   self.problem.names, self.time)
+            a = self.after
+            self._cache["dynamic_consistency"] = consistency_summary(
+                a.q, a.w, linear_momentum(self.problem, a.v), self.trial.rate,
+                self.problem.total_mass, self.gravity, self.problem.names, self.time)
+        return self._cache["dynamic_consistency"]
 
     def continuity(self) -> dict:
         """summary.json ``continuity`` of the fitted orientations: the largest frame-to-frame
@@ -394,9 +396,15 @@ class FitResult:
         """What the physical consistency cost (summary.json ``consistency_cost``): the marker RMS
         of the jointed fit without the CM and momentum reference (the exact method's pre-fit)
         and of the fit, and how far the joint angles moved between them (max and RMS, degrees,
-        over every joint, angle and frame). None for the paper method (it has no such fit)."""
+        over every joint, angle and frame). None for the paper method (it has no such fit).
+        Computed once."""
         if self.free_fit is None:
             return None
+        if "consistency_cost" not in self._cache:
+            self._cache["consistency_cost"] = self._consistency_cost()
+        return self._cache["consistency_cost"]
+
+    def _consistency_cost(self) -> dict:
         from mocap_fit.fit.angles import joint_angles
 
         prob = self.problem
