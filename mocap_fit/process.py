@@ -34,7 +34,9 @@ def gc_paused(collect: bool = False) -> Iterator[None]:
     scans again, and turn it back on as it was.
 
     ``collect``: first collect the block's own garbage cycles (a batch worker, which fits
-    trial after trial; the first time, this scans the imported modules too).
+    trial after trial; the first time, this scans the imported modules too). Without it, the
+    cycles made inside are frozen with the rest: about a hundred objects a fit (measured on the
+    sample jump, a process fitting it eight times; the fitted result itself is in no cycle).
     """
     was_enabled = gc.isenabled()
     gc.disable()

@@ -85,3 +85,31 @@ def test_quick_exit_runs_atexit_functions_and_takes_a_message(tmp_path):
     assert proc.returncode == 1
     assert proc.stdout == "before\n" and proc.stderr == "a message\n"
     assert mark.read_text() == "ran"
+
+
+def test_quick_exit_leaves_every_output_whole(tmp_path):
+    """The program's recording and tables, written before its quick exit, are those of the same
+    fit run in-process (the recording's chunks, entity by entity; the tables byte for byte)."""
+    from click.testing import CliRunner
+    from rerun.chunk import RrdReader
+
+    from mocap_fit.cli import main
+
+    args = [str(SAMPLES / "jump.c3d"), "--model", str(SAMPLES / "jump_model.json"),
+            "--no-plots", "--quiet"]
+    proc = _program(*args, "--out", str(tmp_path / "process"))
+    assert proc.returncode == 0, proc.stderr
+    res = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "inproc")])
+    assert res.exit_code == 0, res.output
+
+    def chunks(folder):
+        out: dict[str, int] = {}
+        for ch in RrdReader(folder / "jump.rrd").stream():
+            out[str(ch.entity_path)] = out.get(str(ch.entity_path), 0) + 1
+        return out
+
+    assert chunks(tmp_path / "process") == chunks(tmp_path / "inproc")
+    assert len(chunks(tmp_path / "process")) > 50
+    for name in ("kinematics.csv", "joints.csv", "momentum.csv", "joint_loads.csv"):
+        assert (tmp_path / "process" / name).read_bytes() == \
+            (tmp_path / "inproc" / name).read_bytes(), name
