@@ -289,14 +289,18 @@ def _ready() -> int:
 
 def _start_pool(n_jobs: int):
     """A pool of ``n_jobs`` spawned workers, started now: each gets a no-op task, so that all
-    of them start (and import, :func:`_start_worker`) while this process goes on."""
+    of them start (and import, :func:`_start_worker`) while this process goes on; each runs one
+    BLAS thread unless the environment says otherwise."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
+    from mocap_fit.process import one_blas_thread_children
+
     pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=mp.get_context("spawn"),
                                initializer=_start_worker)
-    for _ in range(n_jobs):
-        pool.submit(_ready)
+    with one_blas_thread_children():  # each submit starts a worker (mocap_fit.process)
+        for _ in range(n_jobs):
+            pool.submit(_ready)
     return pool
 
 
@@ -345,9 +349,12 @@ def _solo_target(job: Job, conn) -> None:
 
 def _run_solo(job: Job, ctx) -> dict:
     """One job in a process of its own; its death is this trial's failure."""
+    from mocap_fit.process import one_blas_thread_children
+
     parent, child = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_solo_target, args=(job, child), daemon=True)
-    proc.start()
+    with one_blas_thread_children():
+        proc.start()
     child.close()
     row = None
     try:

@@ -44,11 +44,12 @@ def _guard(func: Callable) -> Callable:
 
 
 def run() -> None:
-    """The ``mocap-fit`` program: the command line :func:`main`, then
+    """The ``mocap-fit`` program: one BLAS thread, the command line :func:`main`, then
     :func:`mocap_fit.process.exit_now`. (``main`` itself is the click group, which the tests
     call in-process.)"""
-    from mocap_fit.process import exit_now
+    from mocap_fit.process import exit_now, one_blas_thread
 
+    one_blas_thread()  # before numpy's import (mocap_fit.process)
     try:
         main(prog_name="mocap-fit")
         code: int | str | None = 0

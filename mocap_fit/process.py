@@ -1,5 +1,5 @@
-"""What a mocap-fit process does for itself: Python's cyclic garbage collector paused while a
-fit runs, and an exit that skips the interpreter's teardown.
+"""What a mocap-fit process does for itself: one BLAS thread, Python's cyclic garbage collector
+paused while a fit runs, and an exit that skips the interpreter's teardown.
 
 Both are about the fixed cost of a short run (issue 30). A 315-frame walk, fitted in a process
 of its own, takes about one second; on that walk (btk's FlatFoot-Full with its static, 2 cores,
@@ -14,7 +14,14 @@ A fit makes few reference cycles, so pausing the collector costs no memory that 
 recordings make many (matplotlib's figures): the collector runs again for them, but no longer
 over the modules (:func:`gc_paused` freezes what survives the fit).
 
-Nothing here changes a result: only when the collector runs, and how the process ends.
+A fit's matrices are small (3 x 3 to 42 x 42 blocks), too small for a BLAS to share among
+threads: with numpy's OpenBLAS free to start a thread per core, the walk's fit takes the same
+time and 1.29x the CPU, and a batch of 20 walks on two workers 1.23x the time (2026-12-24).
+So the program, and a batch's workers, run one BLAS thread where the environment sets none
+(:data:`BLAS_THREADS`).
+
+Nothing here changes a result: only how many threads the BLAS runs, when the collector runs,
+and how the process ends.
 """
 
 from __future__ import annotations
@@ -25,6 +32,30 @@ import os
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
+
+#: the BLAS libraries' thread counts (numpy's OpenBLAS, an MKL build's), one where not set
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """One BLAS thread in this process (where numpy is not yet imported) and its children,
+    wherever the environment sets no thread count of its own (:data:`BLAS_THREADS`)."""
+    for name in BLAS_THREADS:
+        os.environ.setdefault(name, "1")
+
+
+@contextmanager
+def one_blas_thread_children() -> Iterator[None]:
+    """The processes started inside run one BLAS thread each, where the environment sets no
+    count of its own; this process's environment is as it was afterwards (a library call)."""
+    added = [name for name in BLAS_THREADS if name not in os.environ]
+    for name in added:
+        os.environ[name] = "1"
+    try:
+        yield
+    finally:
+        for name in added:
+            os.environ.pop(name, None)
 
 
 @contextmanager

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import gc
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -113,3 +114,42 @@ def test_quick_exit_leaves_every_output_whole(tmp_path):
     for name in ("kinematics.csv", "joints.csv", "momentum.csv", "joint_loads.csv"):
         assert (tmp_path / "process" / name).read_bytes() == \
             (tmp_path / "inproc" / name).read_bytes(), name
+
+
+def _blas_threads():
+    return os.environ.get("OPENBLAS_NUM_THREADS")
+
+
+def test_batch_workers_run_one_blas_thread_unless_told(monkeypatch):
+    """A batch's workers run one BLAS thread where the environment sets none (numpy's threads
+    only spin on a fit's small matrices: mocap_fit.process), and this process's environment is
+    left as it was; a count the user set is kept."""
+    from mocap_fit.batch import _start_pool
+
+    for given, expected in ((None, "1"), ("3", "3")):
+        if given is None:
+            monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+        else:
+            monkeypatch.setenv("OPENBLAS_NUM_THREADS", given)
+        pool = _start_pool(2)
+        try:
+            assert os.environ.get("OPENBLAS_NUM_THREADS") == given
+            assert {pool.submit(_blas_threads).result() for _ in range(4)} == {expected}
+        finally:
+            pool.shutdown()
+
+
+def test_the_program_runs_one_blas_thread_unless_told():
+    code = textwrap.dedent("""
+        import atexit, os, sys
+        atexit.register(lambda: print(os.environ.get("OPENBLAS_NUM_THREADS"), flush=True))
+        sys.argv = ["mocap-fit", "--version"]
+        from mocap_fit.cli import run
+        run()
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0 and proc.stdout.splitlines()[-1] == "1", proc.stdout + proc.stderr
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**env, "OPENBLAS_NUM_THREADS": "2"})
+    assert proc.stdout.splitlines()[-1] == "2"
