@@ -264,3 +264,28 @@ def test_chunks_of_a_long_trial_change_no_value(monkeypatch):
     assert np.array_equal(np.isnan(wa), np.isnan(wb))
     assert np.allclose(wa, wb, rtol=0, atol=1e-12, equal_nan=True)
     assert np.allclose(va, vb, rtol=0, atol=1e-12, equal_nan=True)
+
+
+def test_world_inertia_is_the_matrix_product_bit_for_bit():
+    """R J Rᵀ with principal-axis J (columns scaled, one product less) gives the numbers of the
+    two matrix products, NaN where R is undetermined; a J with products of inertia takes them."""
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    from mocap_fit.fit.kinematics import world_inertia
+
+    n_f, n_s = 40, 14
+    R = Rotation.random(n_f * n_s, random_state=3).as_matrix().reshape(n_f, n_s, 3, 3)
+    R[5, 2] = np.nan
+    J = np.zeros((n_s, 3, 3))
+    J[:, [0, 1, 2], [0, 1, 2]] = np.random.default_rng(3).uniform(0.01, 1.0, (n_s, 3))
+
+    def product(inertia):
+        return np.matmul(np.matmul(R, inertia), np.swapaxes(R, -1, -2))
+
+    assert np.array_equal(world_inertia(SimpleNamespace(inertia=J), R), product(J),
+                          equal_nan=True)
+    J[4, 0, 2] = J[4, 2, 0] = 0.02
+    assert np.array_equal(world_inertia(SimpleNamespace(inertia=J), R), product(J),
+                          equal_nan=True)

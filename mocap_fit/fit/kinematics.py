@@ -63,8 +63,13 @@ def linear_momentum(prob: Problem, v: np.ndarray) -> np.ndarray:
 
 
 def world_inertia(prob: Problem, R: np.ndarray) -> np.ndarray:
-    """R_i J_i R_iᵀ (F, S, 3, 3)."""
-    return np.matmul(np.matmul(R, prob.inertia), np.swapaxes(R, -1, -2))
+    """R_i J_i R_iᵀ (F, S, 3, 3). With every J_i diagonal (principal axes, as de Leva's), R_i J_i
+    is R_i's columns scaled: the same numbers as the matrix product, for one product less."""
+    J = prob.inertia
+    diag = np.diagonal(J, axis1=-2, axis2=-1)  # (S, 3)
+    if np.array_equal(J, diag[..., :, None] * np.eye(3)):
+        return np.matmul(R * diag[:, None, :], np.swapaxes(R, -1, -2))
+    return np.matmul(np.matmul(R, J), np.swapaxes(R, -1, -2))
 
 
 def angular_momentum(prob: Problem, R, r, w, v) -> np.ndarray:

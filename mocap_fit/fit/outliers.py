@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from mocap_fit.robust import nanmedian
+from mocap_fit.robust import nanmedian, nanquantile
 
 KINDS = ("outlier", "swap", "gap_filled")
 
@@ -275,7 +275,7 @@ def _pair_bands(x: np.ndarray, cols: list[list[int]], opt: OutlierOptions):
             med = nanmedian(d, axis=0)
             dev = np.abs(d - med)
             sig = 1.4826 * nanmedian(dev, axis=0)
-            skin = np.nanquantile(dev, 1.0 - opt.skin_fraction, axis=0)
+            skin = nanquantile(dev, 1.0 - opt.skin_fraction)
         band = np.maximum(opt.rigid_floor_m, np.maximum(opt.rigid_sds * np.nan_to_num(sig),
                                                         opt.skin_factor * np.nan_to_num(skin)))
         pairs.append((ia, ib, np.nan_to_num(med, nan=np.inf), band))
