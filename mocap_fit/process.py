@@ -1,7 +1,7 @@
 """What a mocap-fit process does for itself: one BLAS thread, Python's cyclic garbage collector
 paused while a fit runs, and an exit that skips the interpreter's teardown.
 
-Both are about the fixed cost of a short run (issue 30). A 315-frame walk, fitted in a process
+All three are about the fixed cost of a short run (issue 30). A 315-frame walk, fitted in a process
 of its own, takes about one second; on that walk (btk's FlatFoot-Full with its static, 2 cores,
 2026-12-24):
 
@@ -104,22 +104,22 @@ def exit_now(code: int | str | None = 0) -> None:
 
     atexit._run_exitfuncs()
     logging.shutdown()
+    _flush_streams()
+    os._exit(code)
+
+
+def _flush_streams() -> None:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (OSError, ValueError):  # a closed pipe (mocap-fit ... | head): nothing to save
             pass
-    os._exit(code)
 
 
 def _exit_quietly() -> None:
     """The last ``atexit`` function of a batch worker: its results are sent and its queues
     flushed by then (multiprocessing does both before the interpreter's exit begins)."""
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
+    _flush_streams()
     os._exit(0)
 
 
